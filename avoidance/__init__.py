@@ -1,0 +1,1 @@
+"""Pure avoidance decisions: closest approach, velocity choice, sector maps. No I/O."""

@@ -1,0 +1,2 @@
+"""The onboard companion: types, frame sources, detector, localizer, tracker, MAVLink link,
+threads, flight log and CLI."""

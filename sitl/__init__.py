@@ -1,0 +1,1 @@
+"""The simulated world: depth renderer, stereo noise, scenarios, simulated autopilot, campaigns."""
