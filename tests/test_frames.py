@@ -2,8 +2,16 @@ import numpy as np
 from hypothesis import given
 from hypothesis import strategies as st
 
-from companion.frames import (R_from_euler, R_from_quat, cam_to_ned, euler_from_R, interpolate_pose,
-                              ned_to_cam, quat_from_R, slerp)
+from companion.frames import (
+    R_from_euler,
+    R_from_quat,
+    cam_to_ned,
+    euler_from_R,
+    interpolate_pose,
+    ned_to_cam,
+    quat_from_R,
+    slerp,
+)
 from companion.types import Pose, camera_preset
 
 angles = st.tuples(st.floats(-1.4, 1.4), st.floats(-1.4, 1.4), st.floats(-3.1, 3.1))
