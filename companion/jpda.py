@@ -1,0 +1,187 @@
+"""Joint probabilistic data association (JPDA) for position measurements.
+
+One job per function, in the order the tracker calls them:
+
+1. `hypothesis_log_weights`: single-target likelihood ratios, Stone Soup's PDAHypothesiser
+   convention: missed detection ``1 - P_D P_G``; measurement j inside the gate
+   ``P_D N(z_j; H x, S) / lambda`` (lambda = clutter spatial density, 1/m^3); outside the
+   gate impossible.
+2. `clusters`: tracks that share a gated measurement, transitively (connected components
+   of the track-measurement gate graph). Joint events factor over clusters, so marginals
+   computed per cluster are exact for the whole scene.
+3. `marginals`: association probabilities ``beta (n, m + 1)``, column 0 = missed detection.
+   Single-track clusters use the closed PDA form (exact there). Multi-track clusters
+   enumerate every feasible joint event (each measurement used by at most one track) and
+   sum their normalised weights.
+
+   Approximation past the bound: when a cluster would have more than ``max_joint_events``
+   feasible joint events (or more than 62 gated measurements, the width of the bitmask that
+   marks used measurements), it falls back to per-track independent PDA probabilities (the
+   tracks in that cluster then ignore the one-measurement-one-track constraint). The number
+   of clusters that fell back is returned so callers can log it.
+4. `mixture_update`: the JPDA posterior, each track's Gaussian mixture over its
+   hypotheses (missed detection = the prediction; measurement j = the Kalman update with
+   that measurement's own R) reduced to one Gaussian by moment matching.
+
+All inputs are stacks of numpy arrays; no track objects.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from companion.gating import MEAS_DIM, Gating
+
+_MAX_BITMASK_MEAS = 62
+
+
+def hypothesis_log_weights(gating: Gating, p_detect: float, p_gate: float,
+                           clutter_density: float) -> tuple[float, np.ndarray]:
+    """Log weights of the single-target hypotheses.
+
+    Returns ``(log_miss, log_det)``: `log_miss` is ``log(1 - P_D P_G)`` (the same for every
+    track) and `log_det (n, m)` is ``log(P_D N(z_j; H x_i, S_ij) / lambda)`` inside the gate
+    and ``-inf`` outside. Assumes ``0 < P_D P_G < 1`` and ``lambda > 0``.
+    """
+    if not (0.0 < p_detect <= 1.0 and 0.0 < p_gate < 1.0):
+        raise ValueError(f"need 0 < P_D <= 1 and 0 < P_G < 1, got {p_detect}, {p_gate}")
+    if not clutter_density > 0.0:
+        raise ValueError(f"clutter density must be > 0, got {clutter_density}")
+    log_miss = float(np.log1p(-p_detect * p_gate))
+    log_det = np.where(gating.valid, gating.log_pdf + np.log(p_detect / clutter_density), -np.inf)
+    return log_miss, log_det
+
+
+def clusters(valid: np.ndarray) -> list[np.ndarray]:
+    """Track index arrays of the connected components of the gate graph (n, m).
+
+    Tracks with no gated measurement form their own singleton clusters.
+    """
+    n = valid.shape[0]
+    share = (valid.astype(np.uint8) @ valid.T.astype(np.uint8)) > 0
+    label = np.full(n, -1)
+    out: list[np.ndarray] = []
+    for start in range(n):
+        if label[start] >= 0:
+            continue
+        members = [start]
+        label[start] = len(out)
+        frontier = [start]
+        while frontier:
+            i = frontier.pop()
+            for k in np.flatnonzero(share[i] & (label < 0)):
+                label[k] = len(out)
+                members.append(int(k))
+                frontier.append(int(k))
+        out.append(np.array(sorted(members)))
+    return out
+
+
+def pda_marginals(log_miss: float, log_det: np.ndarray) -> np.ndarray:
+    """Per-track independent association probabilities ``(n, m + 1)`` (PDA)."""
+    n = log_det.shape[0]
+    logw = np.concatenate([np.full((n, 1), log_miss), log_det], axis=1)
+    logw -= logw.max(axis=1, keepdims=True)
+    w = np.exp(logw)
+    return w / w.sum(axis=1, keepdims=True)
+
+
+def _exact_cluster(log_miss: float, log_det: np.ndarray, max_events: int) -> np.ndarray | None:
+    """Exact JPDA marginals ``(k, m_c + 1)`` for one cluster (k tracks, m_c gated
+    measurements), or None if the number of feasible joint events exceeds `max_events`.
+
+    Builds the feasible events track by track; a bitmask per event marks the measurements
+    already taken so an extension that reuses one is dropped at once.
+    """
+    k, m_c = log_det.shape
+    choice = np.zeros((1, 0), dtype=np.int64)  # -1 = missed, else local measurement index
+    used = np.zeros(1, dtype=np.int64)
+    logw = np.zeros(1)
+    for t in range(k):
+        opts = np.flatnonzero(np.isfinite(log_det[t]))
+        parts_c = [np.column_stack([choice, np.full(len(choice), -1)])]
+        parts_u, parts_w = [used], [logw + log_miss]
+        for j in opts:
+            bit = np.int64(1) << np.int64(j)
+            free = (used & bit) == 0
+            if not free.any():
+                continue
+            parts_c.append(np.column_stack([choice[free], np.full(int(free.sum()), j)]))
+            parts_u.append(used[free] | bit)
+            parts_w.append(logw[free] + log_det[t, j])
+        choice = np.concatenate(parts_c)
+        used = np.concatenate(parts_u)
+        logw = np.concatenate(parts_w)
+        if len(choice) > max_events:
+            return None
+    w = np.exp(logw - logw.max())
+    w /= w.sum()
+    beta = np.zeros((k, m_c + 1))
+    for t in range(k):
+        beta[t] = np.bincount(choice[:, t] + 1, weights=w, minlength=m_c + 1)
+    return beta
+
+
+@dataclass(frozen=True)
+class Association:
+    """Marginal association probabilities ``beta (n, m + 1)`` (column 0 = missed
+    detection) and how many multi-track clusters fell back to PDA."""
+
+    beta: np.ndarray
+    n_clusters: int
+    n_fallback: int
+
+
+def marginals(log_miss: float, log_det: np.ndarray, valid: np.ndarray,
+              max_joint_events: int = 20_000) -> Association:
+    """JPDA marginal association probabilities, exact per cluster up to `max_joint_events`
+    feasible joint events (see the module docstring for the fallback past it)."""
+    n, m = log_det.shape
+    beta = pda_marginals(log_miss, log_det) if n else np.zeros((0, m + 1))
+    groups = clusters(valid) if n else []
+    n_fallback = 0
+    for members in groups:
+        if len(members) < 2:
+            continue  # closed-form PDA is the exact JPDA of a one-track cluster
+        meas = np.flatnonzero(valid[members].any(axis=0))
+        exact = None
+        if len(meas) <= _MAX_BITMASK_MEAS:
+            exact = _exact_cluster(log_miss, log_det[np.ix_(members, meas)], max_joint_events)
+        if exact is None:
+            n_fallback += 1
+            continue
+        sub = np.zeros((len(members), m + 1))
+        sub[:, 0] = exact[:, 0]
+        sub[:, meas + 1] = exact[:, 1:]
+        beta[members] = sub
+    return Association(beta, len(groups), n_fallback)
+
+
+def mixture_update(x: np.ndarray, P: np.ndarray, gating: Gating,
+                   beta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Moment-matched posterior of each track's hypothesis mixture.
+
+    ``x (n,6), P (n,6,6)`` are the predictions, `beta (n, m+1)` the association
+    probabilities (rows sum to 1; zero outside the gate). Component j of track i is the
+    Kalman update ``x_ij = x_i + K_ij nu_ij``, ``P_ij = P_i - K_ij S_ij K_ij^T`` with
+    ``K_ij = P_i H^T S_ij^-1``; the missed-detection component is the prediction. Returns
+    ``sum_h b_h x_h`` and ``sum_h b_h (P_h + (x_h - xbar)(x_h - xbar)^T)``.
+    """
+    n, m = beta.shape[0], beta.shape[1] - 1
+    if n == 0 or m == 0:
+        return x.copy(), P.copy()
+    bj = beta[:, 1:]
+    PHt = P[:, :, :MEAS_DIM]  # P H^T for H = [I 0]
+    K = PHt[:, None, :, :] @ gating.S_inv  # (n, m, 6, 3)
+    dx = np.einsum("nmij,nmj->nmi", K, gating.innov)  # x_ij - x_i
+    dx = np.where(bj[:, :, None] > 0.0, dx, 0.0)  # pairs outside the gate carry no weight
+    mean_shift = np.einsum("nm,nmi->ni", bj, dx)
+    # sum_j b_j K_j S_j K_j^T == (sum_j b_j K_j) H P, because K_j S_j = P H^T
+    gain_term = np.einsum("nm,nmij->nij", bj, K) @ np.swapaxes(PHt, 1, 2)
+    # spread of the components about the mean; the missed component has dx = 0 and
+    # sum_h b_h = 1, so sum_h b_h dx_h dx_h^T - mean_shift mean_shift^T
+    spread = np.einsum("nm,nmi,nmj->nij", bj, dx, dx) - np.einsum("ni,nj->nij", mean_shift, mean_shift)
+    P_post = P - gain_term + spread
+    return x + mean_shift, 0.5 * (P_post + np.swapaxes(P_post, 1, 2))

@@ -1,0 +1,207 @@
+"""Multi-target tracker in local NED: constant-velocity Kalman filters with exact JPDA.
+
+One verb, `Tracker.update(t_ns, targets) -> tracks`, made of small steps in this order:
+predict (`companion.motion`), gate (`companion.gating`), associate and update
+(`companion.jpda`), then track management here: initiate, confirm, coast, delete.
+
+Assumptions, stated once:
+- targets come from one frame: they all belong to the update's `t_ns` (their own `t_ns`
+  is not used for prediction); targets whose `p_ned_m` or `cov_ned_m2` is None, non-finite
+  or not positive definite are skipped with a log line;
+- time never goes backwards; an update older than the last one is skipped and logged;
+- initiation: every measurement that falls in no live track's gate starts a tentative
+  track at the measured position (its covariance R) with zero velocity and a wide
+  velocity prior (``init_speed_sigma_m_s`` per axis); tentative tracks take part in JPDA
+  like the others;
+- a scan is a *hit* for a track when its probability of having been detected,
+  ``1 - beta_0``, is at least ``hit_probability``; the birth scan counts as a hit;
+- confirmation is M-of-N: a tentative track is confirmed once it has `confirm_m` hits in
+  its first `confirm_n` scans, and deleted as soon as it can no longer reach that;
+- a confirmed track coasts (prediction only) through misses and is deleted after
+  `delete_after_misses` consecutive misses or when its position standard deviation
+  (sqrt of the largest eigenvalue of the 3x3 position covariance) exceeds
+  `max_position_sigma_m`;
+- track ids are positive, increase monotonically per Tracker and are never reused.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from companion import jpda
+from companion.gating import gate, gate_threshold
+from companion.motion import STATE_DIM, predict
+from companion.types import Target, Track
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """Tracker parameters; units in the names. Defaults suit a stereo camera at 10-30 Hz
+    seeing small drones moving a few m/s."""
+
+    q_m2_s3: float = 1.0  # white-noise acceleration spectral density, per axis
+    p_detect: float = 0.9
+    p_gate: float = 0.99
+    clutter_density_per_m3: float = 1e-4
+    init_speed_sigma_m_s: float = 3.0
+    confirm_m: int = 3
+    confirm_n: int = 5
+    delete_after_misses: int = 15
+    max_position_sigma_m: float = 5.0
+    hit_probability: float = 0.5
+    max_joint_events: int = 20_000
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.confirm_m <= self.confirm_n:
+            raise ValueError(f"need 1 <= confirm_m <= confirm_n, got {self.confirm_m} of {self.confirm_n}")
+        if self.q_m2_s3 < 0 or self.init_speed_sigma_m_s <= 0 or self.max_position_sigma_m <= 0:
+            raise ValueError("q must be >= 0; speed prior and max position sigma must be > 0")
+        if self.delete_after_misses < 1 or self.max_joint_events < 1:
+            raise ValueError("delete_after_misses and max_joint_events must be >= 1")
+        gate_threshold(self.p_gate)  # validates p_gate
+        if not 0.0 < self.p_detect <= 1.0 or self.p_detect * self.p_gate >= 1.0:
+            raise ValueError(f"need 0 < p_detect <= 1 and p_detect * p_gate < 1, got {self.p_detect}")
+        if not self.clutter_density_per_m3 > 0.0:
+            raise ValueError("clutter_density_per_m3 must be > 0")
+
+
+def measurements_from_targets(targets: Sequence[Target]) -> tuple[np.ndarray, np.ndarray]:
+    """Stack usable NED positions ``z (m,3)`` and covariances ``R (m,3,3)``; skip (and log)
+    targets without a NED position or with a bad covariance."""
+    zs, Rs = [], []
+    for k, tgt in enumerate(targets):
+        p, R = tgt.p_ned_m, tgt.cov_ned_m2
+        if p is None or R is None:
+            log.debug("target %d has no NED position/covariance (no pose at capture); skipped", k)
+            continue
+        p, R = np.asarray(p, dtype=np.float64), np.asarray(R, dtype=np.float64)
+        if p.shape != (3,) or R.shape != (3, 3) or not (np.isfinite(p).all() and np.isfinite(R).all()):
+            log.warning("target %d has a malformed NED position %s or covariance %s; skipped",
+                        k, p.shape, R.shape)
+            continue
+        R = 0.5 * (R + R.T)
+        if np.linalg.eigvalsh(R)[0] <= 0.0:
+            log.warning("target %d covariance is not positive definite; skipped", k)
+            continue
+        zs.append(p)
+        Rs.append(R)
+    if not zs:
+        return np.zeros((0, 3)), np.zeros((0, 3, 3))
+    return np.stack(zs), np.stack(Rs)
+
+
+class Tracker:
+    """Multi-target JPDA tracker. `update` returns every live track (tentative and
+    confirmed, `confirmed` flag set); `confirmed_tracks` only the confirmed ones."""
+
+    def __init__(self, config: TrackerConfig | None = None) -> None:
+        self.config = config or TrackerConfig()
+        self._gate_d2 = gate_threshold(self.config.p_gate)
+        self._t_ns: int | None = None
+        self._next_id = 1
+        self._x = np.zeros((0, STATE_DIM))
+        self._P = np.zeros((0, STATE_DIM, STATE_DIM))
+        self._ids = np.zeros(0, dtype=np.int64)
+        self._hits = np.zeros(0, dtype=np.int64)  # total hits
+        self._misses = np.zeros(0, dtype=np.int64)  # consecutive misses
+        self._age = np.zeros(0, dtype=np.int64)  # scans since birth, birth scan = 1
+        self._confirmed = np.zeros(0, dtype=bool)
+        self.last_association: jpda.Association | None = None
+
+    # --- public -------------------------------------------------------------------------
+    def update(self, t_ns: int, targets: Sequence[Target]) -> list[Track]:
+        """Advance all tracks to `t_ns` and fold in the targets of the frame taken then."""
+        t_ns = int(t_ns)
+        if self._t_ns is not None and t_ns < self._t_ns:
+            log.warning("update at t=%d ns is older than the last (%d ns); skipped", t_ns, self._t_ns)
+            return self.tracks()
+        z, R = measurements_from_targets(targets)
+        if self._t_ns is not None:
+            self._predict((t_ns - self._t_ns) * 1e-9)
+        self._t_ns = t_ns
+        unclaimed = self._associate_and_update(z, R)
+        self._delete()
+        self._initiate(z[unclaimed], R[unclaimed])
+        return self.tracks()
+
+    def tracks(self) -> list[Track]:
+        """All live tracks at the last update time."""
+        t = self._t_ns if self._t_ns is not None else 0
+        return [Track(track_id=int(self._ids[i]), t_ns=t, x_ned=self._x[i].copy(), P_ned=self._P[i].copy(),
+                      confirmed=bool(self._confirmed[i]), hits=int(self._hits[i]),
+                      misses=int(self._misses[i])) for i in range(len(self._ids))]
+
+    @property
+    def confirmed_tracks(self) -> list[Track]:
+        return [t for t in self.tracks() if t.confirmed]
+
+    # --- steps --------------------------------------------------------------------------
+    def _predict(self, dt_s: float) -> None:
+        self._x, self._P = predict(self._x, self._P, dt_s, self.config.q_m2_s3)
+
+    def _associate_and_update(self, z: np.ndarray, R: np.ndarray) -> np.ndarray:
+        """JPDA update of all live tracks; returns the mask of measurements in no gate."""
+        cfg = self.config
+        n = len(self._x)
+        if n == 0:
+            self.last_association = None
+            return np.ones(len(z), dtype=bool)
+        g = gate(self._x, self._P, z, R, self._gate_d2)
+        log_miss, log_det = jpda.hypothesis_log_weights(
+            g, cfg.p_detect, cfg.p_gate, cfg.clutter_density_per_m3)
+        assoc = jpda.marginals(log_miss, log_det, g.valid, cfg.max_joint_events)
+        if assoc.n_fallback:
+            log.info("%d of %d clusters exceeded %d joint events; used per-track PDA there",
+                     assoc.n_fallback, assoc.n_clusters, cfg.max_joint_events)
+        self.last_association = assoc
+        self._x, self._P = jpda.mixture_update(self._x, self._P, g, assoc.beta)
+        hit = (1.0 - assoc.beta[:, 0]) >= cfg.hit_probability
+        self._hits += hit
+        self._misses = np.where(hit, 0, self._misses + 1)
+        self._age += 1
+        return ~g.valid.any(axis=0)
+
+    def _delete(self) -> None:
+        cfg = self.config
+        newly = ~self._confirmed & (self._hits >= cfg.confirm_m) & (self._age <= cfg.confirm_n)
+        self._confirmed |= newly
+        hopeless = ~self._confirmed & (self._hits + (cfg.confirm_n - self._age) < cfg.confirm_m)
+        lost = self._confirmed & (self._misses >= cfg.delete_after_misses)
+        sigma_max = np.sqrt(np.linalg.eigvalsh(self._P[:, :3, :3])[:, -1]) if len(self._P) else np.zeros(0)
+        vague = sigma_max > cfg.max_position_sigma_m
+        keep = ~(hopeless | lost | vague)
+        if not keep.all():
+            for i in np.flatnonzero(~keep):
+                log.debug("track %d deleted (hopeless=%s lost=%s vague=%s)",
+                          self._ids[i], hopeless[i], lost[i], vague[i])
+            self._select(keep)
+
+    def _initiate(self, z: np.ndarray, R: np.ndarray) -> None:
+        k = len(z)
+        if k == 0:
+            return
+        x = np.zeros((k, STATE_DIM))
+        x[:, :3] = z
+        P = np.zeros((k, STATE_DIM, STATE_DIM))
+        P[:, :3, :3] = R
+        P[:, 3:, 3:] = np.eye(3) * self.config.init_speed_sigma_m_s ** 2
+        ids = np.arange(self._next_id, self._next_id + k, dtype=np.int64)
+        self._next_id += k
+        self._x = np.concatenate([self._x, x])
+        self._P = np.concatenate([self._P, P])
+        self._ids = np.concatenate([self._ids, ids])
+        self._hits = np.concatenate([self._hits, np.ones(k, dtype=np.int64)])
+        self._misses = np.concatenate([self._misses, np.zeros(k, dtype=np.int64)])
+        self._age = np.concatenate([self._age, np.ones(k, dtype=np.int64)])
+        self._confirmed = np.concatenate([self._confirmed, np.full(k, self.config.confirm_m <= 1)])
+
+    def _select(self, keep: np.ndarray) -> None:
+        self._x, self._P, self._ids = self._x[keep], self._P[keep], self._ids[keep]
+        self._hits, self._misses = self._hits[keep], self._misses[keep]
+        self._age, self._confirmed = self._age[keep], self._confirmed[keep]
