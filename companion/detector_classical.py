@@ -1,0 +1,268 @@
+"""Classical drone detector: blobs of depth much closer than their surroundings.
+
+Method (no learning): work in inverse depth (proportional to disparity, where stereo noise
+is roughly constant), at reduced resolution. Pool by the block maximum so that a small,
+far drone of a few pixels survives. Estimate the local background with a morphological
+opening whose window is larger than a drone: it removes close, narrow structures and keeps
+planes and ramps (the ground's inverse depth is linear in the image row, so opening keeps
+it exactly). The top-hat `inv - opening` is thresholded with a bound that scales with the
+stereo error model (`camera.disparity_noise_px`) and a minimum relative contrast, the
+survivors are grouped into connected components, boxed at full resolution and scored by
+contrast, by apparent size against the size a 0.3-1 m object would have at that depth,
+and by compactness; vertical thin structures (poles, trunks) and very elongated ones
+(wires, roof edges) are rejected.
+
+Assumptions and limits: invalid depth (0, NaN, inf, out of range) is treated as "far" (sky,
+textureless surfaces), which is what makes drones against the sky stand out. A drone
+wider *and* taller than the largest background window (close and large) is part of the
+background at that scale: several scales are run (`scales`) to cover near drones.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from companion.detector import validate_frame
+from companion.types import CameraModel, DepthFrame, Detection
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ClassicalDetectorConfig:
+    """Thresholds of the classical detector (pixel sizes are in full-resolution pixels).
+
+    scales: downsampling factors, each with its own background window.
+    background_window_px: side of the square opening window, per scale, at full resolution;
+        structures narrower than this (in either direction) stand out from the background.
+    k_sigma: how many disparity-noise sigmas a pixel must be closer than its background.
+    min_contrast_disp_px: absolute floor on that disparity contrast.
+    min_relative_contrast: background must be at least this fraction farther (Z_bg/Z - 1).
+    object_size_m: the range of physical sizes (largest extent) a drone may have.
+    min_area_px: minimum component area at full resolution.
+    max_elongation: components longer than this ratio (principal axes) are rejected.
+    max_vertical_elongation: vertical components longer than this ratio are rejected (poles).
+    ring_px: width (reduced-resolution pixels) of the ring around a component that must be
+        clearly farther than it: a drone floats in front of its background.
+    max_attached_fraction: components whose ring has more than this fraction of pixels at
+        about their own depth are part of a larger surface (a ragged far edge of the ground,
+        a roof edge) and are rejected.
+    min_confidence: detections scoring below this are dropped.
+    """
+
+    scales: tuple[int, ...] = (2, 8)
+    background_window_px: tuple[int, ...] = (96, 320)
+    k_sigma: float = 6.0
+    min_contrast_disp_px: float = 0.25
+    min_relative_contrast: float = 0.08
+    object_size_m: tuple[float, float] = (0.3, 1.0)
+    min_area_px: int = 6
+    max_elongation: float = 6.0
+    max_vertical_elongation: float = 2.5
+    ring_px: int = 2
+    max_attached_fraction: float = 0.35
+    min_confidence: float = 0.25
+
+    def __post_init__(self) -> None:
+        if len(self.scales) != len(self.background_window_px) or not self.scales:
+            raise ValueError("scales and background_window_px must be non-empty and of equal length")
+        if any(s < 1 for s in self.scales):
+            raise ValueError(f"scales must be >= 1, got {self.scales}")
+        lo, hi = self.object_size_m
+        if not 0 < lo <= hi:
+            raise ValueError(f"object_size_m must be 0 < min <= max, got {self.object_size_m}")
+
+
+@dataclass(frozen=True)
+class _Blob:
+    """One candidate component at full resolution before scoring."""
+
+    bbox: tuple[int, int, int, int]
+    depth_m: float
+    background_depth_m: float
+    area_px: float
+    elongation: float
+    vertical: bool
+    fill: float
+    attached: float
+
+
+def inverse_depth(depth_m: np.ndarray, camera: CameraModel) -> np.ndarray:
+    """1/Z where depth is valid, 0 ("infinitely far") elsewhere; float32."""
+    d = np.asarray(depth_m, dtype=np.float32)
+    inv = np.zeros(d.shape, np.float32)
+    np.divide(np.float32(1.0), d, out=inv, where=camera.valid_depth(d))
+    return inv
+
+
+def max_pool(img: np.ndarray, s: int) -> np.ndarray:
+    """Block maximum over s x s blocks (the image is cropped to a multiple of s)."""
+    if s == 1:
+        return img
+    h, w = img.shape[0] // s, img.shape[1] // s
+    # A dilation anchored at the block's top-left corner, sampled every s pixels, is the
+    # block maximum; OpenCV's separable dilation is far faster than a numpy reshape-max.
+    grown = cv2.dilate(img[: h * s, : w * s], np.ones((s, s), np.uint8), anchor=(0, 0),
+                       borderType=cv2.BORDER_REPLICATE)
+    return np.ascontiguousarray(grown[::s, ::s])
+
+
+class ClassicalDetector:
+    """Depth-discontinuity detector; see the module docstring for the method."""
+
+    def __init__(self, *, config: ClassicalDetectorConfig | None = None) -> None:
+        self.config = config or ClassicalDetectorConfig()
+
+    def detect(self, frame: DepthFrame) -> list[Detection]:
+        reason = validate_frame(frame)
+        if reason is not None:
+            log.warning("classical detector: skipping frame %d: %s", frame.seq, reason)
+            return []
+        cam = frame.camera
+        inv = inverse_depth(np.asarray(frame.depth_m, dtype=np.float32), cam)
+        dets: list[Detection] = []
+        for s, window in zip(self.config.scales, self.config.background_window_px, strict=True):
+            if inv.shape[0] // s < 3 or inv.shape[1] // s < 3:
+                continue
+            for blob in self._blobs_at_scale(inv, cam, s, window):
+                conf = self._score(blob, cam)
+                if conf >= self.config.min_confidence:
+                    dets.append(Detection(blob.bbox, conf))
+        return _suppress_contained(dets)
+
+    def _threshold_inv(self, cam: CameraModel) -> float:
+        """Minimum inverse-depth contrast (1/m) from the stereo noise: d = f B / Z."""
+        c = self.config
+        disp = max(c.k_sigma * cam.disparity_noise_px, c.min_contrast_disp_px)
+        return disp / (cam.fx * cam.baseline_m)
+
+    def _blobs_at_scale(self, inv: np.ndarray, cam: CameraModel, s: int, window_px: int
+                        ) -> list[_Blob]:
+        c = self.config
+        small = max_pool(inv, s)
+        k = max(3, int(round(window_px / s)) | 1)
+        kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (k, k))
+        # Opening removes close (bright) narrow structures and keeps planes/ramps: the
+        # background a drone is seen against.
+        bg = cv2.morphologyEx(small, cv2.MORPH_OPEN, kernel, borderType=cv2.BORDER_REPLICATE)
+        contrast = small - bg
+        thr = self._threshold_inv(cam)
+        mask = (small > 0) & (contrast > thr) & (small > bg * (1.0 + c.min_relative_contrast))
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+        blobs = []
+        for i in range(1, n):
+            x, y, w, h, area = (int(v) for v in stats[i])
+            if area * s * s < c.min_area_px:
+                continue
+            comp = labels[y: y + h, x: x + w] == i
+            inv_obj = float(np.median(small[y: y + h, x: x + w][comp]))
+            attached = _attached_fraction(small, (x, y, w, h),
+                                          comp, inv_obj, c.ring_px, c.min_relative_contrast)
+            if attached > c.max_attached_fraction:
+                continue
+            blobs.append(self._make_blob(inv, inv_obj, bg[y: y + h, x: x + w][comp], comp,
+                                         (x, y, w, h), s, thr, attached))
+        return blobs
+
+    def _make_blob(self, inv: np.ndarray, inv_obj: float, bg_comp: np.ndarray, comp: np.ndarray,
+                   xywh: tuple[int, int, int, int], s: int, thr: float, attached: float) -> _Blob:
+        x, y, w, h = xywh
+        inv_bg = float(np.median(bg_comp))
+        bbox = _refine_box(inv, (x * s, y * s, (x + w) * s, (y + h) * s), s, inv_bg, thr)
+        ys, xs = np.nonzero(comp)
+        elong, vertical = _elongation(xs.astype(np.float64), ys.astype(np.float64))
+        return _Blob(bbox=bbox, depth_m=1.0 / inv_obj,
+                     background_depth_m=(1.0 / inv_bg) if inv_bg > 0 else float("inf"),
+                     area_px=float(comp.sum()) * s * s, elongation=elong, vertical=vertical,
+                     fill=float(comp.sum()) / float(w * h), attached=attached)
+
+    def _score(self, blob: _Blob, cam: CameraModel) -> float:
+        """Confidence in [0, 1]: contrast x apparent-size plausibility x compactness."""
+        c = self.config
+        if blob.elongation > c.max_elongation:
+            return 0.0
+        if blob.vertical and blob.elongation > c.max_vertical_elongation:
+            return 0.0
+        rel = blob.background_depth_m / blob.depth_m - 1.0
+        contrast = 1.0 - np.exp(-rel / 0.25) if np.isfinite(rel) else 1.0
+        x0, y0, x1, y1 = blob.bbox
+        extent_px = max(x1 - x0, y1 - y0)
+        lo_px = cam.fx * c.object_size_m[0] / blob.depth_m
+        hi_px = cam.fx * c.object_size_m[1] / blob.depth_m
+        # Log-ratio distance outside [lo, hi]; a factor 2 off costs about half the score.
+        off = max(0.0, np.log(lo_px / extent_px), np.log(extent_px / hi_px))
+        size = float(np.exp(-0.5 * (off / 0.6) ** 2))
+        compact = 0.5 + 0.5 * min(1.0, blob.fill / 0.5)
+        return float(contrast * size * compact)
+
+
+def _attached_fraction(small: np.ndarray, xywh: tuple[int, int, int, int],
+                       comp: np.ndarray, inv_obj: float, ring_px: int, rel: float) -> float:
+    """Fraction of the ring around a component that is not clearly farther than it."""
+    x, y, w, h = xywh
+    H, W = small.shape
+    x0, y0 = max(0, x - ring_px), max(0, y - ring_px)
+    x1, y1 = min(W, x + w + ring_px), min(H, y + h + ring_px)
+    grown = np.zeros((y1 - y0, x1 - x0), np.uint8)
+    grown[y - y0: y - y0 + h, x - x0: x - x0 + w] = comp
+    inside = grown.astype(bool)
+    ring = cv2.dilate(grown, np.ones((2 * ring_px + 1, 2 * ring_px + 1), np.uint8)).astype(bool)
+    ring &= ~inside
+    if not ring.any():
+        return 0.0
+    # "Not clearly farther": depth <= Z_obj (1 + rel), i.e. inverse depth >= inv_obj / (1 + rel).
+    near = small[y0:y1, x0:x1][ring] >= inv_obj / (1.0 + rel)
+    return float(near.mean())
+
+
+def _elongation(xs: np.ndarray, ys: np.ndarray) -> tuple[float, bool]:
+    """Ratio of principal axes of a pixel set (>= 1) and whether the long axis is vertical."""
+    if xs.size < 2:
+        return 1.0, False
+    # A pixel is a unit square: add its own variance (1/12) so that 1-pixel-wide lines
+    # get a finite ratio.
+    cov = np.cov(np.stack([xs, ys])) + np.eye(2) / 12.0
+    evals, evecs = np.linalg.eigh(cov)
+    ratio = float(np.sqrt(evals[1] / max(evals[0], 1e-9)))
+    major = evecs[:, 1]
+    return ratio, bool(abs(major[1]) > abs(major[0]))
+
+
+def _refine_box(inv: np.ndarray, box: tuple[int, int, int, int], s: int, inv_bg: float,
+                thr: float) -> tuple[int, int, int, int]:
+    """Tighten a coarse box to the full-resolution pixels that are clearly in front of the
+    component's background (the coarse grid is s pixels wide)."""
+    h, w = inv.shape
+    x0, y0 = max(0, box[0] - s), max(0, box[1] - s)
+    x1, y1 = min(w, box[2] + s), min(h, box[3] + s)
+    patch = inv[y0:y1, x0:x1]
+    fg = (patch > 0) & (patch - inv_bg > thr)
+    if not fg.any():
+        return box
+    rows = np.flatnonzero(fg.any(axis=1))
+    cols = np.flatnonzero(fg.any(axis=0))
+    return (x0 + int(cols[0]), y0 + int(rows[0]), x0 + int(cols[-1]) + 1, y0 + int(rows[-1]) + 1)
+
+
+def _suppress_contained(dets: list[Detection], overlap: float = 0.5) -> list[Detection]:
+    """Keep the most confident of boxes that cover each other: a box is dropped when at
+    least `overlap` of its own area lies inside a kept, more confident one (the same drone
+    seen at two scales)."""
+    kept: list[Detection] = []
+    for d in sorted(dets, key=lambda d: -d.confidence):
+        if all(_covered_fraction(d.bbox, k.bbox) < overlap and _covered_fraction(k.bbox, d.bbox)
+               < overlap for k in kept):
+            kept.append(d)
+    return kept
+
+
+def _covered_fraction(a: tuple[int, int, int, int], b: tuple[int, int, int, int]) -> float:
+    """Fraction of box a's area inside box b."""
+    iw = min(a[2], b[2]) - max(a[0], b[0])
+    ih = min(a[3], b[3]) - max(a[1], b[1])
+    area = (a[2] - a[0]) * (a[3] - a[1])
+    return (iw * ih) / area if iw > 0 and ih > 0 and area > 0 else 0.0
