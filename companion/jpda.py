@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from companion.gating import MEAS_DIM, Gating
+from companion.gating import MEAS_DIM, Gating, gate, gate_threshold
 
 _MAX_BITMASK_MEAS = 62
 
@@ -185,3 +185,25 @@ def mixture_update(x: np.ndarray, P: np.ndarray, gating: Gating,
     spread = np.einsum("nm,nmi,nmj->nij", bj, dx, dx) - np.einsum("ni,nj->nij", mean_shift, mean_shift)
     P_post = P - gain_term + spread
     return x + mean_shift, 0.5 * (P_post + np.swapaxes(P_post, 1, 2))
+
+
+@dataclass(frozen=True)
+class JpdaUpdate:
+    """Posterior of a JPDA step: ``x (n,6), P (n,6,6)``, the association and the gate mask
+    ``valid (n, m)``."""
+
+    x: np.ndarray
+    P: np.ndarray
+    association: Association
+    valid: np.ndarray
+
+
+def update(x_pred: np.ndarray, P_pred: np.ndarray, z: np.ndarray, R: np.ndarray, *, p_detect: float,
+           p_gate: float, clutter_density: float, max_joint_events: int = 20_000) -> JpdaUpdate:
+    """One JPDA measurement update of predicted tracks against measurements ``z (m,3)``
+    with covariances ``R (m,3,3)``: gate, weigh, associate, moment-match."""
+    g = gate(x_pred, P_pred, z, R, gate_threshold(p_gate))
+    log_miss, log_det = hypothesis_log_weights(g, p_detect, p_gate, clutter_density)
+    assoc = marginals(log_miss, log_det, g.valid, max_joint_events)
+    x, P = mixture_update(x_pred, P_pred, g, assoc.beta)
+    return JpdaUpdate(x, P, assoc, g.valid)

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from companion import jpda
-from companion.gating import gate, gate_threshold
+from companion.gating import gate_threshold
 from companion.motion import STATE_DIM, predict
 from companion.types import Target, Track
 
@@ -102,7 +102,6 @@ class Tracker:
 
     def __init__(self, config: TrackerConfig | None = None) -> None:
         self.config = config or TrackerConfig()
-        self._gate_d2 = gate_threshold(self.config.p_gate)
         self._t_ns: int | None = None
         self._next_id = 1
         self._x = np.zeros((0, STATE_DIM))
@@ -152,20 +151,20 @@ class Tracker:
         if n == 0:
             self.last_association = None
             return np.ones(len(z), dtype=bool)
-        g = gate(self._x, self._P, z, R, self._gate_d2)
-        log_miss, log_det = jpda.hypothesis_log_weights(
-            g, cfg.p_detect, cfg.p_gate, cfg.clutter_density_per_m3)
-        assoc = jpda.marginals(log_miss, log_det, g.valid, cfg.max_joint_events)
+        res = jpda.update(self._x, self._P, z, R, p_detect=cfg.p_detect, p_gate=cfg.p_gate,
+                          clutter_density=cfg.clutter_density_per_m3,
+                          max_joint_events=cfg.max_joint_events)
+        assoc = res.association
         if assoc.n_fallback:
             log.info("%d of %d clusters exceeded %d joint events; used per-track PDA there",
                      assoc.n_fallback, assoc.n_clusters, cfg.max_joint_events)
         self.last_association = assoc
-        self._x, self._P = jpda.mixture_update(self._x, self._P, g, assoc.beta)
+        self._x, self._P = res.x, res.P
         hit = (1.0 - assoc.beta[:, 0]) >= cfg.hit_probability
         self._hits += hit
         self._misses = np.where(hit, 0, self._misses + 1)
         self._age += 1
-        return ~g.valid.any(axis=0)
+        return ~res.valid.any(axis=0)
 
     def _delete(self) -> None:
         cfg = self.config
