@@ -20,12 +20,19 @@ class Ground:
 
 @dataclass(frozen=True)
 class Box:
-    """Axis-aligned in a frame yawed by `yaw_rad` about NED down; `size_m` = (N, E, D) extents."""
+    """Axis-aligned in a frame yawed by `yaw_rad` about NED down; `size_m` = (N, E, D) extents.
+
+    `roll_rad` and `pitch_rad` (default 0, so a plain Box keeps the meaning above) tilt it
+    further: the box frame is then `companion.frames.R_from_euler(roll, pitch, yaw)` and
+    `size_m` are the extents along that frame's axes (used for tilted drone parts).
+    """
 
     center_ned_m: tuple[float, float, float]
     size_m: tuple[float, float, float]
     yaw_rad: float = 0.0
     textured: bool = True
+    roll_rad: float = 0.0
+    pitch_rad: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -37,6 +44,8 @@ class Cylinder:
     radius_m: float
     length_m: float
     textured: bool = True
+    capped: bool = True
+    """False: an open tube without end discs (a rotor guard ring)."""
 
 
 @dataclass(frozen=True)

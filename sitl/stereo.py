@@ -1,0 +1,160 @@
+"""Stereo depth noise on top of a rendered true depth map.
+
+The model works in disparity, where a stereo matcher makes its errors, then converts back:
+
+1. d = f B / Z for every surface pixel; sky (Z = inf) has no match and always ends as 0.
+2. Flying pixels: where the disparity inside a (2w+1)^2 window jumps by more than
+   `edge_jump_px` (a depth discontinuity), a share `edge_mix_prob` of the pixels within the
+   band take d_bg + a (d_fg - d_bg), a ~ U(0, 1), as block matchers do when their window
+   straddles the edge. Against sky (d_bg = 0) this throws points far behind the object.
+3. Matching noise: white Gaussian N(0, sigma_d^2) plus optional spatially correlated noise
+   (Gaussian field at 1/`correlated_scale_px` resolution, bicubically upsampled), so
+   sigma_Z ~= Z^2 sigma_d / (f B).
+4. Sub-pixel quantisation to steps of `quantisation_px` (1/16 for SGBM-style matchers).
+5. Optional streaks: short row runs that copy their first disparity or drop out, like the
+   scanline artefacts of semi-global matching.
+6. Holes: textureless surfaces drop out with `textureless_hole_prob`, any pixel with
+   `speckle_prob`; then Z = f B / d, and Z outside [min, max] range (camera's by default) -> 0.
+
+The output is float32 metres with 0 = no depth. For a given rng state it is deterministic.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from companion.types import CameraModel
+from sitl.render import RenderedFrame
+
+
+@dataclass(frozen=True)
+class StereoNoiseModel:
+    """Parameters of the stereo error model (see the module docstring for the steps)."""
+
+    disparity_sigma_px: float = 0.08
+    quantisation_px: float = 1.0 / 16.0
+    edge_band_px: int = 1
+    edge_jump_px: float = 0.75
+    edge_mix_prob: float = 0.5
+    textureless_hole_prob: float = 0.9
+    speckle_prob: float = 0.002
+    correlated_sigma_px: float = 0.02
+    correlated_scale_px: int = 24
+    streaks_per_100_rows: float = 0.0
+    min_depth_m: float | None = None
+    max_depth_m: float | None = None
+
+    def __post_init__(self) -> None:
+        probs = (self.edge_mix_prob, self.textureless_hole_prob, self.speckle_prob)
+        if any(not 0.0 <= p <= 1.0 for p in probs):
+            raise ValueError("probabilities must lie in [0, 1]")
+        if min(self.disparity_sigma_px, self.quantisation_px, self.correlated_sigma_px,
+               self.streaks_per_100_rows, self.edge_jump_px) < 0 or self.edge_band_px < 0:
+            raise ValueError("noise magnitudes, band width and streak rate must be >= 0")
+        if self.correlated_scale_px < 1:
+            raise ValueError("correlated_scale_px must be >= 1")
+
+    @property
+    def effective_sigma_px(self) -> float:
+        """RMS disparity error on a flat textured surface: white, correlated and rounding."""
+        return float(np.sqrt(self.disparity_sigma_px ** 2 + self.correlated_sigma_px ** 2
+                             + self.quantisation_px ** 2 / 12.0))
+
+    @classmethod
+    def randomised(cls, rng: np.random.Generator) -> StereoNoiseModel:
+        """Varied, mostly harsher parameters, so a detector trained on them copes with real
+        matchers (ZED, RealSense, SGBM): stronger noise, wider flying-pixel bands, streaks,
+        more holes."""
+        return cls(
+            disparity_sigma_px=float(rng.uniform(0.05, 0.35)),
+            quantisation_px=float(rng.choice([1 / 32, 1 / 16, 1 / 8, 1 / 4])),
+            edge_band_px=int(rng.integers(1, 4)),
+            edge_jump_px=float(rng.uniform(0.4, 1.5)),
+            edge_mix_prob=float(rng.uniform(0.2, 0.9)),
+            textureless_hole_prob=float(rng.uniform(0.5, 1.0)),
+            speckle_prob=float(rng.uniform(0.0, 0.03)),
+            correlated_sigma_px=float(rng.uniform(0.0, 0.15)),
+            correlated_scale_px=int(rng.integers(8, 64)),
+            streaks_per_100_rows=float(rng.uniform(0.0, 6.0)),
+        )
+
+    def apply(self, rendered: RenderedFrame | np.ndarray, camera: CameraModel,
+              rng: np.random.Generator) -> np.ndarray:
+        """Noisy depth (float32 metres, 0 = none) from a rendered frame or a true depth map
+        (inf/NaN/<= 0 = no surface; a plain array carries no textureless mask)."""
+        if isinstance(rendered, RenderedFrame):
+            depth, textureless = rendered.depth_m, rendered.textureless
+        else:
+            depth, textureless = np.asarray(rendered), None
+        if depth.shape != (camera.height, camera.width):
+            raise ValueError(f"depth is {depth.shape}, camera {camera.name} is "
+                             f"{(camera.height, camera.width)}")
+        fb = np.float32(camera.fx * camera.baseline_m)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            z = depth.astype(np.float32, copy=False)
+            surface = np.isfinite(z) & (z > 0)
+            disp = np.where(surface, fb / z, np.float32(0.0)).astype(np.float32)
+        disp = self._flying_pixels(disp, rng)
+        disp = self._matching_noise(disp, rng)
+        if self.quantisation_px > 0:
+            q = np.float32(self.quantisation_px)
+            disp = np.round(disp / q) * q
+        if self.streaks_per_100_rows > 0:
+            self._streaks(disp, rng)
+        u = rng.random(disp.shape, dtype=np.float32)
+        hole = ~surface | (u < np.float32(self.speckle_prob))
+        if textureless is not None and self.textureless_hole_prob > 0:
+            hole |= textureless & (u < np.float32(self.textureless_hole_prob))
+        with np.errstate(divide="ignore"):
+            out = fb / disp
+        z_min = camera.min_depth_m if self.min_depth_m is None else self.min_depth_m
+        z_max = camera.max_depth_m if self.max_depth_m is None else self.max_depth_m
+        bad = hole | ~(disp > 0) | (out < z_min) | (out > z_max)
+        out[bad] = 0.0
+        return out.astype(np.float32, copy=False)
+
+    # --- steps ------------------------------------------------------------------------------
+
+    def _flying_pixels(self, disp: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        if self.edge_band_px == 0 or self.edge_mix_prob == 0:
+            return disp
+        k = np.ones((2 * self.edge_band_px + 1,) * 2, np.uint8)
+        d_fg = cv2.dilate(disp, k)
+        d_bg = cv2.erode(disp, k)
+        band = np.flatnonzero((d_fg - d_bg) > np.float32(self.edge_jump_px))
+        if band.size == 0:
+            return disp
+        band = band[rng.random(band.size) < self.edge_mix_prob]
+        a = rng.random(band.size, dtype=np.float32)
+        out = disp.copy()
+        flat = out.reshape(-1)
+        fg, bg = d_fg.reshape(-1)[band], d_bg.reshape(-1)[band]
+        flat[band] = bg + a * (fg - bg)
+        return out
+
+    def _matching_noise(self, disp: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        h, w = disp.shape
+        noise = rng.standard_normal(disp.shape, dtype=np.float32)
+        noise *= np.float32(self.disparity_sigma_px)
+        if self.correlated_sigma_px > 0:
+            s = self.correlated_scale_px
+            coarse = rng.standard_normal((max(2, -(-h // s) + 1), max(2, -(-w // s) + 1)),
+                                         dtype=np.float32)
+            field = cv2.resize(coarse, (w, h), interpolation=cv2.INTER_CUBIC)
+            # bicubic upsampling shrinks the variance; rescale so sigma means what it says
+            field *= np.float32(self.correlated_sigma_px / max(float(field.std()), 1e-6))
+            noise += field
+        return disp + noise
+
+    def _streaks(self, disp: np.ndarray, rng: np.random.Generator) -> None:
+        h, w = disp.shape
+        n = int(rng.poisson(self.streaks_per_100_rows * h / 100.0))
+        rows = rng.integers(0, h, n)
+        starts = rng.integers(0, w, n)
+        lengths = rng.integers(8, 80, n)
+        drop = rng.random(n) < 0.5
+        for v, u, n_px, dr in zip(rows, starts, lengths, drop, strict=True):
+            disp[v, u:u + n_px] = 0.0 if dr else disp[v, u]
