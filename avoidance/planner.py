@@ -1,0 +1,315 @@
+"""Velocity choice that keeps every tracked intruder outside its safety bubble.
+
+Assumptions (each stated where it is used):
+- intruders keep constant velocity over the horizon and never avoid (the worst cooperative case);
+- the host reaches a commanded velocity with constant acceleration `max_accel_m_s2` and holds it;
+- the command acts `latency_s` after the decision time (capture -> MAVLink -> autopilot), so
+  tracks and host are both predicted to that acting time first;
+- altitude is -pD in local NED, relative to home (where the vehicle armed).
+
+Method, once per call: predict tracks and their position covariance to the acting time, widen the
+safety radius per track by k sigma (largest eigenvalue, capped), and call it a threat when the
+velocity the mission wants (`v_desired_ned`) would bring any track inside its bubble within the
+horizon. While a threat is on, sample velocities reachable within `reach_time_s` at `max_accel`
+(a grid of speeds x headings x vertical rates, pulled into that reach ball), keep those whose miss
+distance to every track stays above its bubble, and take the one closest to `v_desired_ned`,
+with vertical changes costing more than lateral ones and a penalty for leaving to the side other
+than the preferred one (right, as aviation's right-of-way rules turn right; once a side is taken
+it is kept for the whole episode so noise cannot make the vehicle chatter left and right). When no
+sampled velocity is safe, the one that maximises the smallest miss margin is flown and the
+command's reason says so. The threat ends once `v_desired_ned` has stayed safe with
+`threat_off_margin_m` to spare for `hold_s`; then the command is None (leave the autopilot alone).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+import numpy as np
+
+from avoidance.cpa import ramped_closest_approach
+from avoidance.prediction import PredictedTracks, predict_tracks, uncertainty_inflation_m
+from companion.types import Track, VehicleState, VelocityCommand
+
+log = logging.getLogger(__name__)
+
+# Horizontal desired speeds below this give no usable heading for "left" and "right".
+_MIN_HEADING_SPEED_M_S = 0.5
+# Fallback ties: candidates whose worst margin is within this of the best one are "equally bad".
+_FALLBACK_TIE_M = 0.05
+
+
+@dataclass(frozen=True)
+class AvoidanceConfig:
+    """Limits and tuning of the avoider. Distances m, speeds m/s, times s."""
+
+    safety_radius_m: float = 2.0
+    k_sigma: float = 2.0                 # bubble grows by k sigma of the track's position
+    max_inflation_m: float = 2.0         # ... but never by more than this
+    intruder_accel_sigma_m_s2: float = 1.0  # CV-model noise used to grow covariance to the acting time
+    max_speed_m_s: float = 4.0           # horizontal speed limit
+    max_accel_m_s2: float = 3.0
+    max_climb_m_s: float = 1.5
+    max_descent_m_s: float = 1.0
+    min_alt_m: float = 2.0               # floor: never command a descent that reaches it in the horizon
+    horizon_s: float = 8.0
+    latency_s: float = 0.25
+    reach_time_s: float = 1.0            # a command differs from the current velocity by <= a_max * this
+    threat_on_margin_m: float = 0.0      # threat starts: miss < bubble + this
+    threat_off_margin_m: float = 0.5     # clear: miss >= bubble + this (> on margin: hysteresis)
+    plan_margin_m: float = 0.25          # chosen velocities keep this much beyond the bubble
+    hold_s: float = 1.0                  # clear must last this long before the override ends
+    confirmed_only: bool = True
+    n_headings: int = 24                 # directions sampled in the reach disc
+    n_speeds: int = 4                    # radii sampled in the reach disc
+    n_vertical: int = 2                  # vertical rates per direction besides level
+    vertical_weight: float = 4.0         # cost of 1 m/s vertical change relative to 1 m/s lateral
+    side_weight_m_s: float = 1.0         # linear cost per m/s toward the non-preferred side
+    side_lock_weight_m_s: float = 4.0    # ... once a side is taken in this episode
+    side_lock_m_s: float = 0.3           # lateral deviation that takes a side
+    smooth_weight: float = 0.1           # cost of change from the previous command
+    prefer_right: bool = True
+
+    def __post_init__(self) -> None:
+        positive = ("safety_radius_m", "max_speed_m_s", "max_accel_m_s2", "horizon_s", "reach_time_s")
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise ValueError(f"AvoidanceConfig.{name} must be > 0")
+        non_negative = ("k_sigma", "max_inflation_m", "intruder_accel_sigma_m_s2", "max_climb_m_s",
+                        "max_descent_m_s", "latency_s", "threat_on_margin_m", "plan_margin_m", "hold_s",
+                        "vertical_weight", "side_weight_m_s", "side_lock_weight_m_s", "smooth_weight")
+        for name in non_negative:
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"AvoidanceConfig.{name} must be >= 0")
+        if self.threat_off_margin_m < self.threat_on_margin_m:
+            raise ValueError("threat_off_margin_m must be >= threat_on_margin_m (hysteresis)")
+        if self.n_headings < 4 or self.n_speeds < 1 or self.n_vertical < 0:
+            raise ValueError("need n_headings >= 4, n_speeds >= 1, n_vertical >= 0")
+
+
+def reach_offsets_h(cfg: AvoidanceConfig) -> np.ndarray:
+    """(N, 2) horizontal velocity changes sampling the disc reachable within `reach_time_s`:
+    zero, and `n_speeds` radii x `n_headings` directions."""
+    reach = cfg.max_accel_m_s2 * cfg.reach_time_s
+    radii = np.linspace(0.0, reach, cfg.n_speeds + 1)[1:]
+    ang = np.arange(cfg.n_headings) * (2.0 * np.pi / cfg.n_headings)
+    ring = radii[:, None, None] * np.stack([np.cos(ang), np.sin(ang)], -1)
+    return np.concatenate([np.zeros((1, 2)), ring.reshape(-1, 2)])
+
+
+def vertical_rates(cfg: AvoidanceConfig, v_des_down: float) -> np.ndarray:
+    """Down velocities tried: the mission's own, level, and fractions of the climb / descent limits."""
+    fr = np.arange(1, cfg.n_vertical + 1) / max(cfg.n_vertical, 1)
+    return np.unique(np.concatenate([[v_des_down, 0.0], -cfg.max_climb_m_s * fr, cfg.max_descent_m_s * fr]))
+
+
+@dataclass
+class _Episode:
+    """Hysteresis state of one threat episode."""
+
+    since_ns: int
+    clear_since_ns: int | None = None
+    side: int = 0                    # +1 right, -1 left, 0 not taken yet
+    last_cmd: np.ndarray | None = None
+
+
+class Avoider:
+    """Stateful only for hysteresis: `decide` is otherwise a pure function of its arguments."""
+
+    def __init__(self, config: AvoidanceConfig | None = None) -> None:
+        self.config = config or AvoidanceConfig()
+        self._offsets_h = reach_offsets_h(self.config)
+        self._episode: _Episode | None = None
+        self._last_t_ns: int | None = None
+
+    @property
+    def threat(self) -> bool:
+        return self._episode is not None
+
+    def reset(self) -> None:
+        self._episode = None
+        self._last_t_ns = None
+
+    def decide(self, t_ns: int, tracks: Iterable[Track], vehicle: VehicleState,
+               v_desired_ned: np.ndarray | None = None) -> VelocityCommand:
+        """Command for decision time `t_ns` (capture time of the newest data).
+
+        `v_desired_ned` is what the mission wants; None means "keep the current velocity".
+        Returns a VelocityCommand whose v_ned_m_s is None when no override is needed.
+        """
+        cfg = self.config
+        if self._last_t_ns is not None and t_ns < self._last_t_ns:
+            log.info("time went backwards (%d < %d): avoider state reset", t_ns, self._last_t_ns)
+            self.reset()
+        self._last_t_ns = t_ns
+        if not (vehicle.armed and not vehicle.landed):
+            self._episode = None
+            return VelocityCommand(t_ns, None, False, "not airborne")
+        p_now = np.asarray(vehicle.p_ned_m, dtype=np.float64)
+        v_now = np.asarray(vehicle.v_ned_m_s, dtype=np.float64)
+        if p_now.shape != (3,) or v_now.shape != (3,) or not np.all(np.isfinite(np.r_[p_now, v_now])):
+            log.warning("vehicle state is not finite; no avoidance decision possible")
+            self._episode = None
+            return VelocityCommand(t_ns, None, False, "bad vehicle state")
+        v_des = _desired(v_desired_ned, v_now)
+        t_act_ns = t_ns + int(round(cfg.latency_s * 1e9))
+        p_act = p_now + v_now * (t_act_ns - vehicle.t_ns) * 1e-9
+        pred = predict_tracks(tracks, t_act_ns, accel_sigma_m_s2=cfg.intruder_accel_sigma_m_s2,
+                              confirmed_only=cfg.confirmed_only)
+        radius = cfg.safety_radius_m + uncertainty_inflation_m(pred.cov_p_ned_m2, cfg.k_sigma,
+                                                               cfg.max_inflation_m)
+        p_rel = pred.p_ned_m - p_act
+        if len(pred) == 0:
+            d_des = t_des = np.zeros(0)
+        else:
+            d, t, _ = ramped_closest_approach(p_rel, pred.v_ned_m_s, v_now, v_des[None], cfg.max_accel_m_s2,
+                                              cfg.horizon_s)
+            d_des, t_des = d[0], t[0]
+        if not self._update_threat(t_ns, d_des - radius):
+            sep, ttc = _worst(d_des, t_des, radius)
+            return VelocityCommand(t_ns, None, False, "clear" if len(pred) else "no tracks", sep, ttc)
+        return self._plan(t_ns, pred, p_rel, radius, p_act, v_now, v_des)
+
+    def _update_threat(self, t_ns: int, margin_des: np.ndarray) -> bool:
+        cfg = self.config
+        if self._episode is None:
+            if np.any(margin_des < cfg.threat_on_margin_m):
+                self._episode = _Episode(since_ns=t_ns)
+            return self._episode is not None
+        ep = self._episode
+        if np.all(margin_des >= cfg.threat_off_margin_m):
+            ep.clear_since_ns = t_ns if ep.clear_since_ns is None else ep.clear_since_ns
+            if (t_ns - ep.clear_since_ns) * 1e-9 >= cfg.hold_s:
+                self._episode = None
+        else:
+            ep.clear_since_ns = None
+        return self._episode is not None
+
+    def _plan(self, t_ns: int, pred: PredictedTracks, p_rel: np.ndarray, radius: np.ndarray,
+              p_act: np.ndarray, v_now: np.ndarray, v_des: np.ndarray) -> VelocityCommand:
+        cfg = self.config
+        ep = self._episode
+        assert ep is not None
+        cand = self._candidates(v_now, v_des, -float(p_act[2]), ep.last_cmd)
+        d, t, d_end = ramped_closest_approach(p_rel, pred.v_ned_m_s, v_now, cand, cfg.max_accel_m_s2,
+                                              cfg.horizon_s)
+        margin = d - radius[None, :]
+        worst = margin.min(axis=1, initial=np.inf)
+        ok = worst >= cfg.plan_margin_m
+        right = _right_unit(v_des, p_rel, margin)
+        lateral = (cand[:, :2] - v_des[:2]) @ right
+        if np.any(ok):
+            cost = self._cost(cand, v_des, lateral, ep)
+            i = int(np.argmin(np.where(ok, cost, np.inf)))
+            reason = _describe(lateral[i], cand[i, 2] - v_des[2], cand[i], v_des)
+        else:
+            # Nothing keeps every bubble clear: fly the least bad one, and among near-ties the one that
+            # leaves the most room at the end of the horizon.
+            near = worst >= worst.max() - _FALLBACK_TIE_M
+            i = int(np.argmax(np.where(near, d_end.min(axis=1, initial=np.inf), -np.inf)))
+            reason = "no admissible velocity: maximising miss distance"
+        if ep.side == 0 and abs(lateral[i]) >= cfg.side_lock_m_s:
+            ep.side = 1 if lateral[i] > 0 else -1
+        v_cmd = cand[i].copy()
+        ep.last_cmd = v_cmd
+        sep, ttc = _worst(d[i], t[i], radius)
+        return VelocityCommand(t_ns, v_cmd, True, reason, sep, ttc)
+
+    def _candidates(self, v_now: np.ndarray, v_des: np.ndarray, alt_m: float,
+                    last_cmd: np.ndarray | None) -> np.ndarray:
+        """Samples of the reachable velocities plus the desired, current, previous and zero velocities,
+        each pulled toward the current velocity until reachable within reach_time_s, then limited."""
+        cfg = self.config
+        h = v_now[:2] + self._offsets_h
+        vz = vertical_rates(cfg, float(v_des[2]))
+        grid = np.column_stack([np.repeat(h, len(vz), axis=0), np.tile(vz, len(h))])
+        extra = [self._limit(v_des, alt_m), v_now, np.zeros(3)]
+        if last_cmd is not None:
+            extra.append(last_cmd)
+        g = np.vstack([grid, np.stack(extra)])
+        reach = cfg.max_accel_m_s2 * cfg.reach_time_s
+        dv = g - v_now
+        n = np.linalg.norm(dv, axis=1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = np.where(n > reach, reach / n, 1.0)
+        return self._limit_many(v_now + dv * s[:, None], alt_m)
+
+    def _limit(self, v: np.ndarray, alt_m: float) -> np.ndarray:
+        return self._limit_many(np.asarray(v, dtype=np.float64)[None], alt_m)[0]
+
+    def _limit_many(self, v: np.ndarray, alt_m: float) -> np.ndarray:
+        """Speed, climb and descent limits, and the altitude floor (descent that would reach it within
+        the horizon is cut; below the floor no descent at all). The floor wins over reachability."""
+        cfg = self.config
+        out = v.copy()
+        hs = np.linalg.norm(out[:, :2], axis=1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            scale = np.where(hs > cfg.max_speed_m_s, cfg.max_speed_m_s / hs, 1.0)
+        out[:, :2] *= scale[:, None]
+        descent_max = float(np.clip((alt_m - cfg.min_alt_m) / cfg.horizon_s, 0.0, cfg.max_descent_m_s))
+        out[:, 2] = np.clip(out[:, 2], -cfg.max_climb_m_s, descent_max)
+        return out
+
+    def _cost(self, cand: np.ndarray, v_des: np.ndarray, lateral: np.ndarray, ep: _Episode) -> np.ndarray:
+        cfg = self.config
+        dh = cand[:, :2] - v_des[:2]
+        dz = cand[:, 2] - v_des[2]
+        cost = np.einsum("ij,ij->i", dh, dh) + cfg.vertical_weight * dz * dz
+        if ep.side != 0:
+            cost += cfg.side_lock_weight_m_s * np.maximum(0.0, -ep.side * lateral)
+        else:
+            preferred = 1 if cfg.prefer_right else -1
+            cost += cfg.side_weight_m_s * np.maximum(0.0, -preferred * lateral)
+        if ep.last_cmd is not None:
+            dc = cand - ep.last_cmd
+            cost += cfg.smooth_weight * np.einsum("ij,ij->i", dc, dc)
+        return cost
+
+
+def _desired(v_desired_ned: np.ndarray | None, v_now: np.ndarray) -> np.ndarray:
+    if v_desired_ned is None:
+        return v_now.copy()
+    v = np.asarray(v_desired_ned, dtype=np.float64)
+    if v.shape != (3,) or not np.all(np.isfinite(v)):
+        log.warning("desired velocity %r is not a finite 3-vector; using the current velocity", v_desired_ned)
+        return v_now.copy()
+    return v
+
+
+def _right_unit(v_des: np.ndarray, p_rel: np.ndarray, margin: np.ndarray) -> np.ndarray:
+    """Horizontal unit vector to the right of the reference heading: the desired direction of travel,
+    or (when hovering) the direction toward the most threatening track. NED: right of (n, e) is (-e, n)."""
+    h = v_des[:2]
+    if np.linalg.norm(h) < _MIN_HEADING_SPEED_M_S and len(p_rel):
+        k = int(np.argmin(margin.min(axis=0)))
+        h = p_rel[k, :2]
+    n = np.linalg.norm(h)
+    if n < 1e-9:
+        h, n = np.array([1.0, 0.0]), 1.0
+    h = h / n
+    return np.array([-h[1], h[0]])
+
+
+def _worst(d: np.ndarray, t: np.ndarray, radius: np.ndarray) -> tuple[float, float]:
+    """Smallest miss distance and the CPA time of the track with the smallest margin."""
+    if len(d) == 0:
+        return float("inf"), float("inf")
+    k = int(np.argmin(d - radius))
+    return float(d.min()), float(t[k])
+
+
+def _describe(lateral: float, dz: float, v: np.ndarray, v_des: np.ndarray) -> str:
+    parts = []
+    if lateral >= 0.2:
+        parts.append("right")
+    elif lateral <= -0.2:
+        parts.append("left")
+    if dz <= -0.2:
+        parts.append("climb")
+    elif dz >= 0.2:
+        parts.append("descend")
+    if np.linalg.norm(v[:2]) < np.linalg.norm(v_des[:2]) - 0.2:
+        parts.append("slow")
+    return "avoid: " + (" ".join(parts) if parts else "hold course")

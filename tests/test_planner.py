@@ -1,0 +1,210 @@
+"""Velocity planner: threats, admissible commands, limits, hysteresis, several intruders."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from avoidance.cpa import ramped_closest_approach
+from avoidance.planner import AvoidanceConfig, Avoider
+from companion.types import Track, VehicleState
+
+CFG = AvoidanceConfig()
+DT_NS = 50_000_000  # 20 Hz decisions
+
+
+def vehicle(p=(0.0, 0.0, -10.0), v=(4.0, 0.0, 0.0), t_ns=0, armed=True, landed=False):
+    return VehicleState(t_ns, np.array(p, float), np.array(v, float), np.eye(3), armed=armed, landed=landed)
+
+
+def track(p, v, t_ns=0, tid=1, sigma=0.1, confirmed=True):
+    return Track(tid, t_ns, np.r_[np.array(p, float), np.array(v, float)], np.eye(6) * sigma**2, confirmed)
+
+
+def acting_miss(cmd, tracks, veh, cfg=CFG):
+    """Miss distances (per track) of a command under the planner's own host and intruder model."""
+    lat = cfg.latency_s
+    p_act = veh.p_ned_m + veh.v_ned_m_s * lat
+    p_rel = np.stack([t.p_ned_m + t.v_ned_m_s * lat - p_act for t in tracks])
+    v_o = np.stack([t.v_ned_m_s for t in tracks])
+    d, _, _ = ramped_closest_approach(p_rel, v_o, veh.v_ned_m_s, cmd.v_ned_m_s[None], cfg.max_accel_m_s2,
+                                      cfg.horizon_s)
+    return d[0]
+
+
+def fly(avoider, tracks_at, v_desired, steps, p0=(0.0, 0.0, -10.0), v0=(4.0, 0.0, 0.0), cfg=CFG):
+    """Closed loop with a perfect-tracking host that follows commands within the acceleration limit."""
+    p, v = np.array(p0, float), np.array(v0, float)
+    out = []
+    for i in range(steps):
+        t_ns = i * DT_NS
+        veh = vehicle(p, v, t_ns)
+        cmd = avoider.decide(t_ns, tracks_at(t_ns), veh, v_desired)
+        target = v_desired if cmd.v_ned_m_s is None else cmd.v_ned_m_s
+        dv = target - v
+        step = cfg.max_accel_m_s2 * DT_NS * 1e-9
+        v = v + dv * min(1.0, step / max(np.linalg.norm(dv), 1e-12))
+        p = p + v * DT_NS * 1e-9
+        out.append((t_ns, p.copy(), v.copy(), cmd))
+    return out
+
+
+def head_on(t_ns, start=(30.0, 0.0, -10.0), v=(-2.0, 0.0, 0.0), tid=1):
+    p = np.array(start) + np.array(v) * t_ns * 1e-9
+    return track(p, v, t_ns, tid)
+
+
+def test_head_on_gives_safe_command_within_limits():
+    veh = vehicle()
+    trs = [head_on(0)]
+    cmd = Avoider().decide(0, trs, veh, np.array([4.0, 0.0, 0.0]))
+    assert cmd.threat and cmd.v_ned_m_s is not None
+    assert acting_miss(cmd, trs, veh).min() >= CFG.safety_radius_m
+    assert np.linalg.norm(cmd.v_ned_m_s[:2]) <= CFG.max_speed_m_s + 1e-9
+    assert np.linalg.norm(cmd.v_ned_m_s - veh.v_ned_m_s) <= CFG.max_accel_m_s2 * CFG.reach_time_s + 1e-9
+    assert cmd.v_ned_m_s[1] > 0.0, "head-on: turn right (east when flying north)"
+    assert "right" in cmd.reason
+    assert cmd.min_separation_m >= CFG.safety_radius_m and 0 < cmd.time_to_cpa_s < CFG.horizon_s
+
+
+def test_closed_loop_head_on_keeps_separation_and_ends():
+    v_des = np.array([4.0, 0.0, 0.0])
+    log = fly(Avoider(), lambda t: [head_on(t)], v_des, steps=200)
+    sep = min(np.linalg.norm(head_on(t).p_ned_m - p) for t, p, _, _ in log)
+    assert sep >= CFG.safety_radius_m
+    assert any(c.threat for *_, c in log)
+    assert log[-1][3].v_ned_m_s is None and not log[-1][3].threat
+    assert all(-p[2] >= CFG.min_alt_m for _, p, _, _ in log)
+
+
+def test_far_or_receding_track_gives_no_override():
+    av = Avoider()
+    far = av.decide(0, [track((200.0, 0.0, -10.0), (-2.0, 0, 0))], vehicle(), np.array([4.0, 0, 0]))
+    assert far.v_ned_m_s is None and not far.threat and far.reason == "clear"
+    away = av.decide(1, [track((10.0, 0.0, -10.0), (6.0, 0, 0))], vehicle(), np.array([4.0, 0, 0]))
+    assert away.v_ned_m_s is None and not away.threat
+    assert away.min_separation_m == pytest.approx(10.0 + 2.0 * CFG.latency_s, abs=1e-6)
+    none = av.decide(2, [], vehicle(), np.array([4.0, 0, 0]))
+    assert none.v_ned_m_s is None and none.reason == "no tracks"
+
+
+def test_unconfirmed_ignored_and_grounded_vehicle_left_alone():
+    av = Avoider()
+    tr = [track((20.0, 0.0, -10.0), (-2.0, 0, 0), confirmed=False)]
+    assert av.decide(0, tr, vehicle(), np.array([4.0, 0, 0])).v_ned_m_s is None
+    cfg = replace(CFG, confirmed_only=False)
+    assert Avoider(cfg).decide(0, tr, vehicle(), np.array([4.0, 0, 0])).v_ned_m_s is not None
+    landed = Avoider(cfg).decide(0, tr, vehicle(landed=True), np.array([4.0, 0, 0]))
+    assert landed.v_ned_m_s is None and landed.reason == "not airborne"
+
+
+def test_altitude_floor_never_commanded_below():
+    # Low host (2.5 m, floor 2 m), intruder coming head-on from slightly above: descending would be
+    # easy but must not go through the floor within the horizon.
+    cfg = replace(CFG, vertical_weight=0.0)
+    veh = vehicle(p=(0.0, 0.0, -2.5))
+    trs = [track((20.0, 0.0, -3.5), (-3.0, 0.0, 0.0))]
+    for i in range(20):
+        cmd = Avoider(cfg).decide(i, trs, veh, np.array([4.0, 0.0, 0.0]))
+        if cmd.v_ned_m_s is not None:
+            alt_end = 2.5 - cmd.v_ned_m_s[2] * cfg.horizon_s
+            assert alt_end >= cfg.min_alt_m - 1e-9
+    low = [track((20.0, 0.0, -1.0), (-3.0, 0.0, 0.0))]
+    below = Avoider(cfg).decide(0, low, vehicle(p=(0.0, 0.0, -1.0)), np.array([4.0, 0.0, 0.0]))
+    assert below.v_ned_m_s is not None and below.v_ned_m_s[2] <= 0.0
+
+
+def test_desired_descent_kept_when_safe_side_step_suffices():
+    v_des = np.array([2.0, 0.0, 0.5])
+    # The intruder descends alongside, so only a horizontal change separates them.
+    cmd = Avoider().decide(0, [track((25.0, 0.0, -10.0), (-2.0, 0, 0.5))], vehicle(v=v_des), v_des)
+    assert cmd.threat
+    assert cmd.v_ned_m_s[2] == pytest.approx(0.5)
+
+
+def test_noise_does_not_flip_side():
+    rng = np.random.default_rng(7)
+    v_des = np.array([4.0, 0.0, 0.0])
+
+    def noisy(t_ns):
+        tr = head_on(t_ns)
+        x = tr.x_ned + np.r_[rng.normal(0, 0.15, 3), rng.normal(0, 0.1, 3)]
+        return [replace(tr, x_ned=x)]
+
+    log = fly(Avoider(), noisy, v_des, steps=200)
+    east = [c.v_ned_m_s[1] for *_, c in log if c.v_ned_m_s is not None and abs(c.v_ned_m_s[1]) > 0.2]
+    assert len(east) > 10
+    assert all(e > 0 for e in east) or all(e < 0 for e in east)
+
+
+def test_threat_ends_after_hold_time():
+    cfg = replace(CFG, hold_s=1.0)
+    av = Avoider(cfg)
+    v_des = np.array([4.0, 0.0, 0.0])
+    threat = [track((20.0, 0.0, -10.0), (-2.0, 0.0, 0.0))]
+    assert av.decide(0, threat, vehicle(), v_des).threat
+    # The intruder is gone: clear, but the override holds for hold_s before it ends.
+    states = [av.decide(k * DT_NS, [], vehicle(t_ns=k * DT_NS), v_des) for k in range(1, 30)]
+    held = [c for c in states if c.threat]
+    assert len(held) > 0 and all(c.v_ned_m_s is not None for c in held)
+    first_off = next(k for k, c in enumerate(states, start=1) if not c.threat)
+    assert (first_off - 1) * DT_NS * 1e-9 >= cfg.hold_s - 1e-9
+    assert all(c.v_ned_m_s is None for c in states[first_off - 1:])
+
+
+def test_two_intruders_head_on_and_from_the_right():
+    v_des = np.array([3.0, 0.0, 0.0])
+    a = dict(start=(30.0, 0.0, -10.0), v=(-2.0, 0.0, 0.0), tid=1)
+    b = dict(start=(15.0, 15.0, -10.0), v=(0.0, -3.0, 0.0), tid=2)
+    log = fly(Avoider(), lambda t: [head_on(t, **a), head_on(t, **b)], v_des, steps=220, v0=v_des)
+    assert any(c.threat for *_, c in log)
+    for t, p, _, _ in log:
+        for kw in (a, b):
+            assert np.linalg.norm(head_on(t, **kw).p_ned_m - p) >= CFG.safety_radius_m
+
+
+def test_three_intruders_separation_and_speed():
+    v_des = np.array([3.0, 0.0, 0.0])
+    kws = [dict(start=(30.0, 0.0, -10.0), v=(-2.0, 0.0, 0.0), tid=1),
+           dict(start=(25.0, -12.0, -10.0), v=(-1.0, 1.5, 0.0), tid=2),
+           dict(start=(20.0, 14.0, -11.0), v=(0.0, -2.5, 0.0), tid=3)]
+    log = fly(Avoider(), lambda t: [head_on(t, **k) for k in kws], v_des, steps=220, v0=v_des)
+    assert any(c.threat for *_, c in log)
+    for t, p, v, _ in log:
+        assert np.linalg.norm(v[:2]) <= CFG.max_speed_m_s + 1e-9
+        for kw in kws:
+            assert np.linalg.norm(head_on(t, **kw).p_ned_m - p) >= CFG.safety_radius_m
+
+
+def test_uncertain_track_gets_a_wider_berth():
+    veh = vehicle()
+    v_des = np.array([4.0, 0.0, 0.0])
+    sure = Avoider().decide(0, [track((30.0, 0.0, -10.0), (-2.0, 0, 0), sigma=0.05)], veh, v_des)
+    vague = Avoider().decide(0, [track((30.0, 0.0, -10.0), (-2.0, 0, 0), sigma=0.8)], veh, v_des)
+    assert vague.min_separation_m > sure.min_separation_m + 0.5
+
+
+def test_no_admissible_velocity_maximises_miss_and_says_so():
+    # Already inside the bubble: nothing keeps 2 m, so fly the least bad (away from the intruder).
+    veh = vehicle(v=(0.0, 0.0, 0.0))
+    cmd = Avoider().decide(0, [track((1.0, 0.0, -10.0), (0.0, 0.0, 0.0))], veh, np.zeros(3))
+    assert cmd.threat and "no admissible" in cmd.reason
+    assert cmd.v_ned_m_s[0] < -1.0, "moves away from an intruder 1 m ahead"
+
+
+def test_bad_inputs_are_skipped_not_fatal():
+    av = Avoider()
+    bad = Track(9, 0, np.array([np.nan, 0, 0, 0, 0, 0]), np.eye(6), True)
+    cmd = av.decide(0, [bad], vehicle(), np.array([4.0, 0, 0]))
+    assert cmd.v_ned_m_s is None
+    bad_cov = Track(3, 0, np.array([30.0, 0, -10, -2, 0, 0]), np.full((6, 6), np.nan), True)
+    assert av.decide(1, [bad_cov], vehicle(), np.array([np.nan, 0, 0])).threat
+    nan_vehicle = VehicleState(2, np.array([np.nan, 0, 0]), np.zeros(3), np.eye(3), True, False)
+    assert av.decide(2, [], nan_vehicle, np.zeros(3)).reason == "bad vehicle state"
+
+
+def test_config_validation():
+    with pytest.raises(ValueError):
+        AvoidanceConfig(safety_radius_m=0.0)
+    with pytest.raises(ValueError):
+        AvoidanceConfig(threat_on_margin_m=1.0, threat_off_margin_m=0.5)
