@@ -39,7 +39,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # noqa: E402
 from companion import autopilot_modes  # noqa: E402
 from companion.frames import R_from_euler, R_from_quat  # noqa: E402
 from companion.pose_history import PoseHistory  # noqa: E402
-from companion.types import VehicleState  # noqa: E402
+from companion.types import Pose, VehicleState  # noqa: E402
 
 if mavlink2.WIRE_PROTOCOL_VERSION != "2.0":  # pragma: no cover - guards a broken install
     raise ImportError("pymavlink v20 dialect does not speak MAVLink 2")
@@ -412,12 +412,14 @@ class MavlinkLink:
     All public methods are thread-safe. Time comes from the injected `clock_ns`.
     """
 
-    def __init__(self, transport: Transport, *, system_id: int = 1,
+    def __init__(self, transport: Transport | str, *, system_id: int = 1,
                  component_id: int = MAV_COMP_ID_OBSTACLE_AVOIDANCE,
                  clock_ns: Callable[[], int] = time.monotonic_ns,
                  pose_history: PoseHistory | None = None,
                  heartbeat_period_s: float = 1.0, link_lost_s: float = 5.0,
                  pump: Callable[[float], None] | None = None, url: str = "") -> None:
+        if isinstance(transport, str):
+            url, transport = transport, open_transport(transport)
         self.transport = transport
         self.url = url
         self.system_id = int(system_id)
@@ -738,6 +740,20 @@ class MavlinkLink:
                                 R_ned_body=t.R_ned_body.copy(), armed=t.armed,
                                 landed=self._landed(), mode=t.mode, autopilot=self._autopilot)
 
+    def pose_at(self, t_ns: int) -> Pose | None:
+        """Host pose at `t_ns` from the pose history (None outside its window)."""
+        return self.pose_history.pose_at(t_ns)
+
+    def wait_heartbeat(self, timeout_s: float = 10.0) -> bool:
+        """Wait until an autopilot HEARTBEAT has been heard (True) or `timeout_s` passed."""
+        return self.wait_for(lambda: self._connected_at(self.clock_ns()), timeout_s)
+
+    def wait_vehicle(self, timeout_s: float = 10.0) -> VehicleState | None:
+        """Wait for the first full vehicle state (position and attitude)."""
+        self.wait_for(lambda: self._tel.p_ned_m is not None and self._tel.R_ned_body is not None,
+                      timeout_s)
+        return self.vehicle
+
     def last_ack(self, command: int) -> CommandAck | None:
         with self._lock:
             return self._acks.get(int(command))
@@ -752,6 +768,8 @@ class MavlinkLink:
                     "bytes_sent": self.bytes_sent, "bytes_received": self.bytes_received,
                     "clock_offset_ns": self.clock_map.offset_ns,
                     "autopilot_reboots": self.clock_map.reboots}
+
+    stats = summary
 
     # ---- periodic ----------------------------------------------------------------------
     def tick(self) -> None:
@@ -933,6 +951,15 @@ class MavlinkLink:
         params = autopilot_modes.do_set_mode_params(ap, name)
         return self.command_long(mavlink2.MAV_CMD_DO_SET_MODE, params, timeout_s=timeout_s,
                                  retries=retries, wait=wait)
+
+    def set_mode_async(self, name: str) -> None:
+        """Request a mode without waiting for the ack (for the 20 Hz output loop); the result
+        shows in HEARTBEAT and in `last_ack(MAV_CMD_DO_SET_MODE)`. Unknown autopilot or mode
+        is logged and skipped."""
+        try:
+            self.set_mode(name, wait=False)
+        except (RuntimeError, ValueError, KeyError) as e:
+            log.warning("set_mode %s skipped: %s", name, e)
 
     def arm(self, *, wait: bool = True, timeout_s: float = 1.0, retries: int = 3) -> int | None:
         return self.command_long(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,),

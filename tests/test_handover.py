@@ -1,0 +1,230 @@
+"""Handover state machine against a small model of each autopilot's mode logic."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from companion.handover import (
+    Handover,
+    HandoverConfig,
+    SendVelocity,
+    SetMode,
+    State,
+    StatusText,
+)
+from companion.types import VehicleState, VelocityCommand
+
+DT_NS = 50_000_000  # 20 Hz output loop
+AWAY = np.array([0.0, 2.0, 0.0])
+
+
+class FakeAutopilot:
+    """Mode logic of the real thing, as far as the hand-over sees it: PX4 takes OFFBOARD only
+    after >= 1 s of setpoints at >= 2 Hz; mode requests take effect `latency_s` later;
+    `refuse` rejects every request."""
+
+    def __init__(self, autopilot: str, mode: str, *, refuse: bool = False,
+                 latency_s: float = 0.05) -> None:
+        self.autopilot, self.mode, self.refuse = autopilot, mode, refuse
+        self.armed, self.landed = True, False
+        self.latency_ns = int(latency_s * 1e9)
+        self._pending: list[tuple[int, str]] = []
+        self._stream_since: int | None = None
+        self._last_sp: int | None = None
+
+    def vehicle(self, t_ns: int) -> VehicleState:
+        due = [name for t_apply, name in self._pending if t_apply <= t_ns]
+        self._pending = [(t_apply, name) for t_apply, name in self._pending if t_apply > t_ns]
+        for name in due:
+            if not self.refuse and self._accepts(name, t_ns):
+                self.mode = name
+        return VehicleState(t_ns=t_ns, p_ned_m=np.array([0.0, 0.0, -10.0]), v_ned_m_s=np.zeros(3),
+                            R_ned_body=np.eye(3), armed=self.armed, landed=self.landed,
+                            mode=self.mode, autopilot=self.autopilot)
+
+    def _accepts(self, name: str, t_ns: int) -> bool:
+        if self.autopilot == "px4" and name == "OFFBOARD":
+            return self._stream_since is not None and t_ns - self._stream_since >= 1_000_000_000
+        return True
+
+    def apply(self, t_ns: int, actions) -> None:
+        for a in actions:
+            if isinstance(a, SetMode):
+                self._pending.append((t_ns + self.latency_ns, a.name))
+            elif isinstance(a, SendVelocity):
+                if self._last_sp is None or t_ns - self._last_sp > 500_000_000:
+                    self._stream_since = t_ns
+                self._last_sp = t_ns
+
+
+def threat_cmd(t_ns: int) -> VelocityCommand:
+    return VelocityCommand(t_ns=t_ns, v_ned_m_s=AWAY.copy(), threat=True, reason="intruder 1")
+
+
+def clear_cmd(t_ns: int) -> VelocityCommand:
+    return VelocityCommand(t_ns=t_ns, v_ned_m_s=None, threat=False)
+
+
+def run(h: Handover, ap: FakeAutopilot, threat_at, duration_s: float, t0_ns: int = 0,
+        on_step=None):
+    """Step at 20 Hz; `threat_at(t_s) -> bool`. Returns [(t_s, action, mode_before)]."""
+    log = []
+    for k in range(int(round(duration_s / 0.05))):
+        t_ns = t0_ns + k * DT_NS
+        if on_step is not None:
+            on_step(t_ns * 1e-9, ap)
+        v = ap.vehicle(t_ns)
+        cmd = threat_cmd(t_ns) if threat_at(t_ns * 1e-9) else clear_cmd(t_ns)
+        actions = h.step(t_ns, v, cmd)
+        ap.apply(t_ns, actions)
+        log += [(t_ns * 1e-9, a, v.mode) for a in actions]
+    return log
+
+
+def of(log, kind):
+    return [(t, a) for t, a, _ in log if isinstance(a, kind)]
+
+
+def max_gap_s(times) -> float:
+    return float(np.max(np.diff(times))) if len(times) > 1 else 0.0
+
+
+def test_px4_streams_before_offboard_and_hands_back_to_the_mission():
+    h = Handover()
+    ap = FakeAutopilot("px4", "AUTO.MISSION")
+    log = run(h, ap, lambda t: 1.0 <= t < 5.0, 9.0)
+    modes = of(log, SetMode)
+    sp_times = [t for t, _ in of(log, SendVelocity)]
+    assert [a.name for _, a in modes] == ["OFFBOARD", "AUTO.MISSION"]
+    t_first_sp = sp_times[0]
+    assert t_first_sp == pytest.approx(1.05)  # second threat step: no take-over on one frame
+    assert modes[0][0] - t_first_sp >= 1.5 - 1e-9  # >= 1.5 s of setpoints before OFFBOARD
+    assert modes[1][0] == pytest.approx(4.95 + 1.0, abs=0.051)  # hold after clear, then back
+    assert max_gap_s(sp_times) <= 0.05 + 1e-9  # 20 Hz, far inside COM_OF_LOSS_T
+    assert sp_times[-1] < 6.1  # stops once the vehicle is back in AUTO.MISSION
+    assert ap.mode == "AUTO.MISSION" and h.state is State.IDLE
+    assert all(np.allclose(a.v_ned_m_s, AWAY) for _, a in of(log, SendVelocity))
+
+
+def test_ardupilot_switches_to_guided_at_once_and_back_to_auto():
+    h = Handover()
+    ap = FakeAutopilot("ardupilot", "AUTO")
+    log = run(h, ap, lambda t: 1.0 <= t < 3.0, 6.0)
+    first_t = log[0][0]
+    first_step = [a for t, a, _ in log if t == first_t]
+    assert any(isinstance(a, SetMode) and a.name == "GUIDED" for a in first_step)
+    assert any(isinstance(a, SendVelocity) for a in first_step)
+    assert [a.name for _, a in of(log, SetMode)] == ["GUIDED", "AUTO"]
+    assert ap.mode == "AUTO" and not h.in_control
+
+
+def test_single_frame_blip_does_nothing():
+    for autopilot, mode in (("px4", "AUTO.MISSION"), ("ardupilot", "AUTO")):
+        h = Handover()
+        log = run(h, FakeAutopilot(autopilot, mode), lambda t: abs(t - 1.0) < 0.01, 3.0)
+        assert log == []
+
+
+def test_pilot_override_wins_and_blocks_take_over_until_threat_ends():
+    h = Handover()
+    ap = FakeAutopilot("px4", "AUTO.MISSION")
+
+    def pilot(t_s: float, a: FakeAutopilot) -> None:
+        if abs(t_s - 3.5) < 0.01:
+            a.mode = "POSCTL"  # the pilot flips the switch mid-manoeuvre
+
+    log = run(h, ap, lambda t: 1.0 <= t < 6.0, 6.0, on_step=pilot)
+    assert ap.mode == "POSCTL" and h.state is State.OVERRIDDEN
+    assert all(t < 3.5 for t, _ in of(log, SendVelocity))  # nothing after the override
+    texts = [a.text for _, a in of(log, StatusText)]
+    assert any("POSCTL" in s and "pilot" in s for s in texts)
+    assert [a.name for _, a in of(log, SetMode)] == ["OFFBOARD"]  # we never fought back
+    # the threat ends; after the hold time a new threat may be taken over again
+    log2 = run(h, ap, lambda t: t >= 8.0, 5.0, t0_ns=6_000_000_000)
+    assert of(log2, SendVelocity) and h.state in (State.PRESTREAM, State.ENGAGING, State.ACTIVE)
+
+
+def test_ardupilot_pilot_override_to_loiter():
+    h = Handover()
+    ap = FakeAutopilot("ardupilot", "AUTO")
+
+    def pilot(t_s: float, a: FakeAutopilot) -> None:
+        if abs(t_s - 2.0) < 0.01:
+            a.mode = "LOITER"
+
+    log = run(h, ap, lambda t: t >= 1.0, 4.0, on_step=pilot)
+    assert all(t < 2.0 for t, _ in of(log, SendVelocity)) and ap.mode == "LOITER"
+
+
+def test_never_commands_while_disarmed_or_landed():
+    for armed, landed in ((False, True), (True, True), (False, False)):
+        h = Handover()
+        ap = FakeAutopilot("ardupilot", "AUTO")
+        ap.armed, ap.landed = armed, landed
+        assert run(h, ap, lambda t: True, 3.0) == []
+
+
+def test_disarm_mid_manoeuvre_stops_commanding():
+    h = Handover()
+    ap = FakeAutopilot("ardupilot", "AUTO")
+
+    def disarm(t_s: float, a: FakeAutopilot) -> None:
+        if t_s >= 2.0:
+            a.armed = False
+
+    log = run(h, ap, lambda t: True, 4.0, on_step=disarm)
+    assert all(t < 2.0 for t, _ in of(log, SendVelocity))
+    assert any("disarmed" in a.text for _, a in of(log, StatusText)) and h.state is State.IDLE
+
+
+def test_px4_threat_gone_during_prestream_needs_no_mode_change():
+    h = Handover(HandoverConfig(hold_after_clear_s=0.2))
+    ap = FakeAutopilot("px4", "AUTO.MISSION")
+    log = run(h, ap, lambda t: t < 0.5, 3.0)
+    assert of(log, SetMode) == [] and ap.mode == "AUTO.MISSION" and h.state is State.IDLE
+    assert all(t < 0.8 for t, _ in of(log, SendVelocity))
+
+
+def test_offboard_refused_gives_up_after_retries():
+    h = Handover(HandoverConfig(max_mode_requests=3, mode_retry_s=1.0))
+    ap = FakeAutopilot("ardupilot", "AUTO", refuse=True)
+    log = run(h, ap, lambda t: True, 6.0)
+    assert [a.name for _, a in of(log, SetMode)] == ["GUIDED"] * 3
+    assert h.state is State.OVERRIDDEN
+    t_give_up = max(t for t, _ in of(log, StatusText))
+    assert all(t < t_give_up for t, _ in of(log, SendVelocity))
+
+
+def test_threat_back_during_hand_back_keeps_control_without_calling_it_an_override():
+    h = Handover(HandoverConfig(hold_after_clear_s=0.5))
+    ap = FakeAutopilot("ardupilot", "AUTO", latency_s=0.2)
+    # clear at 2.0 s -> hand-back asked at 2.5 s, in effect at 2.7 s; threat back at 2.55 s:
+    # the vehicle passes through AUTO for a moment and must be taken back without a fight
+    log = run(h, ap, lambda t: t < 2.0 or t >= 2.55, 6.0)
+    names = [a.name for _, a in of(log, SetMode)]
+    assert names[:3] == ["GUIDED", "AUTO", "GUIDED"]
+    assert any(mode == "AUTO" and t > 2.6 for t, _, mode in log)  # it did pass through AUTO
+    assert ap.mode == "GUIDED" and h.state is State.ACTIVE and h.overrides == 0
+    sp_times = [t for t, _ in of(log, SendVelocity)]
+    assert max_gap_s(sp_times) <= 0.05 + 1e-9
+
+
+def test_hold_after_clear_is_configurable():
+    h = Handover(HandoverConfig(hold_after_clear_s=2.5))
+    ap = FakeAutopilot("ardupilot", "AUTO")
+    log = run(h, ap, lambda t: t < 2.0, 6.0)
+    back = [t for t, a in of(log, SetMode) if a.name == "AUTO"]
+    assert back and back[0] == pytest.approx(2.0 + 2.5, abs=0.051)
+
+
+def test_autopilot_fallback_when_vehicle_does_not_know():
+    h = Handover(autopilot=lambda: "ardupilot")
+    ap = FakeAutopilot("unknown", "AUTO")
+    log = run(h, ap, lambda t: t >= 0.0, 0.2)
+    assert [a.name for _, a in of(log, SetMode)] == ["GUIDED"]
+
+
+def test_bad_config_raises():
+    with pytest.raises(ValueError):
+        HandoverConfig(min_threat_steps=0)
