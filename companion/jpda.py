@@ -10,7 +10,7 @@ One job per function, in the order the tracker calls them:
    of the track-measurement gate graph). Joint events factor over clusters, so marginals
    computed per cluster are exact for the whole scene.
 3. `marginals`: association probabilities ``beta (n, m + 1)``, column 0 = missed detection.
-   Single-track clusters use the closed PDA form (exact there). Multi-track clusters
+   Single-track clusters use the closed PDA form (exact there), all at once. Multi-track clusters
    enumerate every feasible joint event (each measurement used by at most one track) and
    sum their normalised weights.
 
@@ -28,6 +28,7 @@ All inputs are stacks of numpy arrays; no track objects.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -55,28 +56,34 @@ def hypothesis_log_weights(gating: Gating, p_detect: float, p_gate: float,
 
 
 def clusters(valid: np.ndarray) -> list[np.ndarray]:
-    """Track index arrays of the connected components of the gate graph (n, m).
+    """Track index arrays of the connected components of the gate graph (n, m) that hold
+    two or more tracks.
 
-    Tracks with no gated measurement form their own singleton clusters.
+    Every other track is a singleton cluster (no gated measurement, or none that another
+    track gates): the usual case for well-separated drones, found vectorised. The rest are
+    joined by union-find over the shared measurements.
     """
-    n = valid.shape[0]
-    share = (valid.astype(np.uint8) @ valid.T.astype(np.uint8)) > 0
-    label = np.full(n, -1)
-    out: list[np.ndarray] = []
-    for start in range(n):
-        if label[start] >= 0:
-            continue
-        members = [start]
-        label[start] = len(out)
-        frontier = [start]
-        while frontier:
-            i = frontier.pop()
-            for k in np.flatnonzero(share[i] & (label < 0)):
-                label[k] = len(out)
-                members.append(int(k))
-                frontier.append(int(k))
-        out.append(np.array(sorted(members)))
-    return out
+    shared = np.flatnonzero(valid.sum(axis=0) > 1)
+    if len(shared) == 0:
+        return []
+    parent: dict[int, int] = {}
+
+    def root(i: int) -> int:
+        parent.setdefault(i, i)
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for j in shared.tolist():
+        first, *rest = np.flatnonzero(valid[:, j]).tolist()
+        r0 = root(first)
+        for i in rest:
+            parent[root(i)] = r0
+    groups: dict[int, list[int]] = {}
+    for i in sorted(parent):
+        groups.setdefault(root(i), []).append(i)
+    return [np.array(g) for g in groups.values()]
 
 
 def pda_marginals(log_miss: float, log_det: np.ndarray) -> np.ndarray:
@@ -90,7 +97,50 @@ def pda_marginals(log_miss: float, log_det: np.ndarray) -> np.ndarray:
 
 def _exact_cluster(log_miss: float, log_det: np.ndarray, max_events: int) -> np.ndarray | None:
     """Exact JPDA marginals ``(k, m_c + 1)`` for one cluster (k tracks, m_c gated
-    measurements), or None if the number of feasible joint events exceeds `max_events`.
+    measurements), or None if the number of feasible joint events exceeds `max_events`."""
+    n_opts = np.isfinite(log_det).sum(axis=1) + 1
+    if float(np.prod(n_opts.astype(float))) <= min(_SMALL_PRODUCT, max_events):
+        return _exact_small(log_miss, log_det)
+    return _exact_vectorised(log_miss, log_det, max_events)
+
+
+_SMALL_PRODUCT = 4096  # below this many candidate events a plain depth-first walk is fastest
+
+
+def _exact_small(log_miss: float, log_det: np.ndarray) -> np.ndarray:
+    """Depth-first enumeration of the feasible events of a small cluster.
+
+    Each track's weights are scaled by its own largest one (a common factor of every joint
+    event, so the marginals are unchanged) to keep the products in range without logs.
+    """
+    k, m_c = log_det.shape
+    opts: list[list[tuple[int, float]]] = []
+    for row in log_det.tolist():
+        top = max(log_miss, max(row))
+        opts.append([(-1, math.exp(log_miss - top))]
+                    + [(j, math.exp(lw - top)) for j, lw in enumerate(row) if lw != -math.inf])
+    beta = [[0.0] * (m_c + 1) for _ in range(k)]
+    chosen = [0] * k
+
+    def walk(t: int, used: int, w: float) -> float:
+        if t == k:
+            for tt in range(k):
+                beta[tt][chosen[tt] + 1] += w
+            return w
+        total = 0.0
+        for j, wj in opts[t]:
+            if j >= 0 and used >> j & 1:
+                continue
+            chosen[t] = j
+            total += walk(t + 1, used | (1 << j) if j >= 0 else used, w * wj)
+        return total
+
+    total = walk(0, 0, 1.0)
+    return np.asarray(beta) / total
+
+
+def _exact_vectorised(log_miss: float, log_det: np.ndarray, max_events: int) -> np.ndarray | None:
+    """Breadth-first enumeration in log space for larger clusters; None past `max_events`.
 
     Builds the feasible events track by track; a bitmask per event marks the measurements
     already taken so an extension that reuses one is dropped at once.
@@ -143,12 +193,10 @@ def marginals(log_miss: float, log_det: np.ndarray, valid: np.ndarray,
     groups = clusters(valid) if n else []
     n_fallback = 0
     for members in groups:
-        if len(members) < 2:
-            continue  # closed-form PDA is the exact JPDA of a one-track cluster
         meas = np.flatnonzero(valid[members].any(axis=0))
         exact = None
         if len(meas) <= _MAX_BITMASK_MEAS:
-            exact = _exact_cluster(log_miss, log_det[np.ix_(members, meas)], max_joint_events)
+            exact = _exact_cluster(log_miss, log_det[members][:, meas], max_joint_events)
         if exact is None:
             n_fallback += 1
             continue
@@ -156,7 +204,8 @@ def marginals(log_miss: float, log_det: np.ndarray, valid: np.ndarray,
         sub[:, 0] = exact[:, 0]
         sub[:, meas + 1] = exact[:, 1:]
         beta[members] = sub
-    return Association(beta, len(groups), n_fallback)
+    n_singletons = n - sum(len(g) for g in groups)
+    return Association(beta, n_singletons + len(groups), n_fallback)
 
 
 def mixture_update(x: np.ndarray, P: np.ndarray, gating: Gating,
@@ -167,22 +216,24 @@ def mixture_update(x: np.ndarray, P: np.ndarray, gating: Gating,
     probabilities (rows sum to 1; zero outside the gate). Component j of track i is the
     Kalman update ``x_ij = x_i + K_ij nu_ij``, ``P_ij = P_i - K_ij S_ij K_ij^T`` with
     ``K_ij = P_i H^T S_ij^-1``; the missed-detection component is the prediction. Returns
-    ``sum_h b_h x_h`` and ``sum_h b_h (P_h + (x_h - xbar)(x_h - xbar)^T)``.
+    ``sum_h b_h x_h`` and ``sum_h b_h (P_h + (x_h - xbar)(x_h - xbar)^T)``. Only the pairs
+    inside the gate are computed.
     """
-    n, m = beta.shape[0], beta.shape[1] - 1
-    if n == 0 or m == 0:
+    n = len(x)
+    ti, mj = gating.track, gating.meas
+    if n == 0 or len(ti) == 0:
         return x.copy(), P.copy()
-    bj = beta[:, 1:]
     PHt = P[:, :, :MEAS_DIM]  # P H^T for H = [I 0]
-    K = PHt[:, None, :, :] @ gating.S_inv  # (n, m, 6, 3)
-    dx = np.einsum("nmij,nmj->nmi", K, gating.innov)  # x_ij - x_i
-    dx = np.where(bj[:, :, None] > 0.0, dx, 0.0)  # pairs outside the gate carry no weight
-    mean_shift = np.einsum("nm,nmi->ni", bj, dx)
+    K = PHt[ti] @ gating.S_inv  # (p, 6, 3)
+    dx = np.einsum("pij,pj->pi", K, gating.innov)  # x_ij - x_i
+    W = np.zeros((n, len(ti)))
+    W[ti, np.arange(len(ti))] = beta[ti, mj + 1]  # each track's weights over its gated pairs
+    mean_shift = W @ dx
     # sum_j b_j K_j S_j K_j^T == (sum_j b_j K_j) H P, because K_j S_j = P H^T
-    gain_term = np.einsum("nm,nmij->nij", bj, K) @ np.swapaxes(PHt, 1, 2)
+    gain_term = np.einsum("np,pij->nij", W, K) @ np.swapaxes(PHt, 1, 2)
     # spread of the components about the mean; the missed component has dx = 0 and
     # sum_h b_h = 1, so sum_h b_h dx_h dx_h^T - mean_shift mean_shift^T
-    spread = np.einsum("nm,nmi,nmj->nij", bj, dx, dx) - np.einsum("ni,nj->nij", mean_shift, mean_shift)
+    spread = np.einsum("np,pi,pj->nij", W, dx, dx) - mean_shift[:, :, None] * mean_shift[:, None, :]
     P_post = P - gain_term + spread
     return x + mean_shift, 0.5 * (P_post + np.swapaxes(P_post, 1, 2))
 

@@ -80,20 +80,30 @@ def measurements_from_targets(targets: Sequence[Target]) -> tuple[np.ndarray, np
         if p is None or R is None:
             log.debug("target %d has no NED position/covariance (no pose at capture); skipped", k)
             continue
-        p, R = np.asarray(p, dtype=np.float64), np.asarray(R, dtype=np.float64)
-        if p.shape != (3,) or R.shape != (3, 3) or not (np.isfinite(p).all() and np.isfinite(R).all()):
+        if np.shape(p) != (3,) or np.shape(R) != (3, 3):
             log.warning("target %d has a malformed NED position %s or covariance %s; skipped",
-                        k, p.shape, R.shape)
-            continue
-        R = 0.5 * (R + R.T)
-        if np.linalg.eigvalsh(R)[0] <= 0.0:
-            log.warning("target %d covariance is not positive definite; skipped", k)
+                        k, np.shape(p), np.shape(R))
             continue
         zs.append(p)
         Rs.append(R)
     if not zs:
         return np.zeros((0, 3)), np.zeros((0, 3, 3))
-    return np.stack(zs), np.stack(Rs)
+    z, R = np.array(zs, dtype=np.float64), np.array(Rs, dtype=np.float64)
+    R = 0.5 * (R + np.swapaxes(R, 1, 2))
+    good = np.isfinite(z).all(axis=1) & np.isfinite(R).all(axis=(1, 2))
+    good[good] = _positive_definite3(R[good])
+    if not good.all():
+        log.warning("%d target(s) with a non-finite position or a covariance that is not positive "
+                    "definite; skipped", int((~good).sum()))
+        z, R = z[good], R[good]
+    return z, R
+
+
+def _positive_definite3(R: np.ndarray) -> np.ndarray:
+    """Sylvester's criterion on a stack of symmetric 3x3 matrices (all leading minors > 0)."""
+    m1 = R[:, 0, 0]
+    m2 = R[:, 0, 0] * R[:, 1, 1] - R[:, 0, 1] ** 2
+    return (m1 > 0) & (m2 > 0) & (np.linalg.det(R) > 0)
 
 
 class Tracker:
@@ -130,11 +140,16 @@ class Tracker:
         return self.tracks()
 
     def tracks(self) -> list[Track]:
-        """All live tracks at the last update time."""
+        """All live tracks at the last update time (arrays are read-only views of a copy)."""
         t = self._t_ns if self._t_ns is not None else 0
-        return [Track(track_id=int(self._ids[i]), t_ns=t, x_ned=self._x[i].copy(), P_ned=self._P[i].copy(),
-                      confirmed=bool(self._confirmed[i]), hits=int(self._hits[i]),
-                      misses=int(self._misses[i])) for i in range(len(self._ids))]
+        x, P = self._x.copy(), self._P.copy()
+        x.setflags(write=False)
+        P.setflags(write=False)
+        return [Track(track_id=int(i), t_ns=t, x_ned=x[k], P_ned=P[k], confirmed=bool(c), hits=int(h),
+                      misses=int(ms))
+                for k, (i, c, h, ms) in enumerate(zip(
+                    self._ids.tolist(), self._confirmed.tolist(),
+                    self._hits.tolist(), self._misses.tolist(), strict=True))]
 
     @property
     def confirmed_tracks(self) -> list[Track]:
@@ -172,8 +187,11 @@ class Tracker:
         self._confirmed |= newly
         hopeless = ~self._confirmed & (self._hits + (cfg.confirm_n - self._age) < cfg.confirm_m)
         lost = self._confirmed & (self._misses >= cfg.delete_after_misses)
-        sigma_max = np.sqrt(np.linalg.eigvalsh(self._P[:, :3, :3])[:, -1]) if len(self._P) else np.zeros(0)
-        vague = sigma_max > cfg.max_position_sigma_m
+        # largest eigenvalue <= trace, so only tracks whose trace is large need eigvalsh
+        vague = np.trace(self._P[:, :3, :3], axis1=1, axis2=2) > cfg.max_position_sigma_m ** 2
+        if vague.any():
+            lam_max = np.linalg.eigvalsh(self._P[vague][:, :3, :3])[:, -1]
+            vague[vague] = lam_max > cfg.max_position_sigma_m ** 2
         keep = ~(hopeless | lost | vague)
         if not keep.all():
             for i in np.flatnonzero(~keep):

@@ -106,10 +106,18 @@ def test_marginals_survive_extreme_weights():
 def test_clusters_partition_tracks_and_never_share_measurements(n, m, seed):
     valid = np.random.default_rng(seed).random((n, m)) < 0.25
     groups = jpda.clusters(valid)
-    assert sorted(np.concatenate(groups).tolist()) == list(range(n))
+    members = np.concatenate(groups).tolist() if groups else []
+    assert len(members) == len(set(members)) and all(len(g) >= 2 for g in groups)
     used = [set(np.flatnonzero(valid[g].any(axis=0))) for g in groups]
+    used += [set(np.flatnonzero(valid[i])) for i in range(n) if i not in members]  # singletons
     for a, b in itertools.combinations(used, 2):
         assert not a & b
+    for g in groups:  # connected: grow from the first track through shared measurements
+        reach, meas = {int(g[0])}, set()
+        for _ in range(len(g)):
+            meas |= set(np.flatnonzero(valid[sorted(reach)].any(axis=0)))
+            reach |= set(np.flatnonzero(valid[:, sorted(meas)].any(axis=1))) if meas else set()
+        assert reach == set(g.tolist())
 
 
 def test_fallback_past_the_bound_is_per_track_pda():
@@ -168,3 +176,21 @@ def test_update_with_no_measurements_or_no_tracks():
     res = jpda.update(np.zeros((0, 6)), np.zeros((0, 6, 6)), rng.normal(size=(3, 3)),
                       np.stack([np.eye(3)] * 3), p_detect=0.9, p_gate=0.99, clutter_density=1e-3)
     assert res.x.shape == (0, 6) and res.valid.shape == (0, 3)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(1, 5), st.integers(1, 5), st.integers(0, 2**31 - 1))
+def test_depth_first_and_vectorised_enumerations_agree(n, m, seed):
+    rng = np.random.default_rng(seed)
+    log_det = rng.normal(0, 4, (n, m))
+    log_det[rng.random((n, m)) < 0.3] = -np.inf
+    small = jpda._exact_small(np.log(0.2), log_det)
+    vec = jpda._exact_vectorised(np.log(0.2), log_det, max_events=10**6)
+    np.testing.assert_allclose(small, vec, atol=1e-12)
+
+
+def test_large_cluster_takes_the_vectorised_path_and_is_exact():
+    rng = np.random.default_rng(8)
+    log_det = rng.normal(0, 2, (5, 5))  # 6^5 candidate events > the depth-first limit
+    assoc = jpda.marginals(np.log(0.3), log_det, np.ones((5, 5), bool))
+    np.testing.assert_allclose(assoc.beta, brute_force_marginals(np.log(0.3), log_det), atol=1e-12)

@@ -112,7 +112,8 @@ def test_bad_targets_are_skipped_with_a_log(caplog):
     with caplog.at_level(logging.DEBUG, logger="companion.tracker"):
         tracks = Tracker().update(0, [bad_cov, nan_p, wrong_shape, target(0, None)])
     assert tracks == []
-    assert len(caplog.records) == 4
+    assert "target 2 has a malformed" in caplog.text and "target 3 has no NED" in caplog.text
+    assert "2 target(s) with a non-finite position or a covariance" in caplog.text
 
 
 def test_time_going_backwards_is_skipped(caplog):
