@@ -5,9 +5,12 @@ it at 20 Hz) and returns the actions to perform: `SendVelocity`, `SetMode`, `Sta
 It does no I/O and keeps no clock of its own, so the same object runs live, in SITL and in
 replay. Rules (see /work/shared/AUTOPILOTS.md):
 
-- PX4: OFFBOARD is refused unless a setpoint stream is already running, so on a threat we
-  stream setpoints for `px4_prestream_s` (1.5 s, what was seen to work) before requesting
-  OFFBOARD. ArduPilot: request GUIDED and command at once.
+- PX4: OFFBOARD is refused unless a setpoint stream is already running, so OFFBOARD is only
+  requested once setpoints have streamed for `px4_prestream_s` (1.5 s, what was seen to
+  work). To make that wait zero when a threat appears, by default (`px4_stream_while_idle`)
+  the vehicle's own current velocity is streamed at `idle_stream_hz` whenever it is armed
+  and airborne: PX4 ignores setpoints outside OFFBOARD, so this changes nothing until we
+  switch. ArduPilot: request GUIDED and command at once (nothing streamed while idle).
 - The mode the vehicle was in at take-over (e.g. AUTO.MISSION / AUTO) is remembered and
   restored when the threat has been clear for `hold_after_clear_s`; setpoints continue until
   the vehicle has left the offboard mode, so neither autopilot's setpoint timeout
@@ -79,11 +82,15 @@ class HandoverConfig:
     mode_retry_s: float = 1.0
     max_mode_requests: int = 3
     max_setpoint_hz: float = 50.0
+    px4_stream_while_idle: bool = True
+    idle_stream_hz: float = 10.0
+    stream_max_gap_s: float = 0.3  # a longer pause means the stream starts over
 
     def __post_init__(self) -> None:
         if self.min_threat_steps < 1 or self.px4_prestream_s < 0 or self.hold_after_clear_s < 0:
             raise ValueError(f"bad HandoverConfig {self}")
-        if self.mode_retry_s <= 0 or self.max_mode_requests < 1 or self.max_setpoint_hz <= 0:
+        if self.mode_retry_s <= 0 or self.max_mode_requests < 1 or self.max_setpoint_hz <= 0 \
+                or self.idle_stream_hz <= 0 or self.stream_max_gap_s <= 0:
             raise ValueError(f"bad HandoverConfig {self}")
 
 
@@ -145,20 +152,21 @@ class Handover:
     def _idle(self, t_ns: int, vehicle: VehicleState, command: VelocityCommand | None,
               modes: ModeSet) -> list[Action]:
         if self._threat_steps < self.config.min_threat_steps:
+            if self._ap == "px4" and self.config.px4_stream_while_idle:
+                return self._setpoint(t_ns, None, v_ned_m_s=vehicle.v_ned_m_s,
+                                      rate_hz=self.config.idle_stream_hz)
             return []
         assert command is not None and command.v_ned_m_s is not None
         self.takeovers += 1
         # already in the offboard mode (someone else's guided flight): give back to hold
         self.resume_mode = vehicle.mode if vehicle.mode != modes.offboard else modes.hold
-        self._last_sent_ns = None
         why = f": {command.reason}" if command.reason else ""
         out: list[Action] = [StatusText(f"avoidance: taking over from {self.resume_mode}{why}")]
         self._engage_after_ns = t_ns
         if self._ap == "px4":
             self.state = State.PRESTREAM
-            self._stream_start_ns = t_ns
             out += self._setpoint(t_ns, command)
-            if self.config.px4_prestream_s == 0:
+            if t_ns - self._stream_start_ns >= _ns(self.config.px4_prestream_s):
                 out += self._request(t_ns, modes.offboard, first=True)
                 self.state = State.ENGAGING
             return out
@@ -269,14 +277,20 @@ class Handover:
             return on_give_up()
         return self._request(t_ns, mode, first=False)
 
-    def _setpoint(self, t_ns: int, command: VelocityCommand | None) -> list[Action]:
-        if command is not None and command.v_ned_m_s is not None:
-            v = np.asarray(command.v_ned_m_s, dtype=np.float64)
+    def _setpoint(self, t_ns: int, command: VelocityCommand | None, *,
+                  v_ned_m_s: np.ndarray | None = None, rate_hz: float | None = None) -> list[Action]:
+        """The command's velocity (or `v_ned_m_s`, or the last one sent), at most `rate_hz`."""
+        v_new = command.v_ned_m_s if command is not None and command.v_ned_m_s is not None \
+            else v_ned_m_s
+        if v_new is not None:
+            v = np.asarray(v_new, dtype=np.float64).reshape(-1)
             if v.shape == (3,) and np.all(np.isfinite(v)):
                 self._last_v = v.copy()
-        min_dt = _ns(1.0 / self.config.max_setpoint_hz)
+        min_dt = _ns(1.0 / (rate_hz or self.config.max_setpoint_hz))
         if self._last_sent_ns is not None and t_ns - self._last_sent_ns < min_dt:
             return []
+        if self._last_sent_ns is None or t_ns - self._last_sent_ns > _ns(self.config.stream_max_gap_s):
+            self._stream_start_ns = t_ns  # a fresh stream as far as PX4 can tell
         self._last_sent_ns = t_ns
         return [SendVelocity(self._last_v.copy())]
 

@@ -91,7 +91,7 @@ def max_gap_s(times) -> float:
 
 
 def test_px4_streams_before_offboard_and_hands_back_to_the_mission():
-    h = Handover()
+    h = Handover(HandoverConfig(px4_stream_while_idle=False))
     ap = FakeAutopilot("px4", "AUTO.MISSION")
     log = run(h, ap, lambda t: 1.0 <= t < 5.0, 9.0)
     modes = of(log, SetMode)
@@ -119,11 +119,28 @@ def test_ardupilot_switches_to_guided_at_once_and_back_to_auto():
     assert ap.mode == "AUTO" and not h.in_control
 
 
+def test_px4_idle_stream_makes_the_take_over_immediate():
+    h = Handover()  # px4_stream_while_idle by default
+    ap = FakeAutopilot("px4", "AUTO.MISSION")
+    log = run(h, ap, lambda t: 3.0 <= t < 5.0, 8.0)
+    idle = [(t, a) for t, a in of(log, SendVelocity) if t < 3.0]
+    assert idle and all(np.allclose(a.v_ned_m_s, 0.0) for _, a in idle)  # its own velocity
+    assert max_gap_s([t for t, _ in idle]) <= 0.1 + 1e-9  # 10 Hz while idle
+    (t_off, _), (t_back, _) = of(log, SetMode)
+    assert t_off == pytest.approx(3.05)  # the second threat step: no 1.5 s wait
+    assert ap.mode == "AUTO.MISSION" and t_back == pytest.approx(4.95 + 1.0, abs=0.051)
+    assert max_gap_s([t for t, _ in of(log, SendVelocity)]) <= 0.1 + 1e-9
+
+
 def test_single_frame_blip_does_nothing():
     for autopilot, mode in (("px4", "AUTO.MISSION"), ("ardupilot", "AUTO")):
-        h = Handover()
+        h = Handover(HandoverConfig(px4_stream_while_idle=False))
         log = run(h, FakeAutopilot(autopilot, mode), lambda t: abs(t - 1.0) < 0.01, 3.0)
         assert log == []
+    h = Handover()  # with the idle stream only the harmless own-velocity setpoints flow
+    log = run(h, FakeAutopilot("px4", "AUTO.MISSION"), lambda t: abs(t - 1.0) < 0.01, 3.0)
+    assert of(log, SetMode) == [] and of(log, StatusText) == []
+    assert all(np.allclose(a.v_ned_m_s, 0.0) for _, a in of(log, SendVelocity))
 
 
 def test_pilot_override_wins_and_blocks_take_over_until_threat_ends():
@@ -179,7 +196,7 @@ def test_disarm_mid_manoeuvre_stops_commanding():
 
 
 def test_px4_threat_gone_during_prestream_needs_no_mode_change():
-    h = Handover(HandoverConfig(hold_after_clear_s=0.2))
+    h = Handover(HandoverConfig(hold_after_clear_s=0.2, px4_stream_while_idle=False))
     ap = FakeAutopilot("px4", "AUTO.MISSION")
     log = run(h, ap, lambda t: t < 0.5, 3.0)
     assert of(log, SetMode) == [] and ap.mode == "AUTO.MISSION" and h.state is State.IDLE
