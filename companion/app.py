@@ -1,0 +1,263 @@
+"""The onboard program: stages wired into threads around one MAVLink link.
+
+    camera ──> perception (detect + localize) ──> tracker ──> avoidance ──> MAVLink out
+                                                                 ^              │
+    vehicle state (link reader thread) ──────────────────────────┴──────────────┘
+
+Each arrow is a `LatestSlot`. Every value carries the capture time of the frame it came
+from, so the capture-to-send latency is measured where the MAVLink message leaves.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from avoidance.planner import AvoidanceConfig, Avoider
+from avoidance.sectors import obstacle_sectors
+from companion.detector import Detector, validate_frame
+from companion.handover import Handover, SendVelocity, SetMode, StatusText
+from companion.intent import MissionIntent
+from companion.localizer import Localizer
+from companion.pipeline import LatencyStats, LatestSlot, RateLimiter, StageThread
+from companion.tracker import Tracker
+from companion.types import DepthFrame, Target, Track, VehicleState, VelocityCommand
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Perceived:
+    t_capture_ns: int
+    targets: tuple[Target, ...]
+    n_detections: int
+
+
+@dataclass(frozen=True)
+class TrackSet:
+    t_capture_ns: int
+    tracks: tuple[Track, ...]
+
+
+@dataclass(frozen=True)
+class Decision:
+    t_capture_ns: int
+    command: VelocityCommand
+    tracks: tuple[Track, ...]
+
+
+@dataclass
+class CompanionConfig:
+    """How the companion acts. `output`: velocity | obstacle-distance | none."""
+
+    output: str = "velocity"
+    camera_hz: float = 15.0
+    avoid_hz: float = 20.0
+    out_hz: float = 20.0
+    avoidance: AvoidanceConfig = field(default_factory=AvoidanceConfig)
+    max_sector_range_m: float = 20.0
+
+    def __post_init__(self) -> None:
+        if self.output not in ("velocity", "obstacle-distance", "none"):
+            raise ValueError(f"output must be velocity | obstacle-distance | none, not {self.output!r}")
+
+
+@dataclass
+class Counters:
+    frames: int = 0
+    frames_skipped: int = 0
+    detections: int = 0
+    targets: int = 0
+    max_confirmed_tracks: int = 0
+    threat_decisions: int = 0
+    setpoints_sent: int = 0
+    obstacle_distance_sent: int = 0
+    skip_reasons: dict[str, int] = field(default_factory=dict)
+
+
+class Companion:
+    """Owns the threads; the stages are injected so the same objects run live, in SITL, in
+    lockstep campaigns and in replay."""
+
+    def __init__(self, *, link, capture: Callable[[int], DepthFrame | None], detector: Detector,
+                 localizer: Localizer, tracker: Tracker, avoider: Avoider, handover: Handover,
+                 intent: MissionIntent, config: CompanionConfig,
+                 clock_ns: Callable[[], int] = time.monotonic_ns,
+                 on_tick: Callable[[int, VehicleState | None], None] | None = None) -> None:
+        self.link = link
+        self.capture = capture
+        self.detector = detector
+        self.localizer = localizer
+        self.tracker = tracker
+        self.avoider = avoider
+        self.handover = handover
+        self.intent = intent
+        self.config = config
+        self.clock_ns = clock_ns
+        self.on_tick = on_tick
+        self.stats = LatencyStats()
+        self.counters = Counters()
+        self._stop = threading.Event()
+        self.frames: LatestSlot[DepthFrame] = LatestSlot("frames")
+        self.perceived: LatestSlot[Perceived] = LatestSlot("perceived")
+        self.tracksets: LatestSlot[TrackSet] = LatestSlot("tracks")
+        self.decisions: LatestSlot[Decision] = LatestSlot("decisions")
+        self._threads: list[StageThread] = []
+        self._camera_rate = RateLimiter(config.camera_hz, self._stop)
+        self._avoid_rate = RateLimiter(config.avoid_hz, self._stop)
+        self._out_rate = RateLimiter(config.out_hz, self._stop)
+        self.events: list[str] = []
+
+    # --- stage steps (each returns True when it did work) -------------------------------
+    def _camera_step(self) -> bool:
+        if not self._camera_rate.wait():
+            return False
+        frame = self.capture(self.clock_ns())
+        if frame is None:
+            return False
+        self.frames.put(frame)
+        return True
+
+    def _skip(self, reason: str) -> None:
+        self.counters.frames_skipped += 1
+        n = self.counters.skip_reasons.get(reason, 0) + 1
+        self.counters.skip_reasons[reason] = n
+        if n in (1, 10, 100, 1000):
+            log.warning("frame skipped (%d times so far): %s", n, reason)
+
+    def perceive(self, frame: DepthFrame) -> Perceived | None:
+        """Detect + localize one frame; None (logged) for a frame that must be skipped."""
+        reason = validate_frame(frame)
+        if reason is not None:
+            self._skip(reason)
+            return None
+        detections = self.detector.detect(frame)
+        targets = self.localizer.localize(frame, detections)
+        self.counters.frames += 1
+        self.counters.detections += len(detections)
+        self.counters.targets += len(targets)
+        return Perceived(frame.t_ns, tuple(targets), len(detections))
+
+    def _perception_step(self) -> bool:
+        frame = self.frames.get(timeout_s=0.2)
+        if frame is None:
+            return False
+        p = self.perceive(frame)
+        if p is not None:
+            self.perceived.put(p)
+            self.stats.add("capture_to_perceived", (self.clock_ns() - frame.t_ns) * 1e-6)
+        return p is not None
+
+    def _tracker_step(self) -> bool:
+        p = self.perceived.get(timeout_s=0.2)
+        if p is None:
+            return False
+        tracks = self.tracker.update(p.t_capture_ns, p.targets)
+        confirmed = sum(1 for t in tracks if t.confirmed)
+        self.counters.max_confirmed_tracks = max(self.counters.max_confirmed_tracks, confirmed)
+        self.tracksets.put(TrackSet(p.t_capture_ns, tuple(tracks)))
+        return True
+
+    def decide(self, t_ns: int, vehicle: VehicleState, trackset: TrackSet | None) -> Decision:
+        tracks = trackset.tracks if trackset is not None else ()
+        in_control = self.handover.in_control
+        self.intent.observe(vehicle, in_control)
+        v_desired = self.intent.desired_velocity(vehicle)
+        cmd = self.avoider.decide(t_ns, [t for t in tracks if t.confirmed], vehicle, v_desired)
+        if cmd.threat:
+            self.counters.threat_decisions += 1
+        t_cap = trackset.t_capture_ns if trackset is not None else t_ns
+        return Decision(t_cap, cmd, tracks)
+
+    def _avoid_step(self) -> bool:
+        if not self._avoid_rate.wait():
+            return False
+        vehicle = self.link.vehicle
+        if vehicle is None:
+            return False
+        self.decisions.put(self.decide(self.clock_ns(), vehicle, self.tracksets.peek()))
+        return True
+
+    def act(self, t_ns: int, vehicle: VehicleState, decision: Decision | None) -> None:
+        """Turn the newest decision into MAVLink: setpoints / mode changes, and the sector map."""
+        if self.config.output == "velocity":
+            cmd = decision.command if decision is not None else None
+            for action in self.handover.step(t_ns, vehicle, cmd):
+                self._execute(action, decision)
+        tracks = decision.tracks if decision is not None else ()
+        sectors = obstacle_sectors([t for t in tracks if t.confirmed], vehicle, t_ns,
+                                   fov_deg_body=self._fov_deg(),
+                                   min_distance_cm=20,
+                                   max_distance_cm=int(self.config.max_sector_range_m * 100))
+        self.link.send_obstacle_distance(
+            sectors.distances_cm, increment_deg=sectors.increment_deg,
+            angle_offset_deg=sectors.angle_offset_deg, min_distance_cm=sectors.min_distance_cm,
+            max_distance_cm=sectors.max_distance_cm, t_us=t_ns // 1000)
+        self.counters.obstacle_distance_sent += 1
+        if decision is not None and decision.tracks:
+            self.stats.add("capture_to_send", (self.clock_ns() - decision.t_capture_ns) * 1e-6)
+
+    def _execute(self, action, decision: Decision | None) -> None:
+        if isinstance(action, SendVelocity):
+            self.link.send_velocity_ned(np.asarray(action.v_ned_m_s, float))
+            self.counters.setpoints_sent += 1
+        elif isinstance(action, SetMode):
+            self.link.set_mode_async(action.name)
+            self.events.append(f"set mode {action.name}")
+        elif isinstance(action, StatusText):
+            self.link.send_statustext(action.text, action.severity)
+            self.events.append(action.text)
+
+    def _fov_deg(self) -> tuple[float, float]:
+        cam = getattr(self, "camera", None)
+        if cam is None:
+            return (-45.0, 45.0)
+        half = float(np.degrees(np.arctan2(cam.width / 2.0, cam.fx)))
+        return (-half, half)
+
+    def _out_step(self) -> bool:
+        if not self._out_rate.wait():
+            return False
+        vehicle = self.link.vehicle
+        t_ns = self.clock_ns()
+        if self.on_tick is not None:
+            self.on_tick(t_ns, vehicle)
+        if vehicle is None:
+            return False
+        self.act(t_ns, vehicle, self.decisions.peek())
+        return True
+
+    # --- lifecycle ---------------------------------------------------------------------
+    def start(self) -> None:
+        steps = [("camera", self._camera_step), ("perception", self._perception_step),
+                 ("tracker", self._tracker_step), ("avoidance", self._avoid_step),
+                 ("mavlink_out", self._out_step)]
+        self._threads = [StageThread(n, s, self._stop, self.stats) for n, s in steps]
+        for t in self._threads:
+            t.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        for slot in (self.frames, self.perceived, self.tracksets, self.decisions):
+            slot.close()
+        for t in self._threads:
+            t.join(timeout=2.0)
+
+    def summary(self) -> dict:
+        c = self.counters
+        return {
+            "frames": c.frames, "frames_skipped": c.frames_skipped, "skip_reasons": c.skip_reasons,
+            "detections": c.detections, "targets": c.targets,
+            "max_confirmed_tracks": c.max_confirmed_tracks,
+            "threat_decisions": c.threat_decisions, "setpoints_sent": c.setpoints_sent,
+            "obstacle_distance_sent": c.obstacle_distance_sent,
+            "dropped": {s.name: s.dropped for s in (self.frames, self.perceived, self.tracksets)},
+            "stage_errors": {t.name: t.errors for t in self._threads},
+            "latency_ms": self.stats.summary(),
+            "events": self.events[-50:],
+        }

@@ -1,0 +1,112 @@
+"""A simulated depth camera: renders a scenario from the host pose heard over MAVLink.
+
+It needs no simulator internals, only a pose provider (the link's pose history) and the
+vehicle state, so it works the same against the built-in simulated autopilot and against a
+real PX4 or ArduPilot SITL: the intruders exist only in the scenario, and this source draws
+them where the scenario puts them at the current scenario time.
+
+Scenario time 0 is the moment the host is first seen armed in its mission mode (see
+sitl/scenario.py); before that the intruders sit at their first knot.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import Callable
+
+import numpy as np
+
+from companion.autopilot_modes import modes_for
+from companion.types import CameraModel, DepthFrame, Pose, VehicleState, camera_preset
+from sitl.drones import DroneInstance
+from sitl.render import DepthRenderer
+from sitl.scenario import Scenario
+from sitl.stereo import StereoNoiseModel
+
+log = logging.getLogger(__name__)
+
+
+class ScenarioClock:
+    """Maps companion time onto scenario time, anchored at the first armed mission-mode state."""
+
+    def __init__(self) -> None:
+        self._t0_ns: int | None = None
+        self._lock = threading.Lock()
+
+    @property
+    def t0_ns(self) -> int | None:
+        return self._t0_ns
+
+    def observe(self, vehicle: VehicleState | None, t_ns: int) -> None:
+        if vehicle is None or self._t0_ns is not None or not vehicle.armed:
+            return
+        if vehicle.autopilot not in ("px4", "ardupilot"):
+            return
+        if vehicle.mode == modes_for(vehicle.autopilot).mission:
+            with self._lock:
+                if self._t0_ns is None:
+                    self._t0_ns = int(t_ns)
+                    log.info("scenario clock started (mission mode %s)", vehicle.mode)
+
+    def start_at(self, t_ns: int) -> None:
+        with self._lock:
+            self._t0_ns = int(t_ns)
+
+    def scenario_time_s(self, t_ns: int) -> float:
+        """Seconds since mission start; negative (clamped by the paths) before it."""
+        t0 = self._t0_ns
+        return -1.0 if t0 is None else (t_ns - t0) * 1e-9
+
+
+def intruder_attitude(v_ned_m_s: np.ndarray) -> np.ndarray:
+    """Body->NED rotation of a multicopter flying at v: nose along track, tilted ~3° per m/s."""
+    from companion.frames import R_from_euler
+
+    speed = float(np.hypot(v_ned_m_s[0], v_ned_m_s[1]))
+    yaw = float(np.arctan2(v_ned_m_s[1], v_ned_m_s[0])) if speed > 0.05 else 0.0
+    pitch = -np.deg2rad(min(3.0 * speed, 20.0))
+    return R_from_euler(0.0, pitch, yaw)
+
+
+class SimCameraSource:
+    """Renders depth frames of a scenario at the host pose at capture time.
+
+    `pose_at(t_ns)` gives the host pose at capture (interpolated by the link); frames for
+    which no pose is known yet are skipped with a logged reason.
+    """
+
+    def __init__(self, *, scenario: Scenario, pose_at: Callable[[int], Pose | None],
+                 clock: ScenarioClock, rng: np.random.Generator,
+                 camera: CameraModel | None = None, noise: StereoNoiseModel | None = None) -> None:
+        self.scenario = scenario
+        self.camera = camera or camera_preset(scenario.camera)
+        self._renderer = DepthRenderer(self.camera)
+        self._noise = noise or StereoNoiseModel()
+        self._pose_at = pose_at
+        self._clock = clock
+        self._rng = rng
+        self._seq = 0
+        self.skipped_no_pose = 0
+
+    def intruders_at(self, t_ns: int) -> list[DroneInstance]:
+        t_s = self._clock.scenario_time_s(t_ns)
+        out = []
+        for path in self.scenario.intruders:
+            p = path.position(t_s)
+            out.append(DroneInstance(path.model, p, intruder_attitude(path.velocity(t_s))))
+        return out
+
+    def capture(self, t_ns: int) -> DepthFrame | None:
+        pose = self._pose_at(t_ns)
+        if pose is None:
+            self.skipped_no_pose += 1
+            if self.skipped_no_pose in (1, 10, 100):
+                log.info("camera: no host pose yet at capture; frame skipped (%d so far)",
+                         self.skipped_no_pose)
+            return None
+        rendered = self._renderer.render(self.scenario.scene, pose, drones=self.intruders_at(t_ns))
+        depth_m = self._noise.apply(rendered, self.camera, self._rng)
+        self._seq += 1
+        return DepthFrame(t_ns=int(t_ns), depth_m=depth_m, camera=self.camera, pose=pose,
+                          seq=self._seq)

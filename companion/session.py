@@ -1,0 +1,101 @@
+"""One companion session against a live autopilot (built-in simulator or real SITL).
+
+Builds the stages from options, runs the threads until the scenario's duration has passed
+since mission start (or until stopped), and records host/intruder separation from the host
+pose heard over MAVLink, so the summary is the same whichever autopilot flew.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from avoidance.planner import AvoidanceConfig, Avoider
+from companion.app import Companion, CompanionConfig
+from companion.camera_sim import ScenarioClock, SimCameraSource
+from companion.detector import Detector
+from companion.handover import Handover
+from companion.intent import MissionIntent
+from companion.localizer import Localizer
+from companion.separation import SeparationMonitor
+from companion.tracker import Tracker
+from companion.types import VehicleState
+from sitl.scenario import Scenario
+
+log = logging.getLogger(__name__)
+
+
+def make_detector(name: str, *, model_path: str | None = None, threads: int = 1) -> Detector:
+    """`onnx` (the shipped model, default) or `classical` (depth discontinuities)."""
+    if name == "classical":
+        from companion.detector_classical import ClassicalDetector
+
+        return ClassicalDetector()
+    if name == "onnx":
+        from companion.detector_onnx import OnnxDetector
+
+        return OnnxDetector(model_path=model_path, intra_op_threads=threads) if model_path \
+            else OnnxDetector(intra_op_threads=threads)
+    raise ValueError(f"unknown detector {name!r} (onnx | classical)")
+
+
+@dataclass
+class SessionOptions:
+    output: str = "velocity"
+    detector: str = "onnx"
+    model_path: str | None = None
+    seed: int = 1
+    camera_hz: float = 15.0
+    avoidance: AvoidanceConfig = field(default_factory=AvoidanceConfig)
+
+
+def build_companion(link, scenario: Scenario, opts: SessionOptions, clock: ScenarioClock,
+                    monitor: SeparationMonitor) -> Companion:
+    rng = np.random.default_rng(opts.seed)
+    source = SimCameraSource(scenario=scenario, pose_at=link.pose_at, clock=clock, rng=rng)
+
+    def on_tick(t_ns: int, vehicle: VehicleState | None) -> None:
+        clock.observe(vehicle, t_ns)
+        if vehicle is None or clock.t0_ns is None:
+            return
+        t_s = clock.scenario_time_s(vehicle.t_ns)
+        monitor.add(t_s, vehicle.p_ned_m, scenario.intruder_positions(t_s))
+
+    comp = Companion(
+        link=link, capture=source.capture,
+        detector=make_detector(opts.detector, model_path=opts.model_path),
+        localizer=Localizer(), tracker=Tracker(), avoider=Avoider(opts.avoidance),
+        handover=Handover(autopilot=lambda: (link.vehicle.autopilot if link.vehicle else "px4")),
+        intent=MissionIntent(list(scenario.mission_ned_m), cruise_speed_m_s=scenario.cruise_speed_m_s),
+        config=CompanionConfig(output=opts.output, camera_hz=opts.camera_hz,
+                               avoidance=opts.avoidance),
+        on_tick=on_tick)
+    comp.camera = source.camera
+    return comp
+
+
+def run_until_done(comp: Companion, clock: ScenarioClock, scenario: Scenario, *,
+                   start_timeout_s: float = 60.0, stop_early=None) -> str:
+    """Block until the scenario's duration has passed since mission start. Returns why it ended."""
+    t_start = time.monotonic()
+    while True:
+        time.sleep(0.05)
+        if stop_early is not None and stop_early():
+            return "stopped"
+        if clock.t0_ns is None:
+            if time.monotonic() - t_start > start_timeout_s:
+                return "mission never started"
+            continue
+        if clock.scenario_time_s(time.monotonic_ns()) >= scenario.duration_s:
+            return "duration reached"
+
+
+def separation_summary(monitor: SeparationMonitor, safety_radius_m: float) -> dict:
+    d = monitor.min_separation_m
+    return {"collided": bool(d < 1.0), "min_separation_m": round(float(d), 3),
+            "min_separation_t_s": round(float(monitor.min_t_s), 2),
+            "safety_radius_m": safety_radius_m,
+            "below_safety_radius": bool(d < safety_radius_m)}

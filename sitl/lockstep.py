@@ -1,0 +1,194 @@
+"""One closed-loop encounter in lockstep: a pure function of (scenario, options, seed).
+
+The simulated autopilot and the companion exchange real MAVLink 2 bytes through an
+in-memory pipe, and one simulated clock drives both, so a run is deterministic and faster
+than real time. The companion's stages (camera source, detector, localizer, tracker,
+avoider, hand-over) are the same objects that run threaded live; only the scheduling
+differs. Perception latency is modelled: a frame captured at t is acted on at
+t + `perception_latency_s` (set it from the live capture-to-send figures), so the
+avoidance has to make up for latency as it would onboard.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from avoidance.planner import AvoidanceConfig, Avoider
+from companion.app import Companion, CompanionConfig, TrackSet
+from companion.camera_sim import ScenarioClock, SimCameraSource
+from companion.handover import Handover
+from companion.intent import MissionIntent
+from companion.localizer import Localizer
+from companion.mavlink_link import MavlinkLink
+from companion.mission_client import arm_and_takeoff, start_mission, upload_mission
+from companion.session import make_detector
+from companion.tracker import Tracker
+from sitl.autopilot import SimAutopilot
+from sitl.scenario import Scenario
+
+log = logging.getLogger(__name__)
+NS = 1_000_000_000
+
+
+@dataclass(frozen=True)
+class LockstepOptions:
+    output: str = "velocity"  # velocity | obstacle-distance | none
+    flavour: str = "px4"
+    detector: str = "onnx"
+    model_path: str | None = None
+    camera_hz: float = 15.0
+    avoid_hz: float = 20.0
+    out_hz: float = 20.0
+    physics_dt_s: float = 0.01
+    perception_latency_s: float = 0.12
+    cp_dist_m: float | None = None  # default: 3 m in obstacle-distance mode, off otherwise
+    avoidance: AvoidanceConfig = field(default_factory=AvoidanceConfig)
+    settle_s: float = 4.0  # after the scenario's duration, wait for the mission to finish
+
+
+class _Pipe:
+    """Bytes from the companion to the autopilot, delivered at the next physics step."""
+
+    def __init__(self) -> None:
+        self.q: deque[bytes] = deque()
+
+    def send(self, data: bytes) -> None:
+        self.q.append(bytes(data))
+
+
+class LockstepWorld:
+    """Owns the simulated clock, the autopilot and the companion's link."""
+
+    def __init__(self, scenario: Scenario, opts: LockstepOptions) -> None:
+        self.t_ns = 0
+        self.opts = opts
+        cp = opts.cp_dist_m if opts.cp_dist_m is not None else (
+            3.0 if opts.output == "obstacle-distance" else 0.0)
+        self.autopilot = SimAutopilot(flavour=opts.flavour, scenario=scenario, cp_dist_m=cp)
+        self._to_ap = _Pipe()
+        self.link = MavlinkLink.from_transport(self._to_ap.send, clock_ns=lambda: self.t_ns,
+                                               pump=self.advance)
+        self._dt_ns = int(opts.physics_dt_s * NS)
+
+    def advance(self, dt_s: float) -> None:
+        """Move the world forward by dt (at least one physics step), exchanging bytes."""
+        t_end = self.t_ns + max(self._dt_ns, int(dt_s * NS))
+        while self.t_ns < t_end:
+            self.t_ns = min(t_end, self.t_ns + self._dt_ns)
+            while self._to_ap.q:
+                self.autopilot.feed(self._to_ap.q.popleft(), self.t_ns)
+            for packet in self.autopilot.step(self.t_ns):
+                self.link.feed(packet)
+            self.link.tick()
+
+
+def _build(world: LockstepWorld, scenario: Scenario, opts: LockstepOptions, seed: int,
+           clock: ScenarioClock) -> tuple[Companion, SimCameraSource]:
+    link = world.link
+    source = SimCameraSource(scenario=scenario, pose_at=link.pose_at, clock=clock,
+                             rng=np.random.default_rng(seed))
+    comp = Companion(
+        link=link, capture=source.capture,
+        detector=make_detector(opts.detector, model_path=opts.model_path),
+        localizer=Localizer(), tracker=Tracker(), avoider=Avoider(opts.avoidance),
+        handover=Handover(autopilot=opts.flavour),
+        intent=MissionIntent(list(scenario.mission_ned_m), cruise_speed_m_s=scenario.cruise_speed_m_s),
+        config=CompanionConfig(output=opts.output, camera_hz=opts.camera_hz,
+                               avoidance=opts.avoidance),
+        clock_ns=lambda: world.t_ns)
+    comp.camera = source.camera
+    return comp, source
+
+
+def run_encounter(scenario: Scenario, *, seed: int, opts: LockstepOptions | None = None) -> dict:
+    """Fly one encounter; returns its summary (separation, collision, mission delay, ...)."""
+    opts = opts or LockstepOptions()
+    wall0 = time.perf_counter()
+    world = LockstepWorld(scenario, opts)
+    clock = ScenarioClock()
+    comp, _ = _build(world, scenario, opts, seed, clock)
+    link = world.link
+    if not link.wait_heartbeat(timeout_s=5.0):
+        raise RuntimeError("lockstep: no heartbeat from the simulated autopilot")
+    upload_mission(link, list(scenario.mission_ned_m), speed_m_s=scenario.cruise_speed_m_s)
+    arm_and_takeoff(link, scenario.takeoff_alt_m)
+    start_mission(link)
+
+    cam_dt = int(NS / opts.camera_hz)
+    avoid_dt = int(NS / opts.avoid_hz)
+    out_dt = int(NS / opts.out_hz)
+    lat_ns = int(opts.perception_latency_s * NS)
+    next_cam = next_avoid = next_out = world.t_ns
+    pending: deque[tuple[int, object]] = deque()  # (ready_t_ns, Perceived)
+    trackset: TrackSet | None = None
+    decision = None
+    max_deviation = 0.0
+    took_over = False
+    t_limit = None
+    while True:
+        t = world.t_ns
+        vehicle = link.vehicle
+        clock.observe(vehicle, t)
+        if clock.t0_ns is not None and t_limit is None:
+            t_limit = clock.t0_ns + int((scenario.duration_s + opts.settle_s) * NS)
+        if t_limit is not None and t >= t_limit:
+            break
+        if clock.t0_ns is None and t > 120 * NS:
+            raise RuntimeError("lockstep: the mission never started")
+        if t >= next_cam:
+            next_cam += cam_dt
+            frame = comp.capture(t)
+            if frame is not None:
+                p = comp.perceive(frame)
+                if p is not None:
+                    pending.append((t + lat_ns, p))
+        while pending and pending[0][0] <= t:
+            _, p = pending.popleft()
+            tracks = comp.tracker.update(p.t_capture_ns, p.targets)
+            trackset = TrackSet(p.t_capture_ns, tuple(tracks))
+            comp.counters.max_confirmed_tracks = max(comp.counters.max_confirmed_tracks,
+                                                     sum(tr.confirmed for tr in tracks))
+        if vehicle is not None and t >= next_avoid:
+            next_avoid += avoid_dt
+            decision = comp.decide(t, vehicle, trackset)
+        if vehicle is not None and t >= next_out:
+            next_out += out_dt
+            comp.act(t, vehicle, decision)
+            took_over = took_over or comp.handover.in_control
+            if clock.t0_ns is not None:
+                max_deviation = max(max_deviation, _deviation(vehicle.p_ned_m, scenario))
+        world.advance(opts.physics_dt_s)
+
+    truth = world.autopilot.truth_summary()
+    d = truth["min_separation_m"]
+    d = float("inf") if d is None else float(d)
+    return {
+        "scenario": scenario.name, "seed": seed, "mode": opts.output, "flavour": opts.flavour,
+        "collided": d < 1.0, "min_separation_m": round(d, 3),
+        "near_miss": d < scenario.safety_radius_m,
+        "mission_finished": bool(truth["mission_finished"]),
+        "mission_finished_t_s": truth["mission_finished_scenario_t_s"],
+        "took_over": took_over, "handed_back": not comp.handover.in_control,
+        "final_mode": truth["mode"], "path_deviation_m": round(max_deviation, 2),
+        "frames": comp.counters.frames, "detections": comp.counters.detections,
+        "max_confirmed_tracks": comp.counters.max_confirmed_tracks,
+        "sim_s": round((world.t_ns - (clock.t0_ns or 0)) / NS, 2),
+        "wall_s": round(time.perf_counter() - wall0, 2),
+    }
+
+
+def _deviation(p_ned_m: np.ndarray, scenario: Scenario) -> float:
+    """Horizontal distance from the mission's polyline (home, waypoints...)."""
+    pts = [np.array([0.0, 0.0])] + [np.asarray(w[:2], float) for w in scenario.mission_ned_m]
+    p = np.asarray(p_ned_m[:2], float)
+    best = float("inf")
+    for a, b in zip(pts, pts[1:], strict=False):
+        ab = b - a
+        s = float(np.clip((p - a) @ ab / max(ab @ ab, 1e-9), 0.0, 1.0))
+        best = min(best, float(np.linalg.norm(p - (a + s * ab))))
+    return best
