@@ -60,88 +60,96 @@ class RenderedFrame:
     drones: tuple[DroneTruth, ...]
 
 
-@dataclass(frozen=True)
-class _Shape:
-    """A primitive compiled in some source frame (NED for the scene, body for a drone model).
-
-    kind: 'box' (centre, axes columns, half extents), 'cyl' (base, axis, radius, length,
-    capped), 'sphere' (centre, radius), 'disc' (centre, normal, radius). `corners` (8, 3) is an
-    oriented bounding box used for culling.
-    """
-
-    kind: str
-    c: np.ndarray
-    axes: np.ndarray
-    half: np.ndarray
-    radius: float
-    length: float
-    capped: bool
-    textured: bool
-    corners: np.ndarray
-
-
-def _obb(c: np.ndarray, axes: np.ndarray, half: np.ndarray) -> np.ndarray:
-    return c + (_CORNER_SIGNS * half) @ axes.T
+_BOX, _CYL, _SPHERE, _DISC = range(4)
+_KINDS = (_BOX, _CYL, _SPHERE, _DISC)
+# Per-call numpy overhead expressed in pixels of kernel work: small shapes of one kind are
+# intersected together over their union rectangle when that costs less than one call each.
+_BATCH_OVERHEAD_PX = 2500
 
 
 def _perp_axes(n: np.ndarray) -> np.ndarray:
     """Columns (u, w, n): an orthonormal frame whose third axis is unit `n`."""
-    n = n / np.linalg.norm(n)
+    norm = np.linalg.norm(n)
+    if not norm > 0:
+        raise ValueError("cylinder axis and disc normal must be non-zero")
+    n = n / norm
     a = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
     u = np.cross(n, a)
     u /= np.linalg.norm(u)
     return np.column_stack([u, np.cross(n, u), n])
 
 
-def _compile(p: Primitive) -> _Shape:
+def _shape_params(p: Primitive) -> tuple:
+    """(kind, point, axes, half extents, radius, length, capped) of one primitive.
+
+    point: box/sphere/disc centre, cylinder base. axes: box axes as columns; for a cylinder
+    or disc the last column is the axis or normal."""
     if isinstance(p, Box):
-        c = np.asarray(p.center_ned_m, float)
         axes = R_from_euler(p.roll_rad, p.pitch_rad, p.yaw_rad)
         half = np.abs(np.asarray(p.size_m, float)) / 2
-        return _Shape("box", c, axes, half, 0.0, 0.0, True, p.textured, _obb(c, axes, half))
+        return _BOX, np.asarray(p.center_ned_m, float), axes, half, 0.0, 0.0, True
     if isinstance(p, Cylinder):
-        axes = _perp_axes(np.asarray(p.axis_ned, float))
-        a = axes[:, 2]
-        base = np.asarray(p.base_ned_m, float)
-        length, r = abs(float(p.length_m)), abs(float(p.radius_m))
-        half = np.array([r, r, length / 2])
-        return _Shape("cyl", base, axes, half, r, length, bool(p.capped), p.textured,
-                      _obb(base + a * length / 2, axes, half))
+        r, length = abs(float(p.radius_m)), abs(float(p.length_m))
+        return (_CYL, np.asarray(p.base_ned_m, float), _perp_axes(np.asarray(p.axis_ned, float)),
+                np.array([r, r, length / 2]), r, length, bool(p.capped))
     if isinstance(p, Sphere):
-        c = np.asarray(p.center_ned_m, float)
         r = abs(float(p.radius_m))
-        return _Shape("sphere", c, np.eye(3), np.full(3, r), r, 0.0, True, p.textured,
-                      _obb(c, np.eye(3), np.full(3, r)))
+        return _SPHERE, np.asarray(p.center_ned_m, float), np.eye(3), np.full(3, r), r, 0.0, True
     if isinstance(p, Disc):
-        c = np.asarray(p.center_ned_m, float)
-        axes = _perp_axes(np.asarray(p.normal_ned, float))
         r = abs(float(p.radius_m))
-        half = np.array([r, r, 0.0])
-        return _Shape("disc", c, axes, half, r, 0.0, True, p.textured, _obb(c, axes, half))
+        return (_DISC, np.asarray(p.center_ned_m, float), _perp_axes(np.asarray(p.normal_ned, float)),
+                np.array([r, r, 0.0]), r, 0.0, True)
     raise TypeError(f"cannot render primitive {type(p).__name__}")
 
 
-@dataclass(frozen=True)
 class _Group:
-    """Compiled shapes of one scene or one drone model, with stacked bounding corners."""
+    """One scene or one drone model compiled into parameter arrays in its source frame (NED
+    for a scene, body FRD for a drone model), with oriented bounding boxes for culling."""
 
-    shapes: tuple[_Shape, ...]
-    corners: np.ndarray  # (N, 8, 3)
-    grounds: tuple[Ground, ...]
+    def __init__(self, prims: Sequence[Primitive]):
+        self.grounds = tuple(p for p in prims if isinstance(p, Ground))
+        shapes = [p for p in prims if not isinstance(p, Ground)]
+        params = [_shape_params(p) for p in shapes]
+        n = len(params)
+        self.n = n
+        self.kind = np.array([q[0] for q in params], dtype=np.int8)
+        self.point = np.array([q[1] for q in params], float).reshape(n, 3)
+        self.axes = np.array([q[2] for q in params], float).reshape(n, 3, 3)
+        self.half = np.array([q[3] for q in params], float).reshape(n, 3)
+        self.radius = np.array([q[4] for q in params], np.float32)
+        self.length = np.array([q[5] for q in params], np.float32)
+        self.capped = np.array([q[6] for q in params], bool)
+        self.textured = np.array([p.textured for p in shapes], bool)
+        if not (np.all(np.isfinite(self.point)) and np.all(np.isfinite(self.half))):
+            raise ValueError("primitives must have finite positions and sizes")
+        # OBB corners; a cylinder's box is centred half-way along its axis
+        centre = self.point.copy()
+        cyl = self.kind == _CYL
+        centre[cyl] += self.axes[cyl, :, 2] * self.half[cyl, 2:3]
+        scaled_axes = self.axes * self.half[:, None, :]
+        self.corners = centre[:, None, :] + np.einsum("kc,nrc->nkr", _CORNER_SIGNS, scaled_axes)
 
 
-def _compile_group(prims: Sequence[Primitive]) -> _Group:
-    grounds = tuple(p for p in prims if isinstance(p, Ground))
-    shapes = tuple(_compile(p) for p in prims if not isinstance(p, Ground))
-    corners = np.stack([s.corners for s in shapes]) if shapes else np.zeros((0, 8, 3))
-    return _Group(shapes, corners, grounds)
+class _Posed:
+    """A group's parameters moved into the optical frame for one frame (float32)."""
+
+    def __init__(self, g: _Group, R: np.ndarray, t: np.ndarray):
+        self.point = (g.point @ R.T + t).astype(_F32)
+        self.axes = np.matmul(R, g.axes).astype(_F32)
+        self.half = g.half.astype(_F32)
+        self.radius, self.length, self.capped = g.radius, g.length, g.capped
+
+
+def _col(a: np.ndarray) -> np.ndarray:
+    """(K,) parameters as (K, 1, 1) for broadcasting over a (K, h, w) batch of rays."""
+    return a[:, None, None]
 
 
 class DepthRenderer:
     """Renders true depth, drone segmentation and texture masks for one camera.
 
     The camera sits at the host pose with its mount (`camera.R_body_cam`, `t_body_cam_m`).
-    Scenes are compiled once and cached (by value), drone models once per model.
+    Scenes are compiled once and cached (by value, a few at a time), drone models once each.
     """
 
     def __init__(self, camera: CameraModel, *, scene_cache_size: int = 8):
@@ -162,38 +170,24 @@ class DepthRenderer:
                distractors: Sequence[Primitive] = ()) -> RenderedFrame:
         """Ray-cast `scene`, `distractors` and `drones` from the camera at `pose`."""
         cam = self.camera
-        H, W = cam.height, cam.width
         R_nc = R_ned_cam(cam, pose)
         o_ned = np.asarray(pose.p_ned_m, float) + np.asarray(pose.R_ned_body, float) @ cam.t_body_cam_m
         if not (np.all(np.isfinite(R_nc)) and np.all(np.isfinite(o_ned))):
             raise ValueError("pose must be finite")
         R_cn = R_nc.T
-        depth = np.full((H, W), np.inf, dtype=_F32)
-        owner = np.zeros((H, W), dtype=np.int32)   # 1-based index into `tags`, 0 = nothing
-        tags: list[tuple[int, bool]] = [(0, True)]  # (drone id, textured) per drawn shape
-
+        fb = _Framebuffer(cam.height, cam.width)
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            groups = [(self._scene_group(scene), 0), (_compile_group(tuple(distractors)), 0)]
-            for group, _ in groups:
+            for group in (self._scene_group(scene), _Group(tuple(distractors))):
                 for g in group.grounds:
-                    self._ground(g, R_cn, o_ned, depth, owner, tags)
-                self._draw_group(group, R_cn, -R_cn @ o_ned, 0, depth, owner, tags, None)
-            coverage = []
+                    self._ground(g, R_cn, o_ned, fb)
+                self._draw_group(group, R_cn, -R_cn @ o_ned, 0, fb)
+            spans = []
             for k, d in enumerate(drones, start=1):
-                group = self._drone_group(d.model)
-                R = R_cn @ d.R_ned_body
-                t = R_cn @ (np.asarray(d.p_ned_m, float) - o_ned)
-                cover = np.zeros((H, W), dtype=bool)
-                self._draw_group(group, R, t, k, depth, owner, tags, cover)
-                coverage.append(cover)
-
-        tag_drone = np.array([t[0] for t in tags], dtype=np.uint16)
-        tag_plain = np.array([not t[1] for t in tags], dtype=bool)
-        seg = tag_drone[owner]
-        textureless = tag_plain[owner]
-        truths = tuple(self._truth(k, d, seg, coverage[k - 1], pose)
-                       for k, d in enumerate(drones, start=1))
-        return RenderedFrame(depth, seg, textureless, truths)
+                first = fb.n_tags
+                rect = self._draw_group(self._drone_group(d.model), R_cn @ d.R_ned_body,
+                                        R_cn @ (np.asarray(d.p_ned_m, float) - o_ned), k, fb)
+                spans.append((first, fb.n_tags, rect))
+        return fb.finish(self.camera, pose, drones, spans)
 
     # --- groups and culling -----------------------------------------------------------------
 
@@ -201,7 +195,7 @@ class DepthRenderer:
         key = tuple(scene)
         group = self._scene_cache.get(key)
         if group is None:
-            group = _compile_group(key)
+            group = _Group(key)
             self._scene_cache[key] = group
             if len(self._scene_cache) > self._cache_size:
                 self._scene_cache.popitem(last=False)
@@ -212,29 +206,21 @@ class DepthRenderer:
     def _drone_group(self, model: str) -> _Group:
         group = self._drone_models.get(model)
         if group is None:
-            group = _compile_group(drone_primitives(model, np.zeros(3), np.eye(3)))
+            group = _Group(drone_primitives(model, np.zeros(3), np.eye(3)))
             self._drone_models[model] = group
         return group
 
     def _rects(self, corners_cam: np.ndarray) -> np.ndarray:
-        """(N, 4) pixel rectangles (v0, v1, u0, u1) of bounding boxes given in the optical
-        frame; empty rectangles (v0 >= v1 or u0 >= u1) for boxes not in view."""
+        """(N, 4) pixel rectangles (v0, v1, u0, u1) of the rays that can hit bounding boxes
+        given in the optical frame; empty (v0 >= v1 or u0 >= u1) for boxes out of view."""
         cam = self.camera
         n = corners_cam.shape[0]
-        rects = np.zeros((n, 4), dtype=np.int64)
-        if n == 0:
-            return rects
         z = corners_cam[..., 2]
         front = z > _NEAR_M
-        lo = np.full((n, 2), np.inf)
-        hi = np.full((n, 2), -np.inf)
-        inf_corner = front.all(axis=1)
-        pts = [corners_cam]
-        keep = [front]
-        straddle = front.any(axis=1) & ~inf_corner
-        if straddle.any():
-            # Clip the box edges at the near plane so a box reaching behind the camera gets
-            # a tight (but still conservative) rectangle instead of the whole image.
+        pts, keep = [corners_cam], [front]
+        if not front.all():
+            # Clip the box edges at the near plane, so a box reaching behind the camera gets
+            # a tight, still conservative rectangle instead of the whole image.
             a = corners_cam[:, _BOX_EDGES[:, 0]]
             b = corners_cam[:, _BOX_EDGES[:, 1]]
             za, zb = a[..., 2], b[..., 2]
@@ -242,136 +228,212 @@ class DepthRenderer:
             s = np.where(cross, (_NEAR_M * 1.0001 - za) / np.where(cross, zb - za, 1.0), 0.0)
             pts.append(a + s[..., None] * (b - a))
             keep.append(cross)
+        lo = np.full((n, 2), np.inf)
+        hi = np.full((n, 2), -np.inf)
         for p, k in zip(pts, keep, strict=True):
-            with np.errstate(divide="ignore", invalid="ignore"):
-                u = cam.fx * p[..., 0] / p[..., 2] + cam.cx
-                v = cam.fy * p[..., 1] / p[..., 2] + cam.cy
-            uv = np.stack([u, v], axis=-1)
+            zz = np.where(k, p[..., 2], 1.0)
+            uv = np.stack([cam.fx * p[..., 0] / zz + cam.cx, cam.fy * p[..., 1] / zz + cam.cy], axis=-1)
             lo = np.minimum(lo, np.where(k[..., None], uv, np.inf).min(axis=1))
             hi = np.maximum(hi, np.where(k[..., None], uv, -np.inf).max(axis=1))
         ok = np.isfinite(lo).all(axis=1) & np.isfinite(hi).all(axis=1)
-        lo = np.where(ok[:, None], lo, 0.0)
-        hi = np.where(ok[:, None], hi, -1.0)
+        lo = np.clip(np.where(ok[:, None], lo, 0.0), -1.0, 1e6)
+        hi = np.clip(np.where(ok[:, None], hi, -1.0), -1.0, 1e6)
+        rects = np.empty((n, 4), dtype=np.int64)
         rects[:, 0] = np.clip(np.ceil(lo[:, 1]), 0, cam.height)
         rects[:, 1] = np.clip(np.floor(hi[:, 1]) + 1, 0, cam.height)
         rects[:, 2] = np.clip(np.ceil(lo[:, 0]), 0, cam.width)
         rects[:, 3] = np.clip(np.floor(hi[:, 0]) + 1, 0, cam.width)
-        rects[~ok] = 0
         return rects
 
     def _draw_group(self, group: _Group, R: np.ndarray, t: np.ndarray, drone_id: int,
-                    depth: np.ndarray, owner: np.ndarray, tags: list, cover: np.ndarray | None) -> None:
-        """Draw shapes given in a source frame; (R, t) map that frame into the optical frame."""
-        if not group.shapes:
-            return
+                    fb: _Framebuffer) -> tuple[int, int, int, int] | None:
+        """Draw a group's shapes; (R, t) map its source frame into the optical frame. Returns
+        the union rectangle of what was drawn (None if nothing was in view)."""
+        base = fb.add_tags(drone_id, group.textured)
+        if group.n == 0:
+            return None
         rects = self._rects(group.corners @ R.T + t)
-        for shape, (v0, v1, u0, u1) in zip(group.shapes, rects, strict=True):
-            if v0 >= v1 or u0 >= u1:
+        area = (rects[:, 1] - rects[:, 0]) * (rects[:, 3] - rects[:, 2])
+        seen = (rects[:, 1] > rects[:, 0]) & (rects[:, 3] > rects[:, 2])
+        if not seen.any():
+            return None
+        posed = _Posed(group, R, t)
+        for kind in _KINDS:
+            idx = np.flatnonzero(seen & (group.kind == kind))
+            if idx.size == 0:
                 continue
-            hit = self._intersect(shape, R, t, v0, v1, u0, u1)
-            if hit is None:
-                continue
-            zbuf = depth[v0:v1, u0:u1]
-            closer = hit < zbuf
-            tags.append((drone_id, shape.textured))
-            np.copyto(zbuf, hit, where=closer)
-            np.copyto(owner[v0:v1, u0:u1], len(tags) - 1, where=closer)
-            if cover is not None:
-                cover[v0:v1, u0:u1] |= np.isfinite(hit)
+            r = rects[idx]
+            union = (r[:, 0].min(), r[:, 1].max(), r[:, 2].min(), r[:, 3].max())
+            u_area = (union[1] - union[0]) * (union[3] - union[2])
+            if idx.size > 1 and u_area <= area[idx].mean() + _BATCH_OVERHEAD_PX:
+                self._draw(kind, posed, idx, union, base, fb, drone_id)
+            else:
+                for i in idx:
+                    self._draw(kind, posed, np.array([i]), tuple(rects[i]), base, fb, drone_id)
+        drawn = rects[seen]
+        return (int(drawn[:, 0].min()), int(drawn[:, 1].max()),
+                int(drawn[:, 2].min()), int(drawn[:, 3].max()))
 
-    # --- ray intersections in the optical frame (depth = ray parameter) ---------------------
+    def _draw(self, kind: int, posed: _Posed, idx: np.ndarray, rect, base: int,
+              fb: _Framebuffer, drone_id: int) -> None:
+        v0, v1, u0, u1 = (int(x) for x in rect)
+        X, Y, dd2 = self._xs[u0:u1], self._ys[v0:v1], self._dd2[v0:v1, u0:u1]
+        kernel = (self._box, self._cylinder, self._sphere, self._disc_shape)[kind]
+        hit = kernel(posed, idx, X, Y, dd2)
+        if idx.size == 1:
+            t, own = hit[0], base + int(idx[0])
+        else:
+            arg = hit.argmin(axis=0)
+            t = np.take_along_axis(hit, arg[None], axis=0)[0]
+            own = (base + idx)[arg]
+        fb.merge(v0, v1, u0, u1, t, own, drone_id)
 
-    def _lin(self, n: np.ndarray, v0: int, v1: int, u0: int, u1: int) -> np.ndarray:
-        """d . n for every ray in the rectangle: n_x x[u] + n_y y[v] + n_z."""
-        return (_F32(n[0]) * self._xs[u0:u1])[None, :] + (_F32(n[1]) * self._ys[v0:v1] + _F32(n[2]))[:, None]
+    # --- ray intersections in the optical frame, batched over K shapes ----------------------
+    # Rays d = (X[u], Y[v], 1): the ray parameter of a hit is its depth.
 
-    def _intersect(self, s: _Shape, R: np.ndarray, t: np.ndarray, v0, v1, u0, u1) -> np.ndarray | None:
-        c = R @ s.c + t
-        if s.kind == "box":
-            return self._box(c, R @ s.axes, s.half, v0, v1, u0, u1)
-        if s.kind == "sphere":
-            return self._sphere(c, s.radius, v0, v1, u0, u1)
-        if s.kind == "disc":
-            return self._disc(c, R @ s.axes[:, 2], s.radius, v0, v1, u0, u1)
-        return self._cylinder(c, R @ s.axes[:, 2], s.radius, s.length, s.capped, v0, v1, u0, u1)
+    @staticmethod
+    def _lin(n: np.ndarray, X: np.ndarray, Y: np.ndarray) -> np.ndarray:
+        """d . n for (K, 3) vectors n over the ray rectangle: (K, h, w)."""
+        return (n[:, 0, None, None] * X) + (n[:, 1, None, None] * Y[:, None] + n[:, 2, None, None])
 
-    def _box(self, c, axes, half, v0, v1, u0, u1):
-        o = -(axes.T @ c)  # camera centre in the box frame
-        inside = bool(np.all(np.abs(o) < half))
+    def _box(self, P: _Posed, idx, X, Y, dd2):
+        c, A, h = P.point[idx], P.axes[idx], P.half[idx]
+        o = -np.einsum("kji,kj->ki", A, c)  # camera centre in each box frame
+        inside = (np.abs(o) < h).all(axis=1)
         tnear = tfar = None
         for i in range(3):
-            inv = _F32(1.0) / self._lin(axes[:, i], v0, v1, u0, u1)
-            t1 = _F32(-half[i] - o[i]) * inv
-            t2 = _F32(half[i] - o[i]) * inv
-            lo, hi = np.minimum(t1, t2), np.maximum(t1, t2)
+            inv = _F32(1.0) / self._lin(A[:, :, i], X, Y)
+            t1 = _col(-h[:, i] - o[:, i]) * inv
+            t2 = _col(h[:, i] - o[:, i]) * inv
+            lo, hi = np.minimum(t1, t2), np.maximum(t1, t2, out=t2)
             tnear = lo if tnear is None else np.maximum(tnear, lo, out=tnear)
             tfar = hi if tfar is None else np.minimum(tfar, hi, out=tfar)
-        hit = tfar if inside else tnear
-        miss = ~(tnear <= tfar) | ~(hit > _NEAR_M)
-        hit[miss] = np.inf
+        hit = np.where(_col(inside), tfar, tnear) if inside.any() else tnear
+        hit[~((tnear <= tfar) & (hit > _NEAR_M))] = np.inf
         return hit
 
-    def _sphere(self, c, r, v0, v1, u0, u1):
-        dd2 = self._dd2[v0:v1, u0:u1]
-        b = self._lin(c, v0, v1, u0, u1)
-        cc = _F32(c @ c - r * r)
-        disc = b * b - dd2 * cc
-        root = np.sqrt(disc)
-        hit = (b + root if cc < 0 else b - root) / dd2
-        hit[~(hit > _NEAR_M)] = np.inf   # also clears NaN from rays that miss
+    def _sphere(self, P: _Posed, idx, X, Y, dd2):
+        c, r = P.point[idx], P.radius[idx]
+        b = self._lin(c, X, Y)
+        cc = np.einsum("ki,ki->k", c, c) - r * r
+        root = np.sqrt(b * b - dd2 * _col(cc))
+        if (cc < 0).any():  # camera inside a sphere sees its far side
+            root *= _col(np.where(cc < 0, _F32(-1.0), _F32(1.0)))
+        hit = (b - root) / dd2
+        hit[~(hit > _NEAR_M)] = np.inf  # also clears NaN from rays that miss
         return hit
 
-    def _disc(self, c, n, r, v0, v1, u0, u1):
-        dd2 = self._dd2[v0:v1, u0:u1]
-        hit = _F32(n @ c) / self._lin(n, v0, v1, u0, u1)
-        dist2 = hit * hit * dd2 - _F32(2.0) * hit * self._lin(c, v0, v1, u0, u1) + _F32(c @ c)
-        hit[~((hit > _NEAR_M) & (dist2 <= _F32(r * r)))] = np.inf
+    def _disc_shape(self, P: _Posed, idx, X, Y, dd2):
+        return self._disc(P.point[idx], P.axes[idx, :, 2], P.radius[idx], X, Y, dd2)
+
+    def _disc(self, c, n, r, X, Y, dd2):
+        hit = _col(np.einsum("ki,ki->k", n, c)) / self._lin(n, X, Y)
+        dist2 = hit * hit * dd2 - _F32(2.0) * hit * self._lin(c, X, Y) + _col(np.einsum("ki,ki->k", c, c))
+        hit[~((hit > _NEAR_M) & (dist2 <= _col(r * r)))] = np.inf
         return hit
 
-    def _cylinder(self, base, a, r, length, capped, v0, v1, u0, u1):
-        dd2 = self._dd2[v0:v1, u0:u1]
-        w = -base                       # camera centre relative to the base
-        wa = float(w @ a)
-        wp = w - wa * a
-        cc = _F32(wp @ wp - r * r)
-        da = self._lin(a, v0, v1, u0, u1)
-        B = self._lin(wp, v0, v1, u0, u1)
+    def _cylinder(self, P: _Posed, idx, X, Y, dd2):
+        base, a, r = P.point[idx], P.axes[idx, :, 2], P.radius[idx]
+        length, capped = P.length[idx], P.capped[idx]
+        wa = -np.einsum("ki,ki->k", base, a)          # camera's coordinate along each axis
+        wp = -base - wa[:, None] * a                  # ... and its offset across it
+        cc = np.einsum("ki,ki->k", wp, wp) - r * r
+        da = self._lin(a, X, Y)
+        B = self._lin(wp, X, Y)
         A = dd2 - da * da
-        root = np.sqrt(B * B - A * cc)
-        hit = np.full(A.shape, np.inf, dtype=_F32)
-        # The near wall root first; the far root shows the inside of an open tube.
-        roots = (-B - root, -B + root) if not capped or cc < 0 else (-B - root,)
-        for num in roots:
-            t = num / A
-            s = _F32(wa) + t * da
-            ok = (t > _NEAR_M) & (s >= 0) & (s <= length) & np.isinf(hit)
-            np.copyto(hit, t, where=ok)
-        if capped and (wa < 0 or wa > length):
-            cap = self._disc(base + a * (0.0 if wa < 0 else length), a, r, v0, v1, u0, u1)
-            np.minimum(hit, cap, out=hit)
+        root = np.sqrt(B * B - A * _col(cc))
+        hit = (-B - root) / A
+        s = _col(wa) + hit * da
+        hit[~((hit > _NEAR_M) & (s >= 0) & (s <= _col(length)))] = np.inf
+        far = ~capped | (cc < 0)  # the far wall shows inside open tubes (or from within)
+        if far.any():
+            t1 = (root - B) / A
+            s1 = _col(wa) + t1 * da
+            ok = _col(far) & np.isinf(hit) & (t1 > _NEAR_M) & (s1 >= 0) & (s1 <= _col(length))
+            np.copyto(hit, t1, where=ok)
+        caps = np.flatnonzero(capped & ((wa < 0) | (wa > length)))
+        if caps.size:
+            top = wa[caps] > length[caps]
+            centre = base[caps] + a[caps] * np.where(top, length[caps], 0)[:, None]
+            cap = self._disc(centre, a[caps], r[caps], X, Y, dd2)
+            hit[caps] = np.minimum(hit[caps], cap)
         return hit
 
-    def _ground(self, g: Ground, R_cn, o_ned, depth, owner, tags) -> None:
-        H, W = depth.shape
-        nd = self._lin(R_cn[:, 2], 0, H, 0, W)  # d . e_down, in the optical frame
-        hit = _F32(g.d_m - o_ned[2]) / nd
-        closer = (hit > _NEAR_M) & (hit < depth)
-        tags.append((0, g.textured))
-        np.copyto(depth, hit, where=closer)
-        np.copyto(owner, len(tags) - 1, where=closer)
+    def _ground(self, g: Ground, R_cn: np.ndarray, o_ned: np.ndarray, fb: _Framebuffer) -> None:
+        """The plane D = g.d_m: hit where the ray heads towards it, rows/columns culled by the
+        horizon line (d . e_down changes sign along a straight line in the image)."""
+        height = g.d_m - o_ned[2]
+        n = R_cn[:, 2] * np.sign(height)  # ray component towards the plane
+        if height == 0:
+            return
+        W, H = len(self._xs), len(self._ys)
+        ends_u = self._xs[[0, W - 1]]
+        ends_v = self._ys[[0, H - 1]]
+        rows = np.flatnonzero((n[0] * ends_u[None, :] + (n[1] * self._ys + n[2])[:, None] > 0).any(axis=1))
+        cols = np.flatnonzero((n[0] * self._xs[:, None] + (n[1] * ends_v + n[2])[None, :] > 0).any(axis=1))
+        if rows.size == 0 or cols.size == 0:
+            return
+        v0, v1, u0, u1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+        nd = self._lin(R_cn[None, :, 2].astype(_F32), self._xs[u0:u1], self._ys[v0:v1])[0]
+        hit = _F32(height) / nd
+        hit[~(hit > _NEAR_M)] = np.inf
+        tag = fb.add_tags(0, np.array([g.textured]))
+        fb.merge(v0, v1, u0, u1, hit, tag, 0)
 
-    # --- truth ------------------------------------------------------------------------------
 
-    def _truth(self, k: int, d: DroneInstance, seg: np.ndarray, cover: np.ndarray,
-               pose: Pose) -> DroneTruth:
-        mine = seg == k
-        visible = int(np.count_nonzero(mine))
-        silhouette = int(np.count_nonzero(cover))
-        bbox = None
-        if visible:
-            rows = np.flatnonzero(mine.any(axis=1))
-            cols = np.flatnonzero(mine.any(axis=0))
-            bbox = (int(cols[0]), int(rows[0]), int(cols[-1]) + 1, int(rows[-1]) + 1)
-        occluded = 1.0 - visible / silhouette if silhouette else 0.0
-        center = ned_to_cam(self.camera, pose, np.asarray(d.p_ned_m, float))
-        return DroneTruth(d.model, bbox, center, visible, float(occluded))
+class _Framebuffer:
+    """Depth buffer with the owner (tag) of every pixel; tags map to drone ids and texture."""
+
+    def __init__(self, h: int, w: int):
+        self.depth = np.full((h, w), np.inf, dtype=_F32)
+        self.owner = np.zeros((h, w), dtype=np.int32)  # 0 = nothing drawn
+        self._drone: list[np.ndarray] = [np.zeros(1, np.uint16)]
+        self._plain: list[np.ndarray] = [np.zeros(1, bool)]
+        self.n_tags = 1
+        self.cover: dict[int, np.ndarray] = {}  # drone id -> silhouette ignoring occluders
+
+    def add_tags(self, drone_id: int, textured: np.ndarray) -> int:
+        base = self.n_tags
+        self._drone.append(np.full(len(textured), drone_id, np.uint16))
+        self._plain.append(~np.asarray(textured, bool))
+        self.n_tags += len(textured)
+        return base
+
+    def merge(self, v0, v1, u0, u1, t: np.ndarray, own, drone_id: int) -> None:
+        """Z-buffer `t` (depths of rectangle v0:v1, u0:u1) with owner tags `own`."""
+        zbuf = self.depth[v0:v1, u0:u1]
+        closer = t < zbuf
+        np.copyto(zbuf, t, where=closer)
+        np.copyto(self.owner[v0:v1, u0:u1], own, where=closer)
+        if drone_id:
+            cover = self.cover.get(drone_id)
+            if cover is None:
+                cover = self.cover[drone_id] = np.zeros(self.depth.shape, bool)
+            cover[v0:v1, u0:u1] |= np.isfinite(t)
+
+    def finish(self, camera: CameraModel, pose: Pose, drones: Sequence[DroneInstance],
+               spans: list) -> RenderedFrame:
+        plain = np.concatenate(self._plain)
+        textureless = (np.take(plain, self.owner) if plain.any()
+                       else np.zeros(self.depth.shape, bool))
+        seg = np.zeros(self.depth.shape, np.uint16)
+        truths = []
+        for k, (d, (first, end, rect)) in enumerate(zip(drones, spans, strict=True), start=1):
+            center = ned_to_cam(camera, pose, np.asarray(d.p_ned_m, float))
+            if rect is None:
+                truths.append(DroneTruth(d.model, None, center, 0, 0.0))
+                continue
+            v0, v1, u0, u1 = rect
+            own = self.owner[v0:v1, u0:u1]
+            mine = (own >= first) & (own < end)
+            seg[v0:v1, u0:u1][mine] = k
+            visible = int(np.count_nonzero(mine))
+            silhouette = int(np.count_nonzero(self.cover[k][v0:v1, u0:u1])) if k in self.cover else 0
+            bbox = None
+            if visible:
+                rows = np.flatnonzero(mine.any(axis=1))
+                cols = np.flatnonzero(mine.any(axis=0))
+                bbox = (u0 + int(cols[0]), v0 + int(rows[0]), u0 + int(cols[-1]) + 1, v0 + int(rows[-1]) + 1)
+            occluded = 1.0 - visible / silhouette if silhouette else 0.0
+            truths.append(DroneTruth(d.model, bbox, center, visible, float(occluded)))
+        return RenderedFrame(self.depth, seg, textureless, tuple(truths))

@@ -246,3 +246,24 @@ def test_random_poses_give_valid_frames(renderer, roll, pitch, yaw, alt, offs, m
         if t.bbox is not None:
             x0, y0, x1, y1 = t.bbox
             assert 0 <= x0 < x1 <= CAM.width and 0 <= y0 < y1 <= CAM.height
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_batched_and_one_by_one_intersection_agree(monkeypatch, seed):
+    import sitl.render as render_mod
+
+    rng = np.random.default_rng(seed)
+    cam = CAM.scaled(168, 94)
+    pose = Pose(0, np.array([0.0, 0.0, -6.0]), R_from_euler(*rng.uniform(-0.3, 0.3, 3)))
+    drones = [DroneInstance(m, [rng.uniform(2, 10), rng.uniform(-2, 2), -6 + rng.uniform(-1, 1)],
+                            R_from_euler(*rng.uniform(-0.5, 0.5, 3))) for m in DRONE_MODELS]
+    frames = []
+    for overhead in (0, 10**9):  # never batch, always batch
+        monkeypatch.setattr(render_mod, "_BATCH_OVERHEAD_PX", overhead)
+        frames.append(DepthRenderer(cam).render(default_scene(), pose, drones))
+    a, b = frames
+    np.testing.assert_array_equal(a.depth_m, b.depth_m)
+    np.testing.assert_array_equal(a.seg, b.seg)
+    for x, y in zip(a.drones, b.drones, strict=True):
+        assert (x.bbox, x.visible_px, x.occluded_fraction) == (y.bbox, y.visible_px, y.occluded_fraction)
+    assert sum(x.visible_px for x in a.drones) > 100
