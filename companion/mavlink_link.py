@@ -498,8 +498,13 @@ class MavlinkLink:
         while not self._stop.is_set():
             try:
                 data = self.transport.read(0.02)
-                if data:
+                n = 0
+                while data:  # drain queued datagrams, but keep the heartbeat on time
                     self.feed(data)
+                    n += 1
+                    if n >= 200:
+                        break
+                    data = self.transport.read(0.0)
                 self.tick()
             except Exception:  # the link thread must outlive any one bad packet or handler
                 log.exception("mavlink reader error (continuing)")
@@ -531,7 +536,7 @@ class MavlinkLink:
 
     def _parse(self, data: bytes) -> list[Any]:
         out: list[Any] = []
-        m = self._mav.parse_char(data)
+        m = self._parse_one(data)
         while m is not None:
             if isinstance(m, mavlink2.MAVLink_bad_data):
                 self.bad_data += 1
@@ -543,8 +548,23 @@ class MavlinkLink:
                 self._resync(m)
             else:
                 out.append(m)
-            m = self._mav.parse_char(b"")
+            m = self._parse_one(b"")
         return out
+
+    def _parse_one(self, data: bytes) -> Any:
+        while True:
+            try:
+                return self._mav.parse_char(data)
+            except Exception as e:  # robust parsing should not raise; if it does, drop a byte
+                self.bad_data += 1
+                log.debug("parser error %s; skipping a byte", e)
+                mav = self._mav
+                mav.buf = mav.buf[mav.buf_index + 1:]
+                mav.buf_index = 0
+                mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
+                data = b""
+                if not mav.buf:
+                    return None
 
     def _resync(self, bad: Any) -> None:
         """After a frame failed (bad CRC, unknown id), rescan from one byte after its marker.

@@ -242,6 +242,23 @@ def test_garbled_bytes_between_valid_packets_are_survived(garbage, chunk):
     assert link.received["HEARTBEAT"] == 6
 
 
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 10_000), st.integers(0, 255)), min_size=1, max_size=40))
+def test_corrupted_valid_stream_never_raises(flips):
+    """Bit rot inside real packets (lengths, flags, ids, CRCs): counted, never raised, and the
+    link still reads clean packets afterwards."""
+    link, peer, _ = lockstep()
+    stream = bytearray()
+    for k in range(30):
+        stream += peer.pack(peer.mav.attitude_encode(k, 0.1, 0.2, 0.3, 0, 0, 0))
+        stream += peer.pack(peer.mav.statustext_encode(4, b"hello there", 0, 0))
+    for pos, val in flips:
+        stream[pos % len(stream)] = val
+    link.feed(bytes(stream))
+    link.feed(b"".join(peer.heartbeat() for _ in range(30)))  # flushes any half-frame
+    assert link.connected and link.autopilot == "px4"
+
+
 def test_pure_noise_is_counted_as_bad_data():
     link, _, _ = lockstep()
     link.feed(np.random.default_rng(0).integers(0, 256, 4000, dtype=np.uint8).tobytes())
