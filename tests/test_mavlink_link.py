@@ -456,3 +456,27 @@ def test_tcp_client_link_to_pymavlink_server():
 def test_tcp_client_to_nothing_is_a_clear_error():
     with pytest.raises(ConnectionError, match="tcp:127.0.0.1"):
         MavlinkLink.connect(f"tcp:127.0.0.1:{free_tcp_port()}")
+
+
+def test_serial_link_over_a_pty():
+    import os
+
+    master, slave = os.openpty()
+    link = MavlinkLink.connect(f"{os.ttyname(slave)},921600")
+    try:
+        peer = Peer()
+        os.write(master, peer.heartbeat(autopilot=ARDU, custom_mode=3))
+        assert wait_until(lambda: link.poll(0.05) > 0 or link.autopilot == "ardupilot")
+        assert link.mode == "AUTO"
+        link.send_velocity_ned([0.0, 0.0, -1.0])
+        got = b""
+        while len(peer.of_type("SET_POSITION_TARGET_LOCAL_NED")) == 0 and len(got) < 4096:
+            chunk = os.read(master, 4096)
+            got += chunk
+            peer.receive(chunk)
+        assert peer.of_type("HEARTBEAT")[0].type == 18
+        assert peer.of_type("SET_POSITION_TARGET_LOCAL_NED")[0].vz == pytest.approx(-1.0)
+    finally:
+        link.close()
+        os.close(master)
+        os.close(slave)
