@@ -4,16 +4,20 @@ Assumptions (each stated where it is used):
 - intruders keep constant velocity over the horizon and never avoid (the worst cooperative case);
 - the host reaches a commanded velocity with constant acceleration `max_accel_m_s2` and holds it;
 - the command acts `latency_s` after the decision time (capture -> MAVLink -> autopilot), so
-  tracks and host are both predicted to that acting time first;
+  tracks and host are both predicted to that acting time first; until then the autopilot keeps
+  following the setpoints already in flight (`avoidance.pipeline`), so a command
+  lies within max_accel * (latency_s + reach_time_s) of the current velocity;
 - altitude is -pD in local NED, relative to home (where the vehicle armed).
 
 Method, once per call: predict tracks and their position covariance to the acting time, widen the
 safety radius per track by k sigma (largest eigenvalue, capped), and call it a threat when the
 velocity the mission wants (`v_desired_ned`) would bring any track inside its bubble within the
 horizon. While a threat is on, sample velocities reachable within `reach_time_s` at `max_accel`
-(a grid of speeds x headings x vertical rates, pulled into that reach ball), keep those whose miss
-distance to every track stays above its bubble, and take the one closest to `v_desired_ned`,
-with vertical changes costing more than lateral ones and a penalty for leaving to the side other
+(a disc of radii x headings around the acting-time velocity, pulled into that reach ball), keep
+those whose miss distance to every track stays above its bubble, and take the one closest to
+`v_desired_ned`. Lateral comes first: the disc is searched at the mission's vertical rate, and
+other climb / descent rates only when no lateral velocity is safe (then vertical changes still
+cost `vertical_weight` times more than lateral ones), with a penalty for leaving to the side other
 than the preferred one (right, as aviation's right-of-way rules turn right; once a side is taken
 it is kept for the whole episode so noise cannot make the vehicle chatter left and right). When no
 sampled velocity is safe, the one that maximises the smallest miss margin is flown and the
@@ -30,6 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from avoidance.cpa import ramped_closest_approach
+from avoidance.pipeline import SetpointPipeline
 from avoidance.prediction import PredictedTracks, predict_tracks, uncertainty_inflation_m
 from companion.types import Track, VehicleState, VelocityCommand
 
@@ -116,13 +121,15 @@ class _Episode:
 
 
 class Avoider:
-    """Stateful only for hysteresis: `decide` is otherwise a pure function of its arguments."""
+    """Stateful only for hysteresis and the setpoints still in flight (latency compensation):
+    `decide` is otherwise a pure function of its arguments."""
 
     def __init__(self, config: AvoidanceConfig | None = None) -> None:
         self.config = config or AvoidanceConfig()
         self._offsets_h = reach_offsets_h(self.config)
         self._episode: _Episode | None = None
         self._last_t_ns: int | None = None
+        self._pipeline = SetpointPipeline(int(round(self.config.latency_s * 1e9)))
 
     @property
     def threat(self) -> bool:
@@ -131,6 +138,7 @@ class Avoider:
     def reset(self) -> None:
         self._episode = None
         self._last_t_ns = None
+        self._pipeline.clear()
 
     def decide(self, t_ns: int, tracks: Iterable[Track], vehicle: VehicleState,
                v_desired_ned: np.ndarray | None = None) -> VelocityCommand:
@@ -146,16 +154,19 @@ class Avoider:
         self._last_t_ns = t_ns
         if not (vehicle.armed and not vehicle.landed):
             self._episode = None
+            self._pipeline.clear()
             return VelocityCommand(t_ns, None, False, "not airborne")
         p_now = np.asarray(vehicle.p_ned_m, dtype=np.float64)
         v_now = np.asarray(vehicle.v_ned_m_s, dtype=np.float64)
         if p_now.shape != (3,) or v_now.shape != (3,) or not np.all(np.isfinite(np.r_[p_now, v_now])):
             log.warning("vehicle state is not finite; no avoidance decision possible")
             self._episode = None
+            self._pipeline.clear()
             return VelocityCommand(t_ns, None, False, "bad vehicle state")
         v_des = _desired(v_desired_ned, v_now)
         t_act_ns = t_ns + int(round(cfg.latency_s * 1e9))
-        p_act = p_now + v_now * (t_act_ns - vehicle.t_ns) * 1e-9
+        # Until the new command acts, the autopilot keeps following the setpoints already in flight.
+        p_act, v_act = self._pipeline.host_at(p_now, v_now, vehicle.t_ns, t_act_ns, cfg.max_accel_m_s2, v_des)
         pred = predict_tracks(tracks, t_act_ns, accel_sigma_m_s2=cfg.intruder_accel_sigma_m_s2,
                               confirmed_only=cfg.confirmed_only)
         radius = cfg.safety_radius_m + uncertainty_inflation_m(pred.cov_p_ned_m2, cfg.k_sigma,
@@ -164,13 +175,16 @@ class Avoider:
         if len(pred) == 0:
             d_des = t_des = np.zeros(0)
         else:
-            d, t, _ = ramped_closest_approach(p_rel, pred.v_ned_m_s, v_now, v_des[None], cfg.max_accel_m_s2,
+            d, t, _ = ramped_closest_approach(p_rel, pred.v_ned_m_s, v_act, v_des[None], cfg.max_accel_m_s2,
                                               cfg.horizon_s)
             d_des, t_des = d[0], t[0]
         if not self._update_threat(t_ns, d_des - radius):
             sep, ttc = _worst(d_des, t_des, radius)
+            self._pipeline.record(t_ns, v_des)
             return VelocityCommand(t_ns, None, False, "clear" if len(pred) else "no tracks", sep, ttc)
-        return self._plan(t_ns, pred, p_rel, radius, p_act, v_now, v_des)
+        cmd = self._plan(t_ns, pred, p_rel, radius, p_act, v_act, v_des)
+        self._pipeline.record(t_ns, cmd.v_ned_m_s)
+        return cmd
 
     def _update_threat(self, t_ns: int, margin_des: np.ndarray) -> bool:
         cfg = self.config
@@ -188,16 +202,33 @@ class Avoider:
         return self._episode is not None
 
     def _plan(self, t_ns: int, pred: PredictedTracks, p_rel: np.ndarray, radius: np.ndarray,
-              p_act: np.ndarray, v_now: np.ndarray, v_des: np.ndarray) -> VelocityCommand:
+              p_act: np.ndarray, v_act: np.ndarray, v_des: np.ndarray) -> VelocityCommand:
         cfg = self.config
         ep = self._episode
         assert ep is not None
-        cand = self._candidates(v_now, v_des, -float(p_act[2]), ep.last_cmd)
-        d, t, d_end = ramped_closest_approach(p_rel, pred.v_ned_m_s, v_now, cand, cfg.max_accel_m_s2,
+        alt_m = -float(p_act[2])
+        # Ask for plan_margin beyond each bubble, but only as much as is still there at the acting time:
+        # a track already passing within the margin (yet outside its bubble) must not make every
+        # velocity inadmissible, only those that close in further.
+        slack_now = np.linalg.norm(p_rel, axis=1) - radius
+        required = np.clip(slack_now - 1e-6, 0.0, cfg.plan_margin_m)
+        # Lateral first: keep the mission's vertical rate and search the horizontal reach disc (plus
+        # the current manoeuvre); other vertical rates are tried only when that finds nothing safe.
+        extra = [self._limit(v_des, alt_m), v_act, np.zeros(3)] + ([ep.last_cmd] if ep.last_cmd is not None
+                                                                  else [])
+        cand = self._candidates(v_act, np.array([v_des[2]]), np.stack(extra), alt_m)
+        d, t, d_end = ramped_closest_approach(p_rel, pred.v_ned_m_s, v_act, cand, cfg.max_accel_m_s2,
                                               cfg.horizon_s)
+        ok = np.all(d - radius >= required, axis=1)
+        if not np.any(ok):
+            vz = vertical_rates(cfg, float(v_des[2]))
+            more = self._candidates(v_act, vz[np.abs(vz - v_des[2]) > 1e-9], np.zeros((0, 3)), alt_m)
+            d2, t2, e2 = ramped_closest_approach(p_rel, pred.v_ned_m_s, v_act, more, cfg.max_accel_m_s2,
+                                                 cfg.horizon_s)
+            cand, d, t, d_end = (np.vstack([cand, more]), np.vstack([d, d2]), np.vstack([t, t2]),
+                                 np.vstack([d_end, e2]))
+            ok = np.all(d - radius >= required, axis=1)
         margin = d - radius[None, :]
-        worst = margin.min(axis=1, initial=np.inf)
-        ok = worst >= cfg.plan_margin_m
         right = _right_unit(v_des, p_rel, margin)
         lateral = (cand[:, :2] - v_des[:2]) @ right
         if np.any(ok):
@@ -207,6 +238,7 @@ class Avoider:
         else:
             # Nothing keeps every bubble clear: fly the least bad one, and among near-ties the one that
             # leaves the most room at the end of the horizon.
+            worst = margin.min(axis=1, initial=np.inf)
             near = worst >= worst.max() - _FALLBACK_TIE_M
             i = int(np.argmax(np.where(near, d_end.min(axis=1, initial=np.inf), -np.inf)))
             reason = "no admissible velocity: maximising miss distance"
@@ -217,24 +249,21 @@ class Avoider:
         sep, ttc = _worst(d[i], t[i], radius)
         return VelocityCommand(t_ns, v_cmd, True, reason, sep, ttc)
 
-    def _candidates(self, v_now: np.ndarray, v_des: np.ndarray, alt_m: float,
-                    last_cmd: np.ndarray | None) -> np.ndarray:
-        """Samples of the reachable velocities plus the desired, current, previous and zero velocities,
-        each pulled toward the current velocity until reachable within reach_time_s, then limited."""
+    def _candidates(self, v_act: np.ndarray, v_down: np.ndarray, extra: np.ndarray,
+                    alt_m: float) -> np.ndarray:
+        """The horizontal reach disc around the acting-time velocity at each of the `v_down` rates, plus
+        `extra` velocities; each pulled toward the acting-time velocity until reachable within
+        reach_time_s, then limited (speed, climb, descent, altitude floor)."""
         cfg = self.config
-        h = v_now[:2] + self._offsets_h
-        vz = vertical_rates(cfg, float(v_des[2]))
-        grid = np.column_stack([np.repeat(h, len(vz), axis=0), np.tile(vz, len(h))])
-        extra = [self._limit(v_des, alt_m), v_now, np.zeros(3)]
-        if last_cmd is not None:
-            extra.append(last_cmd)
-        g = np.vstack([grid, np.stack(extra)])
+        h = v_act[:2] + self._offsets_h
+        grid = np.column_stack([np.repeat(h, len(v_down), axis=0), np.tile(v_down, len(h))])
+        g = np.vstack([grid, extra])
         reach = cfg.max_accel_m_s2 * cfg.reach_time_s
-        dv = g - v_now
+        dv = g - v_act
         n = np.linalg.norm(dv, axis=1)
         with np.errstate(divide="ignore", invalid="ignore"):
             s = np.where(n > reach, reach / n, 1.0)
-        return self._limit_many(v_now + dv * s[:, None], alt_m)
+        return self._limit_many(v_act + dv * s[:, None], alt_m)
 
     def _limit(self, v: np.ndarray, alt_m: float) -> np.ndarray:
         return self._limit_many(np.asarray(v, dtype=np.float64)[None], alt_m)[0]

@@ -95,3 +95,22 @@ def uncertainty_inflation_m(cov_p_ned_m2: np.ndarray, k_sigma: float, cap_m: flo
     lam = np.linalg.eigvalsh(sym)[:, -1]
     infl = k_sigma * np.sqrt(np.maximum(lam, 0.0))
     return np.where(good, np.minimum(infl, cap_m), cap_m)
+
+
+def ramp_state(p_ned_m: np.ndarray, v_ned_m_s: np.ndarray, v_target_ned_m_s: np.ndarray,
+               accel_m_s2: float, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Host position and velocity after `dt_s` of constant acceleration toward a target velocity.
+
+    The model of an autopilot following a velocity setpoint with an acceleration limit: straight
+    toward v_target at `accel_m_s2` until reached, constant after. dt_s <= 0 returns the input.
+    """
+    p = np.asarray(p_ned_m, dtype=np.float64)
+    v = np.asarray(v_ned_m_s, dtype=np.float64)
+    if dt_s <= 0.0:
+        return p.copy(), v.copy()
+    dv = np.asarray(v_target_ned_m_s, dtype=np.float64) - v
+    tau = float(np.linalg.norm(dv)) / accel_m_s2
+    if tau <= dt_s:
+        return p + v * tau + 0.5 * dv * tau + (v + dv) * (dt_s - tau), v + dv
+    a_vec = dv / tau
+    return p + v * dt_s + 0.5 * a_vec * dt_s * dt_s, v + a_vec * dt_s

@@ -4,6 +4,8 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from avoidance.cpa import ramped_closest_approach
 from avoidance.planner import AvoidanceConfig, Avoider
@@ -32,15 +34,20 @@ def acting_miss(cmd, tracks, veh, cfg=CFG):
     return d[0]
 
 
-def fly(avoider, tracks_at, v_desired, steps, p0=(0.0, 0.0, -10.0), v0=(4.0, 0.0, 0.0), cfg=CFG):
-    """Closed loop with a perfect-tracking host that follows commands within the acceleration limit."""
+def fly(avoider, tracks_at, v_desired, steps, p0=(0.0, 0.0, -10.0), v0=(4.0, 0.0, 0.0), cfg=CFG,
+        delay_steps=None):
+    """Closed loop: perfect tracks, a host that follows each setpoint within the acceleration limit,
+    and commands that act `latency_s` after the decision (a delay line), as the planner assumes."""
     p, v = np.array(p0, float), np.array(v0, float)
+    delay = round(cfg.latency_s / (DT_NS * 1e-9)) if delay_steps is None else delay_steps
+    pending = [v_desired] * delay
     out = []
     for i in range(steps):
         t_ns = i * DT_NS
         veh = vehicle(p, v, t_ns)
         cmd = avoider.decide(t_ns, tracks_at(t_ns), veh, v_desired)
-        target = v_desired if cmd.v_ned_m_s is None else cmd.v_ned_m_s
+        pending.append(v_desired if cmd.v_ned_m_s is None else cmd.v_ned_m_s)
+        target = pending.pop(0)
         dv = target - v
         step = cfg.max_accel_m_s2 * DT_NS * 1e-9
         v = v + dv * min(1.0, step / max(np.linalg.norm(dv), 1e-12))
@@ -75,6 +82,41 @@ def test_closed_loop_head_on_keeps_separation_and_ends():
     assert any(c.threat for *_, c in log)
     assert log[-1][3].v_ned_m_s is None and not log[-1][3].threat
     assert all(-p[2] >= CFG.min_alt_m for _, p, _, _ in log)
+
+
+def test_lateral_before_vertical_in_level_head_on():
+    v_des = np.array([4.0, 0.0, 0.0])
+    log = fly(Avoider(), lambda t: [head_on(t)], v_des, steps=200)
+    cmds = [c.v_ned_m_s for *_, c in log if c.v_ned_m_s is not None]
+    assert cmds and all(abs(c[2]) < 1e-9 for c in cmds)
+    assert max(c[1] for c in cmds) > 0.3
+
+
+def test_hovering_host_steps_right_of_the_intruder():
+    # Hovering, intruder coming from the north: facing it, right is east.
+    veh = vehicle(v=(0.0, 0.0, 0.0))
+    cmd = Avoider().decide(0, [track((15.0, 0.0, -10.0), (-3.0, 0.0, 0.0))], veh, np.zeros(3))
+    assert cmd.threat and cmd.v_ned_m_s[1] > 0.3 and "right" in cmd.reason
+
+
+def test_commands_stay_within_latency_and_reach_of_the_current_velocity():
+    v_des = np.array([4.0, 0.0, 0.0])
+    kws = [dict(start=(20.0, 0.0, -10.0), v=(-4.0, 0.0, 0.0), tid=1)]
+    log = fly(Avoider(), lambda t: [head_on(t, **k) for k in kws], v_des, steps=120)
+    bound = CFG.max_accel_m_s2 * (CFG.reach_time_s + CFG.latency_s) + 1e-9
+    for i in range(1, len(log)):
+        c = log[i][3]
+        if c.v_ned_m_s is not None:
+            assert np.linalg.norm(c.v_ned_m_s - log[i - 1][2]) <= bound
+
+
+def test_time_going_backwards_resets_state():
+    av = Avoider()
+    tr = [track((20.0, 0.0, -10.0), (-2.0, 0, 0))]
+    assert av.decide(10 * DT_NS, tr, vehicle(t_ns=10 * DT_NS), np.array([4.0, 0, 0])).threat
+    assert av.threat
+    cmd = av.decide(0, [], vehicle(), np.array([4.0, 0, 0]))
+    assert not cmd.threat and not av.threat
 
 
 def test_far_or_receding_track_gives_no_override():
@@ -132,6 +174,8 @@ def test_noise_does_not_flip_side():
         return [replace(tr, x_ned=x)]
 
     log = fly(Avoider(), noisy, v_des, steps=200)
+    onsets = sum(1 for a, b in zip(log, log[1:], strict=False) if b[3].threat and not a[3].threat)
+    assert log[0][3].threat and onsets == 0, "one threat episode, no on/off flicker"
     east = [c.v_ned_m_s[1] for *_, c in log if c.v_ned_m_s is not None and abs(c.v_ned_m_s[1]) > 0.2]
     assert len(east) > 10
     assert all(e > 0 for e in east) or all(e < 0 for e in east)
@@ -208,3 +252,29 @@ def test_config_validation():
         AvoidanceConfig(safety_radius_m=0.0)
     with pytest.raises(ValueError):
         AvoidanceConfig(threat_on_margin_m=1.0, threat_off_margin_m=0.5)
+
+
+pos = st.tuples(st.floats(-40, 40), st.floats(-40, 40), st.floats(-16, -4))
+vel = st.tuples(st.floats(-5, 5), st.floats(-5, 5), st.floats(-1, 1))
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(pos, vel), min_size=1, max_size=3),
+       st.tuples(st.floats(-3, 3), st.floats(-3, 3), st.floats(-1, 1)), st.floats(-12.0, -2.2))
+def test_property_commands_respect_limits(intruders, v_host, alt_down):
+    veh = vehicle(p=(0.0, 0.0, alt_down), v=v_host)
+    trs = [track(p, v, tid=i) for i, (p, v) in enumerate(intruders)]
+    cmd = Avoider().decide(0, trs, veh, np.array(v_host))
+    if cmd.v_ned_m_s is None:
+        assert not cmd.threat
+        return
+    v = cmd.v_ned_m_s
+    assert np.linalg.norm(v[:2]) <= CFG.max_speed_m_s + 1e-9
+    assert -CFG.max_climb_m_s - 1e-9 <= v[2] <= CFG.max_descent_m_s + 1e-9
+    reach = CFG.max_accel_m_s2 * CFG.reach_time_s + 1e-9
+    assert np.linalg.norm(v[:2] - veh.v_ned_m_s[:2]) <= reach
+    if v_host[2] <= 0.0:  # a descent toward the floor may be cut harder than the reach allows
+        assert np.linalg.norm(v - veh.v_ned_m_s) <= reach
+    assert -alt_down - max(v[2], 0.0) * CFG.horizon_s >= CFG.min_alt_m - 1e-9
+    if "no admissible" not in cmd.reason:
+        assert acting_miss(cmd, trs, veh).min() >= CFG.safety_radius_m - 1e-9
