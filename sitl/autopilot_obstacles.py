@@ -1,0 +1,258 @@
+"""Obstacle maps and velocity limiters of the simulated autopilot's collision prevention.
+
+Two flavours, each copying what its real autopilot does with OBSTACLE_DISTANCE (see
+/work/shared/AUTOPILOTS.md):
+- `Px4ObstacleMap`: PX4's CollisionPrevention. A fused 72-bin (5 deg) map fixed to local
+  NED headings; each incoming message is rotated by the vehicle heading at receipt and
+  written into the bins it covers; a bin goes stale 0.5 s after it was written. The speed
+  along the setpoint direction is capped so that the vehicle can still stop CP_DIST short
+  of every obstacle in front of it (P law with MPC_XY_P and a jerk-limited braking law,
+  plus CP_DELAY of reaction), and it will not move into a bin without data unless
+  CP_GO_NO_DATA. (This is PX4's velocity-constraint algorithm; CP_GUIDE_ANG re-routing is
+  not modelled.)
+- `ArduProximity`: ArduPilot's AP_Proximity + AC_Avoid. Eight 45 deg sectors in the body
+  frame keep the nearest valid value (0, 65535 and out-of-range values are skipped, the
+  `frame` field is ignored); OBSTACLE_DISTANCE_3D points (body FRD metres) are grouped by
+  time_boot_ms. The velocity component towards each sector is limited so the vehicle stops
+  AVOID_MARGIN short (AVOID_BEHAVE slide), and inside the margin it backs away at up to
+  AVOID_BACKUP_SPD.
+
+Both ignore time_usec and stamp data on receipt, as the real ones do.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+UINT16_MAX = 65535
+STALE_NS = 500_000_000
+N_BINS = 72
+BIN_DEG = 5.0
+_NEVER = -(1 << 62)
+
+
+def message_increment_deg(msg) -> float:
+    """OBSTACLE_DISTANCE bin width: increment_f when set, else the integer increment."""
+    inc_f = float(getattr(msg, "increment_f", 0.0) or 0.0)
+    inc = inc_f if inc_f > 0.0 else float(msg.increment)
+    if not inc > 0.0 or not math.isfinite(inc):
+        raise ValueError("OBSTACLE_DISTANCE has neither increment_f nor increment")
+    return inc
+
+
+def max_speed_from_distance(jerk_m_s3: float, accel_m_s2: float, dist_m: float) -> float:
+    """PX4 math::trajectory::computeMaxSpeedFromDistance with final speed 0."""
+    b = 4.0 * accel_m_s2 * accel_m_s2 / jerk_m_s3
+    c = -2.0 * accel_m_s2 * max(dist_m, 0.0)
+    return 0.5 * (-b + math.sqrt(b * b - 4.0 * c))
+
+
+@dataclass(frozen=True)
+class Px4CpParams:
+    """PX4 parameters that shape collision prevention (defaults as in PX4 main)."""
+
+    cp_dist_m: float
+    cp_delay_s: float = 0.4
+    go_no_data: bool = False
+    xy_p: float = 0.95
+    jerk_m_s3: float = 8.0
+    accel_m_s2: float = 3.0
+
+
+class Px4ObstacleMap:
+    """PX4's fused obstacle map: bin j covers NED heading j*5 deg +- 2.5 deg."""
+
+    def __init__(self) -> None:
+        self.dist_m = np.full(N_BINS, np.nan)  # nan = unknown, inf = seen free
+        self.t_ns = np.full(N_BINS, _NEVER, dtype=np.int64)
+        self.max_range_m = 0.0
+        self.min_range_m = 0.0
+        self.messages = 0
+
+    def add_obstacle_distance(self, msg, yaw_rad: float, t_ns: int) -> None:
+        """Write one OBSTACLE_DISTANCE (body-relative angles) into the NED-fixed map."""
+        inc = message_increment_deg(msg)
+        dists = list(msg.distances)
+        min_cm, max_cm = int(msg.min_distance), int(msg.max_distance)
+        if max_cm <= 0:
+            raise ValueError("OBSTACLE_DISTANCE max_distance must be > 0")
+        self.max_range_m = max_cm / 100.0
+        self.min_range_m = min_cm / 100.0
+        heading_deg = math.degrees(yaw_rad)
+        offset = float(msg.angle_offset)
+        for j in range(N_BINS):
+            body_deg = (j * BIN_DEG - heading_deg - offset + inc / 2.0) % 360.0
+            i = int(body_deg // inc)
+            if i >= len(dists) or i * inc >= 360.0:
+                continue
+            raw = int(dists[i])
+            if raw == UINT16_MAX:
+                continue
+            self.dist_m[j] = math.inf if raw > max_cm else raw / 100.0
+            self.t_ns[j] = t_ns
+        self.messages += 1
+
+    def current(self, t_ns: int) -> np.ndarray:
+        """Distances now: nan where unknown or stale."""
+        d = self.dist_m.copy()
+        d[(t_ns - self.t_ns) > STALE_NS] = np.nan
+        return d
+
+    def has_data(self, t_ns: int) -> bool:
+        return bool(np.any(~np.isnan(self.current(t_ns))))
+
+    def limit_velocity(self, v_sp_ned: np.ndarray, v_now_ned: np.ndarray, t_ns: int,
+                       params: Px4CpParams) -> np.ndarray:
+        """Cap the horizontal setpoint speed (keeping its direction) as PX4 does."""
+        v = np.array(v_sp_ned, dtype=np.float64)
+        speed = float(np.hypot(v[0], v[1]))
+        if speed < 1e-6:
+            return v
+        direction = v[:2] / speed
+        d = self.current(t_ns)
+        vel_max = speed
+        angles = np.radians(np.arange(N_BINS) * BIN_DEG)
+        for j in np.flatnonzero(np.isfinite(d)):
+            u = np.array([math.cos(angles[j]), math.sin(angles[j])])
+            proj = float(u @ direction)
+            if proj <= 0.01:
+                continue
+            v_par = max(0.0, float(u @ v_now_ned[:2]))
+            stop = max(0.0, float(d[j]) - params.cp_dist_m - v_par * params.cp_delay_s)
+            v_bin = min(params.xy_p * stop, max_speed_from_distance(params.jerk_m_s3,
+                                                                    params.accel_m_s2, stop))
+            vel_max = min(vel_max, v_bin / proj)
+        sp_bin = int(round(math.degrees(math.atan2(direction[1], direction[0])) / BIN_DEG)) % N_BINS
+        if np.isnan(d[sp_bin]) and not params.go_no_data:
+            vel_max = 0.0
+        v[:2] = direction * max(vel_max, 0.0)
+        return v
+
+    def fused_fields(self, t_ns: int) -> dict:
+        """Fields of the OBSTACLE_DISTANCE echo: NED-fixed bins (frame MAV_FRAME_LOCAL_NED,
+        angle 0 = north), unknown as UINT16_MAX, free as max_distance + 1."""
+        d = self.current(t_ns)
+        max_cm = max(int(round(self.max_range_m * 100)), 1)
+        out = []
+        for x in d:
+            if np.isnan(x):
+                out.append(UINT16_MAX)
+            elif np.isinf(x):
+                out.append(min(max_cm + 1, UINT16_MAX - 1))
+            else:
+                out.append(int(min(round(x * 100), max_cm)))
+        return {"distances": out, "increment": int(BIN_DEG), "increment_f": BIN_DEG,
+                "angle_offset": 0.0, "min_distance": int(round(self.min_range_m * 100)),
+                "max_distance": max_cm, "frame": 1}
+
+
+@dataclass(frozen=True)
+class ArduAvoidParams:
+    """ArduCopter AVOID_* / PSC parameters (defaults as in ArduCopter 4.x)."""
+
+    margin_m: float = 2.0
+    accel_m_s2: float = 3.0
+    kp: float = 1.0
+    backup_speed_m_s: float = 0.75
+    slide: bool = True
+
+
+N_SECTORS = 8
+SECTOR_DEG = 45.0
+
+
+def sector_of(body_deg: float) -> int:
+    """Sector 0 is centred on the nose, clockwise."""
+    return int(((body_deg + SECTOR_DEG / 2.0) % 360.0) // SECTOR_DEG)
+
+
+class ArduProximity:
+    """AP_Proximity-like store of the nearest obstacle per 45 deg body sector."""
+
+    def __init__(self) -> None:
+        self.d2_m = np.full(N_SECTORS, np.inf)
+        self.t2_ns = np.full(N_SECTORS, _NEVER, dtype=np.int64)
+        self.d3_m = np.full(N_SECTORS, np.inf)
+        self.t3_ns = np.full(N_SECTORS, _NEVER, dtype=np.int64)
+        self._group_boot_ms: int | None = None
+        self.last_data_ns: int = _NEVER
+        self.messages = 0
+
+    def add_obstacle_distance(self, msg, t_ns: int) -> None:
+        inc = message_increment_deg(msg)
+        min_cm, max_cm = int(msg.min_distance), int(msg.max_distance)
+        covered: set[int] = set()
+        nearest = np.full(N_SECTORS, np.inf)
+        for i, raw in enumerate(msg.distances):
+            if i * inc >= 360.0:
+                break
+            s = sector_of(float(msg.angle_offset) + i * inc)
+            covered.add(s)
+            raw = int(raw)
+            if raw in (0, UINT16_MAX) or raw < min_cm or raw > max_cm:
+                continue
+            nearest[s] = min(nearest[s], raw / 100.0)
+        for s in covered:
+            # a new reading of a sector replaces the old one, obstacle or not
+            self.d2_m[s] = nearest[s]
+            self.t2_ns[s] = t_ns
+        self.last_data_ns = t_ns
+        self.messages += 1
+
+    def add_obstacle_distance_3d(self, msg, t_ns: int) -> None:
+        """One point (body FRD metres); points sharing time_boot_ms form one scan."""
+        if int(msg.frame) != 12:
+            return  # ArduPilot accepts BODY_FRD only for this message
+        x, y, z = float(msg.x), float(msg.y), float(msg.z)
+        if not all(math.isfinite(c) for c in (x, y, z)):
+            return
+        if self._group_boot_ms != int(msg.time_boot_ms):
+            self._group_boot_ms = int(msg.time_boot_ms)
+            self.d3_m[:] = np.inf
+        self.t3_ns[:] = t_ns
+        self.last_data_ns = t_ns
+        self.messages += 1
+        rng = math.sqrt(x * x + y * y + z * z)
+        if rng < float(msg.min_distance) or rng > float(msg.max_distance):
+            return
+        horiz = math.hypot(x, y)
+        if horiz < 1e-6 or abs(z) > horiz:
+            return  # more than 45 deg above or below: not in the horizontal boundary
+        s = sector_of(math.degrees(math.atan2(y, x)))
+        self.d3_m[s] = min(self.d3_m[s], horiz)
+
+    def has_data(self) -> bool:
+        return self.messages > 0
+
+    def current(self, t_ns: int) -> np.ndarray:
+        """Nearest distance per body sector now (inf = nothing known)."""
+        d2 = np.where((t_ns - self.t2_ns) <= STALE_NS, self.d2_m, np.inf)
+        d3 = np.where((t_ns - self.t3_ns) <= STALE_NS, self.d3_m, np.inf)
+        return np.minimum(d2, d3)
+
+    def limit_velocity(self, v_sp_ned: np.ndarray, yaw_rad: float, t_ns: int,
+                       params: ArduAvoidParams) -> np.ndarray:
+        v = np.array(v_sp_ned, dtype=np.float64)
+        d = self.current(t_ns)
+        v_xy = v[:2].copy()
+        backup = np.zeros(2)
+        for s in np.flatnonzero(np.isfinite(d)):
+            ang = yaw_rad + math.radians(s * SECTOR_DEG)
+            u = np.array([math.cos(ang), math.sin(ang)])
+            room = float(d[s]) - params.margin_m
+            toward = float(v_xy @ u)
+            allowed = 0.0
+            if room > 0:
+                allowed = min(params.kp * room, math.sqrt(2.0 * params.accel_m_s2 * room))
+            if toward > allowed:
+                if params.slide:
+                    v_xy -= (toward - allowed) * u
+                else:
+                    v_xy *= allowed / toward
+            if room < 0:
+                backup -= u * min(params.backup_speed_m_s, params.kp * -room)
+        v[:2] = v_xy + backup
+        return v

@@ -1,0 +1,615 @@
+"""Lockstep tests of the simulated autopilot: pymavlink-encoded messages in, packed MAVLink 2
+packets out, injected time, no sockets (except the one server smoke test at the end)."""
+
+from __future__ import annotations
+
+import math
+import os
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as m2
+
+from companion.autopilot_modes import (
+    MAV_AUTOPILOT_ARDUPILOTMEGA,
+    MAV_AUTOPILOT_PX4,
+    MAV_MODE_FLAG_SAFETY_ARMED,
+    autopilot_name,
+    do_set_mode_params,
+    mode_name,
+)
+from sitl.autopilot import SimAutopilot
+from sitl.autopilot_mission import GeoOrigin
+from sitl.scenario import get_scenario
+
+NS = 1_000_000_000
+VEL_ONLY = 0x0DC7
+VEL_YAW_RATE = 0x05C7
+
+
+class Lockstep:
+    """Drives a SimAutopilot like a companion would, collecting the decoded replies."""
+
+    def __init__(self, **kw) -> None:
+        self.ap = SimAutopilot(**kw)
+        self.gcs = m2.MAVLink(None, srcSystem=kw.pop("gcs_sysid", 255), srcComponent=190)
+        self.rx = m2.MAVLink(None)
+        self.t_ns = 0
+        self.log: list = []
+        self.on_tick = None
+
+    def send(self, msg) -> None:
+        self.ap.handle(msg, self.t_ns)
+
+    def run(self, seconds: float, dt_s: float = 0.02) -> list:
+        got = []
+        for _ in range(int(round(seconds / dt_s))):
+            self.t_ns += int(round(dt_s * NS))
+            if self.on_tick is not None:
+                self.on_tick(self)
+            for pkt in self.ap.step(self.t_ns):
+                assert pkt[0] == 0xFD  # MAVLink 2 framing
+                got += self.rx.parse_buffer(pkt) or []
+        self.log += got
+        return got
+
+    def cmd(self, command: int, *params: float) -> int:
+        p = list(params) + [0.0] * (7 - len(params))
+        self.send(self.gcs.command_long_encode(1, 1, command, 0, *p))
+        acks = [m for m in self.run(0.02) if m.get_type() == "COMMAND_ACK" and m.command == command]
+        assert acks, f"no COMMAND_ACK for {command}"
+        return acks[-1].result
+
+    def set_mode(self, name: str) -> int:
+        return self.cmd(176, *do_set_mode_params(self.ap.flavour, name))
+
+    def arm(self) -> int:
+        return self.cmd(400, 1.0)
+
+    def velocity(self, v_ned, frame: int = 1, mask: int = VEL_ONLY, yaw_rate: float = 0.0) -> None:
+        self.send(self.gcs.set_position_target_local_ned_encode(
+            0, 1, 1, frame, mask, 0, 0, 0, *v_ned, 0, 0, 0, 0, yaw_rate))
+
+    def upload(self, items: list[tuple[int, float, float, float]], frame: int = 6) -> list:
+        """items: (command, lat, lon, alt); returns the messages of the exchange."""
+        self.send(self.gcs.mission_count_encode(1, 1, len(items), 0))
+        seen = []
+        for _ in range(len(items) + 2):
+            got = self.run(0.02)
+            seen += [m for m in got if m.get_type() in ("MISSION_REQUEST_INT", "MISSION_ACK")]
+            reqs = [m for m in got if m.get_type() == "MISSION_REQUEST_INT"]
+            if not reqs:
+                break
+            seq = reqs[-1].seq
+            cmd, lat, lon, alt = items[seq]
+            self.send(self.gcs.mission_item_int_encode(
+                1, 1, seq, frame if cmd != 178 else 2, cmd, 0, 1, 0, 2.0 if cmd == 178 else 0, 0,
+                math.nan, int(round(lat * 1e7)), int(round(lon * 1e7)), alt, 0))
+        return seen
+
+    def heartbeats(self) -> list:
+        return [m for m in self.log if m.get_type() == "HEARTBEAT"]
+
+    def p(self) -> np.ndarray:
+        return self.ap.vehicle.p_ned_m.copy()
+
+
+def geo(n: float, e: float) -> tuple[float, float]:
+    lat, lon, _ = GeoOrigin().global_from_ned(np.array([n, e, 0.0]))
+    return lat, lon
+
+
+def takeoff_px4(h: Lockstep, alt: float = 5.0) -> None:
+    assert h.arm() == 0
+    assert h.cmd(22, 0, 0, 0, math.nan, 0, 0, 488.0 + alt) == 0
+    h.run(8.0)
+
+
+def takeoff_ap(h: Lockstep, alt: float = 5.0) -> None:
+    assert h.set_mode("GUIDED") == 0
+    assert h.arm() == 0
+    assert h.cmd(22, 0, 0, 0, 0, 0, 0, alt) == 0
+    h.run(8.0)
+
+
+# ---------------------------------------------------------------- identity and telemetry
+@pytest.mark.parametrize("flavour,autopilot,mode", [("px4", MAV_AUTOPILOT_PX4, "AUTO.LOITER"),
+                                                    ("ardupilot", MAV_AUTOPILOT_ARDUPILOTMEGA, "STABILIZE")])
+def test_heartbeat_identifies_autopilot_and_mode(flavour, autopilot, mode):
+    h = Lockstep(flavour=flavour)
+    h.run(1.1)
+    hb = h.heartbeats()[-1]
+    assert hb.autopilot == autopilot and autopilot_name(hb.autopilot) == flavour
+    assert mode_name(flavour, hb.custom_mode) == mode
+    assert not hb.base_mode & MAV_MODE_FLAG_SAFETY_ARMED
+
+
+def test_telemetry_rates_follow_the_table_and_set_message_interval():
+    h = Lockstep(flavour="px4")
+    h.run(0.5, dt_s=0.005)
+    got = h.run(2.0, dt_s=0.005)
+    count = {k: sum(m.get_type() == k for m in got) for k in
+             ("HEARTBEAT", "ATTITUDE", "LOCAL_POSITION_NED", "ODOMETRY", "GLOBAL_POSITION_INT")}
+    assert count == {"HEARTBEAT": 2, "ATTITUDE": 100, "LOCAL_POSITION_NED": 60, "ODOMETRY": 60,
+                     "GLOBAL_POSITION_INT": 20}
+    assert h.cmd(511, 32, 100_000) == 0  # LOCAL_POSITION_NED at 10 Hz
+    got = h.run(2.0, dt_s=0.005)
+    assert sum(m.get_type() == "LOCAL_POSITION_NED" for m in got) == 20
+    assert h.cmd(511, 30, -1) == 0  # ATTITUDE off
+    assert not [m for m in h.run(1.0) if m.get_type() == "ATTITUDE"]
+
+
+def test_time_boot_ms_comes_from_injected_time():
+    h = Lockstep(flavour="px4", boot_t_ns=5 * NS)
+    h.t_ns = 5 * NS
+    got = h.run(1.0)
+    att = [m for m in got if m.get_type() == "ATTITUDE"]
+    assert att[-1].time_boot_ms == 1000
+
+
+def test_home_position_on_request_and_after_arming():
+    h = Lockstep(flavour="px4")
+    h.run(0.5)
+    assert not [m for m in h.log if m.get_type() == "HOME_POSITION"]
+    assert h.cmd(512, 242) == 0
+    home = [m for m in h.log if m.get_type() == "HOME_POSITION"][-1]
+    assert home.latitude == 473977420 and home.longitude == 85455940
+    n = len(h.log)
+    h.arm()
+    assert {"HOME_POSITION", "GPS_GLOBAL_ORIGIN"} <= {m.get_type() for m in h.log[n:]}
+
+
+def test_unknown_command_is_acked_unsupported():
+    h = Lockstep(flavour="px4")
+    assert h.cmd(31000) == 3
+
+
+# ---------------------------------------------------------------- arming and takeoff
+def test_px4_arm_and_takeoff_reaches_altitude_then_holds():
+    h = Lockstep(flavour="px4")
+    takeoff_px4(h, 5.0)
+    assert h.ap.armed and h.ap.mode == "AUTO.LOITER"
+    assert abs(h.p()[2] + 5.0) < 0.2
+    hb = h.heartbeats()[-1]
+    assert hb.base_mode & MAV_MODE_FLAG_SAFETY_ARMED
+    assert mode_name("px4", hb.custom_mode) == "AUTO.LOITER"
+    ext = [m for m in h.log if m.get_type() == "EXTENDED_SYS_STATE"][-1]
+    assert ext.landed_state == 2  # in air
+
+
+def test_heartbeat_is_sent_at_once_on_mode_change():
+    h = Lockstep(flavour="px4")
+    h.run(1.05)
+    n = len(h.heartbeats())
+    h.cmd(22, 0, 0, 0, math.nan, 0, 0, 493.0)
+    assert len(h.heartbeats()) == n + 1
+    assert mode_name("px4", h.heartbeats()[-1].custom_mode) == "AUTO.TAKEOFF"
+
+
+def test_ardupilot_takeoff_needs_guided_and_armed():
+    h = Lockstep(flavour="ardupilot")
+    assert h.cmd(22, 0, 0, 0, 0, 0, 0, 5.0) == 4  # FAILED: not armed in GUIDED
+    assert h.arm() == 4  # STABILIZE has no RC in the simulator
+    takeoff_ap(h, 5.0)
+    assert h.ap.mode == "GUIDED" and abs(h.p()[2] + 5.0) < 0.2
+
+
+def test_ardupilot_refuses_arming_in_auto():
+    h = Lockstep(flavour="ardupilot")
+    lat, lon = geo(10, 0)
+    h.upload([(16, 0, 0, 0), (22, 0, 0, 5), (16, lat, lon, 5)])
+    assert h.set_mode("AUTO") == 0
+    assert h.arm() == 4
+
+
+def test_auto_disarm_when_left_on_the_ground():
+    h = Lockstep(flavour="px4")
+    h.arm()
+    h.run(9.5)
+    assert h.ap.armed
+    h.run(1.0)
+    assert not h.ap.armed
+
+
+def test_disarm_in_flight_is_denied_unless_forced():
+    h = Lockstep(flavour="px4")
+    takeoff_px4(h)
+    assert h.cmd(400, 0.0) == 2
+    assert h.ap.armed
+    assert h.cmd(400, 0.0, 21196) == 0
+    h.run(3.0)
+    assert h.ap.vehicle.on_ground
+
+
+# ---------------------------------------------------------------- missions
+def test_px4_mission_upload_protocol_and_flight():
+    h = Lockstep(flavour="px4", cruise_speed_m_s=3.0)
+    wps = [(22, 0, 0, 5.0), (16, *geo(15, 0), 5.0), (16, *geo(15, 10), 6.0)]
+    seen = h.upload(wps)
+    assert [m.seq for m in seen if m.get_type() == "MISSION_REQUEST_INT"] == [0, 1, 2]
+    assert seen[-1].get_type() == "MISSION_ACK" and seen[-1].type == 0
+    assert h.set_mode("AUTO.MISSION") == 0
+    assert h.ap.truth.mission_start_t_ns is None  # not armed yet: scenario time has not begun
+    t_arm = h.t_ns
+    assert h.arm() == 0
+    assert h.ap.truth.mission_start_t_ns == t_arm
+    h.run(40.0)
+    reached = [m.seq for m in h.log if m.get_type() == "MISSION_ITEM_REACHED"]
+    assert reached == [0, 1, 2]
+    assert h.ap.mode == "AUTO.LOITER"  # PX4 flavour holds when the mission ends
+    assert np.linalg.norm(h.p() - [15, 10, -6]) < 0.5
+    assert h.ap.truth.mission_finished
+    cur = [m for m in h.log if m.get_type() == "MISSION_CURRENT"][-1]
+    assert cur.mission_state == 5
+
+
+def test_mission_download_returns_what_was_uploaded():
+    h = Lockstep(flavour="px4")
+    lat, lon = geo(20, 5)
+    h.upload([(22, 0, 0, 5.0), (16, lat, lon, 7.0)])
+    h.send(h.gcs.mission_request_list_encode(1, 1, 0))
+    cnt = [m for m in h.run(0.02) if m.get_type() == "MISSION_COUNT"]
+    assert cnt[-1].count == 2
+    h.send(h.gcs.mission_request_int_encode(1, 1, 1, 0))
+    item = [m for m in h.run(0.02) if m.get_type() == "MISSION_ITEM_INT"][-1]
+    assert item.command == 16 and item.x == int(round(lat * 1e7)) and item.z == 7.0
+
+
+def test_mission_upload_refuses_unsupported_items():
+    h = Lockstep(flavour="px4")
+    seen = h.upload([(22, 0, 0, 5.0), (31337, 0, 0, 5.0)])
+    assert seen[-1].get_type() == "MISSION_ACK" and seen[-1].type == 3  # MAV_MISSION_UNSUPPORTED
+    h2 = Lockstep(flavour="px4")
+    seen = h2.upload([(16, *geo(5, 0), 5.0)], frame=1)  # LOCAL_NED is not accepted
+    assert seen[-1].type == 2  # MAV_MISSION_UNSUPPORTED_FRAME
+    assert h2.set_mode("AUTO.MISSION") == 1  # no valid mission
+
+
+def test_mission_upload_rerequests_a_lost_item():
+    h = Lockstep(flavour="px4")
+    h.send(h.gcs.mission_count_encode(1, 1, 2, 0))
+    got = h.run(1.2)
+    reqs = [m.seq for m in got if m.get_type() == "MISSION_REQUEST_INT"]
+    assert reqs[:3] == [0, 0, 0]
+
+
+def test_ardupilot_mission_skips_home_and_holds_at_last_waypoint_in_auto():
+    h = Lockstep(flavour="ardupilot", cruise_speed_m_s=3.0)
+    h.upload([(16, 47.0, 8.0, 0.0), (22, 0, 0, 5.0), (16, *geo(12, 0), 5.0)])
+    takeoff_ap(h)
+    assert h.set_mode("AUTO") == 0
+    h.run(15.0)
+    assert h.ap.mode == "AUTO"
+    assert np.linalg.norm(h.p() - [12, 0, -5]) < 0.5
+    assert [m.seq for m in h.log if m.get_type() == "MISSION_ITEM_REACHED"] == [1, 2]
+    assert h.ap.truth.mission_finished
+
+
+def test_hand_back_to_mission_resumes_current_item():
+    h = Lockstep(flavour="px4", cruise_speed_m_s=3.0)
+    h.upload([(22, 0, 0, 5.0), (16, *geo(30, 0), 5.0)])
+    h.set_mode("AUTO.MISSION")
+    h.arm()
+    h.run(8.0)
+    assert h.ap.mode == "AUTO.MISSION"
+    assert h.set_mode("AUTO.LOITER") == 0
+    h.run(3.0)
+    n_hold = h.p()[0]
+    h.run(2.0)
+    assert abs(h.p()[0] - n_hold) < 0.3
+    assert h.set_mode("AUTO.MISSION") == 0
+    h.run(15.0)
+    assert np.linalg.norm(h.p() - [30, 0, -5]) < 0.5
+
+
+# ---------------------------------------------------------------- offboard / guided
+def test_px4_offboard_denied_without_setpoint_stream_then_accepted():
+    h = Lockstep(flavour="px4")
+    takeoff_px4(h)
+    assert h.set_mode("OFFBOARD") == 1  # TEMPORARILY_REJECTED
+    assert h.ap.mode == "AUTO.LOITER" and h.ap.truth.offboard_rejections == 1
+    h.on_tick = lambda s: s.velocity((1.0, 0.0, 0.0)) if s.t_ns % (NS // 10) == 0 else None
+    h.run(1.5)
+    assert h.set_mode("OFFBOARD") == 0
+    h.run(5.0)
+    assert h.ap.mode == "OFFBOARD"
+    assert abs(h.ap.vehicle.v_ned_m_s[0] - 1.0) < 0.05
+
+
+def test_px4_offboard_falls_back_after_one_second_without_setpoints():
+    h = Lockstep(flavour="px4")
+    takeoff_px4(h)
+    h.on_tick = lambda s: s.velocity((2.0, 0.0, 0.0)) if s.t_ns % (NS // 10) == 0 else None
+    h.run(1.5)
+    assert h.set_mode("OFFBOARD") == 0
+    h.run(2.0)
+    h.on_tick = None
+    h.run(0.9)
+    assert h.ap.mode == "OFFBOARD"
+    h.run(0.3)
+    assert h.ap.mode == "AUTO.LOITER"
+    assert mode_name("px4", h.heartbeats()[-1].custom_mode) == "AUTO.LOITER"
+    h.run(4.0)
+    assert np.linalg.norm(h.ap.vehicle.v_ned_m_s) < 0.1  # holds
+
+
+def test_px4_offboard_body_frame_and_yaw_hold():
+    h = Lockstep(flavour="px4")
+    takeoff_px4(h)
+    h.on_tick = lambda s: s.velocity((0.0, 0.0, 0.0), mask=VEL_YAW_RATE, yaw_rate=0.5) \
+        if s.t_ns % (NS // 10) == 0 else None
+    h.run(1.5)
+    h.set_mode("OFFBOARD")
+    h.run(math.pi / 2 / 0.5)
+    h.on_tick = lambda s: s.velocity((1.5, 0.0, 0.0), frame=8) if s.t_ns % (NS // 10) == 0 else None
+    h.run(0.2)
+    yaw = h.ap.vehicle.yaw_rad
+    assert abs(yaw - math.pi / 2) < 0.15
+    h.run(4.0)
+    v = h.ap.vehicle.v_ned_m_s
+    assert abs(v[0]) < 0.15 and abs(v[1] - 1.5) < 0.1  # body forward = east
+    assert abs(h.ap.vehicle.yaw_rad - yaw) < 0.02  # yaw ignored: PX4 holds it
+
+
+def test_ardupilot_guided_velocity_times_out_after_three_seconds_and_yaws_to_travel():
+    h = Lockstep(flavour="ardupilot")
+    takeoff_ap(h)
+    h.velocity((0.0, 1.0, 0.0))
+    h.run(2.8)
+    assert abs(h.ap.vehicle.v_ned_m_s[1] - 1.0) < 0.05
+    assert abs(h.ap.vehicle.yaw_rad - math.pi / 2) < 0.1  # nose to the direction of travel
+    h.run(3.0)
+    assert np.linalg.norm(h.ap.vehicle.v_ned_m_s) < 0.05 and h.ap.mode == "GUIDED"
+    assert h.ap.truth.setpoint_timeouts == 1
+
+
+def test_ardupilot_ignores_guided_velocity_on_the_ground():
+    h = Lockstep(flavour="ardupilot")
+    h.set_mode("GUIDED")
+    h.arm()
+    h.velocity((1.0, 0.0, -1.0))
+    h.run(1.0)
+    assert h.ap.vehicle.on_ground
+
+
+def test_velocity_and_acceleration_limits_in_offboard():
+    h = Lockstep(flavour="px4")
+    takeoff_px4(h)
+    h.on_tick = lambda s: s.velocity((30.0, 0.0, -9.0)) if s.t_ns % (NS // 10) == 0 else None
+    h.run(1.5)
+    h.set_mode("OFFBOARD")
+    got = h.run(6.0, dt_s=0.01)
+    lp = [m for m in got if m.get_type() == "LOCAL_POSITION_NED"]
+    v = np.array([[m.vx, m.vy, m.vz] for m in lp])
+    t = np.array([m.time_boot_ms for m in lp]) / 1e3
+    lim = h.ap.vehicle.limits
+    assert np.max(np.hypot(v[:, 0], v[:, 1])) <= lim.max_speed_h_m_s + 1e-3
+    assert np.min(v[:, 2]) >= -lim.max_climb_m_s - 1e-3
+    a = np.diff(v, axis=0) / np.diff(t)[:, None]
+    assert np.max(np.hypot(a[:, 0], a[:, 1])) <= lim.max_accel_h_m_s2 * 1.05
+    assert np.max(np.hypot(v[:, 0], v[:, 1])) > lim.max_speed_h_m_s - 0.1
+
+
+# ---------------------------------------------------------------- collision prevention
+def wall_scan(h: Lockstep, wall_n: float, max_cm: int = 2000) -> None:
+    """OBSTACLE_DISTANCE of a wall across the north axis, as a forward 90 deg sensor sees it."""
+    d = []
+    gap = wall_n - h.p()[0]
+    yaw = h.ap.vehicle.yaw_rad
+    for i in range(72):
+        ang = math.radians(-45 + i * 1.25) + yaw if i < 72 else 0
+        c = math.cos(ang)
+        r_cm = int(gap / c * 100) if c > 0.05 else max_cm + 1
+        d.append(min(r_cm, max_cm + 1) if r_cm >= 0 else 0)
+    h.send(h.gcs.obstacle_distance_encode(0, 0, d, 0, 20, max_cm, 1.25, -45.0, 12))
+
+
+def fly_at_wall(flavour: str, cp_dist: float, **kw) -> Lockstep:
+    h = Lockstep(flavour=flavour, cp_dist_m=cp_dist, **kw)
+    wall_n = 12.0
+
+    def tick(s: Lockstep) -> None:
+        if s.t_ns % (NS // 10) == 0:
+            wall_scan(s, wall_n)
+            if s.ap.mode in ("OFFBOARD", "GUIDED") or s.ap.mode == "AUTO.LOITER":
+                s.velocity((2.0, 0.0, 0.0))
+
+    h.on_tick = tick
+    return h
+
+
+def test_px4_collision_prevention_stops_cp_dist_short_in_offboard():
+    h = fly_at_wall("px4", 3.0)
+    takeoff_px4(h)
+    assert h.set_mode("OFFBOARD") == 0
+    got = h.run(20.0)
+    gap = 12.0 - h.p()[0]
+    assert 2.7 <= gap <= 3.2, gap
+    assert np.linalg.norm(h.ap.vehicle.v_ned_m_s) < 0.1
+    echo = [m for m in got if m.get_type() == "OBSTACLE_DISTANCE"]
+    assert 180 <= len(echo) <= 220  # ~10 Hz fused-map echo
+    assert echo[-1].distances[0] < 500  # the wall, straight north
+
+
+def test_px4_collision_prevention_in_posctl_only_when_real_modes():
+    h = fly_at_wall("px4", 3.0, cp_in_all_modes=False)
+    takeoff_px4(h)
+    h.set_mode("OFFBOARD")
+    h.run(6.0)
+    assert h.p()[0] > 9.5  # OFFBOARD is not limited by the real PX4
+    h2 = fly_at_wall("px4", 3.0, cp_in_all_modes=False)
+    takeoff_px4(h2)
+    h2.set_mode("POSCTL")
+    base = h2.on_tick
+
+    def sticks(s: Lockstep) -> None:
+        base(s)
+        if s.t_ns % (NS // 10) == 0:
+            s.send(s.gcs.manual_control_encode(1, 300, 0, 500, 0, 0))
+
+    h2.on_tick = sticks
+    h2.run(20.0)
+    assert 2.7 <= 12.0 - h2.p()[0] <= 3.2
+
+
+def test_px4_collision_prevention_will_not_fly_into_unknown():
+    h = Lockstep(flavour="px4", cp_dist_m=3.0)
+    takeoff_px4(h)
+    h.on_tick = lambda s: s.velocity((2.0, 0.0, 0.0)) if s.t_ns % (NS // 10) == 0 else None
+    h.run(1.5)
+    h.set_mode("OFFBOARD")
+    h.run(3.0)
+    assert abs(h.p()[0]) < 0.1  # no map: no motion towards it (CP_GO_NO_DATA = 0)
+
+
+def test_ardupilot_avoidance_needs_data_to_arm_and_stops_margin_short():
+    h = fly_at_wall("ardupilot", 2.0)
+    h.on_tick = None
+    h.set_mode("GUIDED")
+    assert h.arm() == 4
+    assert any(b"PRX1" in bytes(m.text, "ascii") if isinstance(m.text, str) else b"PRX1" in m.text
+               for m in h.log if m.get_type() == "STATUSTEXT")
+    h2 = fly_at_wall("ardupilot", 2.0)
+    h2.run(0.2)
+    takeoff_ap(h2)
+    h2.run(20.0)
+    gap = 12.0 - h2.p()[0]
+    assert 1.8 <= gap <= 2.4, gap
+
+
+def test_ardupilot_obstacle_distance_3d_point():
+    h = Lockstep(flavour="ardupilot", cp_dist_m=2.0)
+
+    def tick(s: Lockstep) -> None:
+        if s.t_ns % (NS // 10) == 0:
+            gap = 10.0 - s.p()[0]
+            s.send(s.gcs.obstacle_distance_3d_encode(s.t_ns // 1_000_000, 0, 12, 0, gap, 0.0, 0.0, 0.2, 30.0))
+            if s.ap.mode == "GUIDED" and not s.ap.vehicle.on_ground:
+                s.velocity((1.5, 0.0, 0.0))
+
+    h.on_tick = tick
+    h.run(0.2)
+    takeoff_ap(h)
+    h.run(20.0)
+    assert 1.7 <= 10.0 - h.p()[0] <= 2.4
+
+
+# ---------------------------------------------------------------- robustness and truth
+def test_garbled_bytes_are_survived_and_counted():
+    h = Lockstep(flavour="px4")
+    rng = np.random.default_rng(3)
+    good = h.gcs.command_long_encode(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0).pack(h.gcs)
+    broken = bytearray(good)
+    broken[12] ^= 0xFF  # CRC failure
+    for chunk in (rng.integers(0, 256, 500, dtype=np.uint8).tobytes(), bytes(broken),
+                  b"\xfd\x09\x00", bytes(300)):
+        h.ap.feed(chunk, h.t_ns)
+    h.ap.feed(bytes(64), h.t_ns)  # flush a half header left over
+    assert h.ap.feed(good, h.t_ns) >= 1
+    h.run(0.05)
+    assert h.ap.armed
+    assert h.ap.rx_bad_packets > 0
+
+
+def test_bad_setpoint_values_are_rejected_not_crashing():
+    h = Lockstep(flavour="px4")
+    h.velocity((math.nan, 0.0, 0.0))
+    h.send(h.gcs.set_position_target_local_ned_encode(0, 1, 1, 3, VEL_ONLY, 0, 0, 0, 1, 0, 0, 0, 0, 0, 0, 0))
+    h.run(0.1)
+    assert h.ap.rx_rejected == 2
+
+
+def test_set_mode_message_changes_mode():
+    h = Lockstep(flavour="ardupilot")
+    h.send(h.gcs.set_mode_encode(1, 1, 4))
+    got = h.run(0.05)
+    assert h.ap.mode == "GUIDED"
+    assert [m.result for m in got if m.get_type() == "COMMAND_ACK" and m.command == 11] == [0]
+
+
+def test_truth_tracks_separation_from_scenario_intruder():
+    sc = get_scenario("head-on", seed=1)
+    h = Lockstep(flavour="px4", scenario=sc)
+    alt = sc.takeoff_alt_m
+    n, e, d = sc.mission_ned_m[0]
+    h.upload([(22, 0, 0, alt), (16, *geo(n, e), -d)])
+    h.set_mode("AUTO.MISSION")
+    h.arm()
+    start = h.ap.truth.mission_start_t_ns
+    assert start is not None
+    h.run(25.0, dt_s=0.05)
+    s = h.ap.truth_summary()
+    assert s["mission_started"] and s["min_separation_m"] < 3.0
+    tr = h.ap.truth
+    # recheck the minimum from the 10 Hz trajectories
+    host = np.array([p[1:] for p in tr.host])
+    intr = np.array([p[1][0] for p in tr.intruders])
+    t = np.array([p[0] for p in tr.host])
+    sep = np.linalg.norm(host - intr, axis=1)[t >= start]
+    assert abs(sep.min() - s["min_separation_m"]) < 0.3
+    assert abs(len(tr.host) - 10 * h.t_ns / NS) <= 2  # ~10 Hz trajectory
+
+
+# ---------------------------------------------------------------- the server process
+def _free_port(kind: int) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+def test_server_process_sends_heartbeats_and_stops_cleanly(flavour, tmp_path):
+    os.environ["MAVLINK20"] = "1"
+    from pymavlink import mavutil
+
+    truth = tmp_path / "truth.json"
+    if flavour == "px4":
+        port = _free_port(socket.SOCK_DGRAM)
+        url, client = f"udpout:127.0.0.1:{port}", f"udpin:127.0.0.1:{port}"
+    else:
+        port = _free_port(socket.SOCK_STREAM)
+        url, client = f"tcpin:127.0.0.1:{port}", f"tcp:127.0.0.1:{port}"
+    conn = mavutil.mavlink_connection(client, source_system=255, source_component=190) \
+        if flavour == "px4" else None
+    proc = subprocess.Popen([sys.executable, "-m", "sitl.autopilot_server", "--flavour", flavour,
+                             "--url", url, "--truth-log", str(truth), "--rate-hz", "100"],
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        if conn is None:
+            deadline = time.monotonic() + 10
+            while True:
+                try:
+                    conn = mavutil.mavlink_connection(client, source_system=255, source_component=190,
+                                                      autoreconnect=False)
+                    break
+                except OSError:
+                    if time.monotonic() > deadline:
+                        raise
+                    time.sleep(0.1)
+        hb = conn.recv_match(type="HEARTBEAT", blocking=True, timeout=10)
+        assert hb is not None and autopilot_name(hb.autopilot) == flavour
+        # garbage, then zeros to flush a half header it may leave (parsers keep state across
+        # datagrams, on PX4 and ArduPilot too)
+        conn.write(b"\x00garbage\xfd\x05" * 20 + bytes(64))
+        ack = None
+        for _ in range(3):  # clients retry commands; so does this one
+            conn.mav.command_long_send(1, 1, 512, 0, 242, 0, 0, 0, 0, 0, 0)
+            ack = conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=2)
+            if ack is not None:
+                break
+        assert ack is not None and ack.command == 512 and ack.result == 0
+        assert conn.recv_match(type="HEARTBEAT", blocking=True, timeout=3) is not None
+    finally:
+        proc.terminate()
+        _, err = proc.communicate(timeout=10)
+        if conn is not None:
+            conn.close()
+    assert proc.returncode == 0, err
+    import json
+
+    data = json.loads(truth.read_text())
+    assert data["summary"]["flavour"] == flavour and data["summary"]["rx_bad_packets"] > 0
