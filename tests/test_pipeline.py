@@ -1,46 +1,61 @@
-"""Setpoints in flight between decision and acting time."""
+import threading
+import time
 
-import numpy as np
-import pytest
-
-from avoidance.pipeline import SetpointPipeline
-
-MS = 1_000_000
+from companion.pipeline import LatencyStats, LatestSlot, RateLimiter, StageThread
 
 
-def test_setpoint_in_force_after_latency():
-    pl = SetpointPipeline(250 * MS)
-    default = np.array([4.0, 0, 0])
-    pl.record(0, np.array([0, 1.0, 0]))
-    pl.record(100 * MS, np.array([0, 2.0, 0]))
-    np.testing.assert_allclose(pl.in_force(200 * MS, default), default)
-    np.testing.assert_allclose(pl.in_force(250 * MS, default), [0, 1, 0])
-    np.testing.assert_allclose(pl.in_force(400 * MS, default), [0, 2, 0])
+def test_latest_slot_keeps_only_newest_and_counts_drops():
+    slot: LatestSlot[int] = LatestSlot("x")
+    slot.put(1)
+    slot.put(2)
+    slot.put(3)
+    assert slot.get(timeout_s=0.1) == 3
+    assert slot.dropped == 2
+    assert slot.get(timeout_s=0.01) is None  # nothing newer than the last read
+    assert slot.peek() == 3
 
 
-def test_host_follows_pipeline_piecewise():
-    # Hovering; a 1 m/s east setpoint issued at t=0 acts from 0.25 s; large accel = instant.
-    pl = SetpointPipeline(250 * MS)
-    pl.record(0, np.array([0, 1.0, 0]))
-    p, v = pl.host_at(np.zeros(3), np.zeros(3), 0, 1000 * MS, 1e6, np.zeros(3))
-    np.testing.assert_allclose(v, [0, 1, 0])
-    assert p[1] == pytest.approx(0.75, abs=1e-5)
+def test_latest_slot_get_wakes_on_put_from_another_thread():
+    slot: LatestSlot[str] = LatestSlot("x")
+    threading.Timer(0.05, slot.put, args=("hello",)).start()
+    t0 = time.monotonic()
+    assert slot.get(timeout_s=2.0) == "hello"
+    assert time.monotonic() - t0 < 1.0
 
 
-def test_empty_pipeline_follows_default():
-    pl = SetpointPipeline(250 * MS)
-    p, v = pl.host_at(np.zeros(3), np.zeros(3), 0, 1000 * MS, 3.0, np.array([3.0, 0, 0]))
-    np.testing.assert_allclose(v, [3, 0, 0])
-    np.testing.assert_allclose(p, [1.5, 0, 0])
+def test_latest_slot_close_releases_waiters():
+    slot: LatestSlot[int] = LatestSlot("x")
+    threading.Timer(0.05, slot.close).start()
+    assert slot.get(timeout_s=2.0) is None
 
 
-def test_old_entries_pruned_and_backwards_time_clears():
-    pl = SetpointPipeline(250 * MS)
-    for k in range(10):
-        pl.record(k * 100 * MS, np.array([k, 0.0, 0]))
-    pl.host_at(np.zeros(3), np.zeros(3), 900 * MS, 1000 * MS, 3.0, np.zeros(3))
-    assert len(pl) <= 4
-    pl.record(0, np.zeros(3))
-    assert len(pl) == 1
-    with pytest.raises(ValueError):
-        SetpointPipeline(-1)
+def test_stage_thread_survives_exceptions_and_records_durations():
+    stop = threading.Event()
+    stats = LatencyStats()
+    calls = {"n": 0}
+
+    def step():
+        calls["n"] += 1
+        if calls["n"] % 2:
+            raise ValueError("bad input")
+        time.sleep(0.001)
+        if calls["n"] >= 10:
+            stop.set()
+        return True
+
+    th = StageThread("s", step, stop, stats)
+    th.start()
+    th.join(timeout=5)
+    assert not th.is_alive()
+    assert th.errors == 5
+    s = stats.summary()["s"]
+    assert s["n"] == 5 and s["p50"] >= 1.0
+
+
+def test_rate_limiter_paces_calls():
+    stop = threading.Event()
+    rl = RateLimiter(100.0, stop)
+    t0 = time.monotonic()
+    for _ in range(10):
+        rl.wait()
+    assert 0.07 < time.monotonic() - t0 < 0.5
