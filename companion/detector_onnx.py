@@ -1,0 +1,109 @@
+"""The trained depth-map drone detector: an onnxruntime session around the shipped model.
+
+Assumes a model exported by models.train: one input (1 x C x H x W float32, H and W free),
+outputs ``heat`` (1 x 1 x H/s x W/s, already a probability) and ``reg`` (1 x 4 x H/s x W/s),
+and metadata naming the input encoding and the output stride (see models.encoding). The
+depth map is reduced by an integer factor chosen from the camera's focal length, so the model
+sees drones at the scale it was trained at on any camera; boxes come back in the frame's own
+pixels. No state between frames, no clock, no I/O after construction.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from companion.detector import non_max_suppression, validate_frame
+from companion.types import DepthFrame, Detection
+from models import encoding as enc
+
+log = logging.getLogger(__name__)
+
+DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "depthnet.onnx"
+
+
+class ModelError(RuntimeError):
+    """The model file is missing, unreadable or not a detector this module understands."""
+
+
+def _session(path: Path, threads: int, providers: Sequence[str]):
+    import onnxruntime as ort
+
+    if not path.is_file():
+        raise ModelError(f"detector model not found: {path}")
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = int(threads)
+    so.inter_op_num_threads = 1
+    so.log_severity_level = 3
+    available = set(ort.get_available_providers())
+    chosen = [p for p in providers if p in available]
+    if not chosen:
+        raise ModelError(f"none of the execution providers {list(providers)} is available "
+                         f"(onnxruntime has {sorted(available)})")
+    try:
+        return ort.InferenceSession(str(path), so, providers=chosen)
+    except Exception as e:  # onnxruntime raises its own exception types for a bad file
+        raise ModelError(f"cannot load detector model {path}: {e}") from e
+
+
+class OnnxDetector:
+    """`companion.detector.Detector` backed by an ONNX model.
+
+    `confidence` is the score a box needs to be reported; `nms_iou` the overlap at which the
+    less confident of two boxes is dropped. `providers` are onnxruntime execution providers in
+    order of preference (e.g. ``("TensorrtExecutionProvider", "CUDAExecutionProvider",
+    "CPUExecutionProvider")`` on a Jetson); unavailable ones are skipped.
+    """
+
+    def __init__(self, model_path: str | Path = DEFAULT_MODEL, *, confidence: float = 0.7,
+                 nms_iou: float = 0.5, intra_op_threads: int = 2,
+                 providers: Sequence[str] = ("CPUExecutionProvider",), max_boxes: int = 50):
+        self.model_path = Path(model_path)
+        self.confidence = float(confidence)
+        self.nms_iou = float(nms_iou)
+        self.max_boxes = int(max_boxes)
+        self._sess = _session(self.model_path, intra_op_threads, providers)
+        meta = self._sess.get_modelmeta().custom_metadata_map
+        try:
+            self.encoding = meta["encoding"]
+            self.stride = int(meta["stride"])
+            self.multiple = int(meta["multiple"])
+            self.reference_fx_px = float(meta.get("reference_fx_px", enc.REFERENCE_FX_PX))
+            enc.channels(self.encoding)
+        except (KeyError, ValueError) as e:
+            raise ModelError(f"{self.model_path}: model metadata lacks or has a bad "
+                             f"encoding/stride/multiple ({e})") from e
+        inputs = self._sess.get_inputs()
+        if len(inputs) != 1 or len(self._sess.get_outputs()) != 2:
+            raise ModelError(f"{self.model_path}: expected 1 input and 2 outputs (heat, reg)")
+        self._input = inputs[0].name
+        self.metadata = dict(meta)
+
+    def pool_for(self, fx_px: float) -> int:
+        return max(1, int(round(fx_px / self.reference_fx_px)))
+
+    def raw(self, frame: DepthFrame) -> tuple[np.ndarray, np.ndarray, enc.GridSpec]:
+        """Network outputs for a frame already validated: heat (Hg x Wg), reg (4 x Hg x Wg)."""
+        pool = self.pool_for(frame.camera.fx)
+        x = enc.encode(frame.depth_m, self.encoding, pool, self.multiple)[None]
+        heat, reg = self._sess.run(None, {self._input: x})
+        grid = enc.GridSpec(pool=enc.effective_pool(self.encoding, pool), stride=self.stride)
+        return heat[0, 0], reg[0], grid
+
+    def detect_all(self, frame: DepthFrame, floor: float) -> list[Detection]:
+        """Every box at or above `floor` after NMS (for threshold sweeps); [] for a bad frame."""
+        why = validate_frame(frame)
+        if why is not None:
+            log.warning("onnx detector skipped frame %d: %s", frame.seq, why)
+            return []
+        heat, reg, grid = self.raw(frame)
+        boxes = enc.decode_heatmap(heat, reg, grid, floor, (frame.camera.width, frame.camera.height),
+                                   self.max_boxes)
+        dets = [Detection(bbox=b, confidence=c) for b, c in boxes]
+        return non_max_suppression(dets, self.nms_iou)
+
+    def detect(self, frame: DepthFrame) -> list[Detection]:
+        return self.detect_all(frame, self.confidence)

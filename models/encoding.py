@@ -1,0 +1,232 @@
+"""Depth-map input encodings and the output-grid geometry shared by training and runtime.
+
+numpy only (the runtime detector imports this module; torch must never be needed here).
+
+An *encoding* turns one full-resolution depth map (metres along the optical axis; 0, NaN,
+inf or negative = no depth) into the network's input tensor (C x H x W float32) at a reduced
+resolution. The reduction factor `pool` is chosen from the camera's focal length so that a
+drone at a given range covers about the same number of input pixels on every camera
+(`REFERENCE_FX_PX` focal length per input pixel; ZED VGA at fx 350 px -> pool 2).
+
+Encodings (compared in models/MODEL_CARD.md):
+- ``inv1``: one float channel, ``INV_SCALE_M / Z`` clipped to ``INV_CLIP``; pixels without
+  depth are marked ``INVALID_VALUE`` (below every real value). The reduction is a max-pool
+  of this value, so a near object a few pixels wide (a drone at 20 m) survives and isolated
+  stereo holes are filled by their valid neighbours.
+- ``invs2d``: the same inverse depth at full resolution, rearranged space-to-depth: each
+  2 x 2 block becomes 4 channels of one input pixel (after a max-pool by ``pool // 2`` on
+  cameras with more pixels per radian). Nothing is lost to the reduction, so edges of a box
+  2-3 pixels tall (a level quad at 20 m) stay where they are; the input is 4 channels at
+  half resolution, so it costs about what ``inv1`` costs.
+- ``u8x3``: the paper's encoding: depth linearly to 8 bits over [0, ``U8_RANGE_M``] m
+  (0 = no depth), three identical channels, reduced by area averaging like an image
+  pipeline would, then scaled to [0, 1].
+
+The *grid* maps between input pixels and the network's output cells (stride
+``GridSpec.stride`` input pixels per cell) and holds the CenterNet-style target encoding
+(`encode_targets`) and its inverse (`decode_heatmap`), so both sides agree by construction.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+REFERENCE_FX_PX = 175.0
+INV_SCALE_M = 2.0
+INV_CLIP = 4.0
+INVALID_VALUE = -0.5
+U8_RANGE_M = 20.0
+ENCODINGS = ("inv1", "invs2d", "u8x3")
+
+
+def channels(encoding: str) -> int:
+    """Number of input channels of `encoding`."""
+    if encoding == "inv1":
+        return 1
+    if encoding == "invs2d":
+        return 4
+    if encoding == "u8x3":
+        return 3
+    raise ValueError(f"unknown encoding {encoding!r}; known: {', '.join(ENCODINGS)}")
+
+
+def pool_for(fx_px: float) -> int:
+    """Integer reduction factor that brings focal length `fx_px` near `REFERENCE_FX_PX`."""
+    if not np.isfinite(fx_px) or fx_px <= 0:
+        raise ValueError(f"focal length must be positive, got {fx_px}")
+    return max(1, int(round(fx_px / REFERENCE_FX_PX)))
+
+
+def effective_pool(encoding: str, pool: int) -> int:
+    """Full-resolution pixels per input pixel: `pool`, except that ``invs2d`` always folds a
+    2 x 2 block (so it needs an even reduction; 1 becomes 2)."""
+    if encoding == "invs2d":
+        return 2 * max(1, pool // 2)
+    return pool
+
+
+def input_shape(height: int, width: int, pool: int, multiple: int) -> tuple[int, int]:
+    """Network input (H, W): the image reduced by `pool` (ceil) and padded up to `multiple`."""
+    h = -(-height // pool)
+    w = -(-width // pool)
+    return -(-h // multiple) * multiple, -(-w // multiple) * multiple
+
+
+def _valid(depth_m: np.ndarray) -> np.ndarray:
+    with np.errstate(invalid="ignore"):
+        return np.isfinite(depth_m) & (depth_m > 0)
+
+
+def _pad_to(a: np.ndarray, h: int, w: int, value: float) -> np.ndarray:
+    """Pad the last two axes at the bottom/right to (h, w) with `value`."""
+    ph, pw = h - a.shape[-2], w - a.shape[-1]
+    if ph < 0 or pw < 0:
+        raise ValueError(f"cannot pad {a.shape} down to {(h, w)}")
+    if ph == 0 and pw == 0:
+        return a
+    pads = [(0, 0)] * (a.ndim - 2) + [(0, ph), (0, pw)]
+    return np.pad(a, pads, constant_values=value)
+
+
+def inverse_depth(depth_m: np.ndarray) -> np.ndarray:
+    """``INV_SCALE_M / Z`` clipped to [0, INV_CLIP], float32; no depth -> INVALID_VALUE."""
+    d = np.asarray(depth_m, dtype=np.float32)
+    ok = _valid(d)
+    out = np.full(d.shape, INVALID_VALUE, dtype=np.float32)
+    np.divide(np.float32(INV_SCALE_M), d, out=out, where=ok)
+    np.minimum(out, np.float32(INV_CLIP), out=out)
+    return out
+
+
+def max_pool(a: np.ndarray, pool: int, fill: float) -> np.ndarray:
+    """Max over `pool` x `pool` blocks (ceil: a partial last block is padded with `fill`)."""
+    if pool == 1:
+        return a
+    h, w = a.shape
+    hp, wp = -(-h // pool) * pool, -(-w // pool) * pool
+    a = _pad_to(a, hp, wp, fill)
+    return a.reshape(hp // pool, pool, wp // pool, pool).max(axis=(1, 3))
+
+
+def encode(depth_m: np.ndarray, encoding: str, pool: int, multiple: int) -> np.ndarray:
+    """Full-resolution depth (H x W metres) -> network input (C x H' x W' float32)."""
+    d = np.asarray(depth_m)
+    if d.ndim != 2 or d.size == 0:
+        raise ValueError(f"depth must be a non-empty 2-D array, got shape {d.shape}")
+    pool = effective_pool(encoding, pool)
+    hin, win = input_shape(d.shape[0], d.shape[1], pool, multiple)
+    if encoding == "invs2d":
+        x = max_pool(inverse_depth(d), pool // 2, INVALID_VALUE)
+        x = _pad_to(x, 2 * hin, 2 * win, INVALID_VALUE)
+        return np.ascontiguousarray(x.reshape(hin, 2, win, 2).transpose(1, 3, 0, 2).reshape(4, hin, win))
+    if encoding == "inv1":
+        x = max_pool(inverse_depth(d), pool, INVALID_VALUE)
+        return _pad_to(x, hin, win, INVALID_VALUE)[None]
+    if encoding == "u8x3":
+        d = np.asarray(d, dtype=np.float32)
+        ok = _valid(d)
+        u8 = np.zeros(d.shape, dtype=np.uint8)
+        u8[ok] = np.clip(np.rint(d[ok] * (255.0 / U8_RANGE_M)), 1, 255).astype(np.uint8)
+        h, w = -(-d.shape[0] // pool), -(-d.shape[1] // pool)
+        small = u8 if pool == 1 else cv2.resize(u8, (w, h), interpolation=cv2.INTER_AREA)
+        x = _pad_to(small.astype(np.float32) * np.float32(1.0 / 255.0), hin, win, 0.0)
+        return np.repeat(x[None], 3, axis=0)
+    raise ValueError(f"unknown encoding {encoding!r}; known: {', '.join(ENCODINGS)}")
+
+
+@dataclass(frozen=True)
+class GridSpec:
+    """Output grid of a network: `stride` input pixels per cell, input reduced by `pool`.
+
+    Boxes are in full-resolution pixels (x0, y0 inclusive, x1, y1 exclusive). A box's cell
+    is the one holding its centre; the regression channels are the centre's sub-cell offset
+    (0..1) and log width/height in input pixels.
+    """
+
+    pool: int
+    stride: int
+
+    def to_grid(self, bbox: tuple[float, float, float, float]) -> tuple[float, float, float, float]:
+        """Full-res box -> (centre x, centre y) in cells and (w, h) in input pixels."""
+        x0, y0, x1, y1 = bbox
+        s = self.pool * self.stride
+        return ((x0 + x1) / 2.0 / s, (y0 + y1) / 2.0 / s,
+                (x1 - x0) / self.pool, (y1 - y0) / self.pool)
+
+
+def gaussian_sigma_cells(w_in: float, h_in: float, stride: int) -> float:
+    """Spread of a box's heat peak: about a sixth of its smaller side, at least half a cell."""
+    return max(0.5, min(w_in, h_in) / stride / 6.0)
+
+
+def encode_targets(boxes: list[tuple[float, float, float, float]], grid: GridSpec,
+                   out_hw: tuple[int, int], ignore: list[tuple[float, float, float, float]] = ()
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """CenterNet-style targets for one image.
+
+    Returns ``heat`` (Hg x Wg, 1 at each box centre cell with a Gaussian falloff), ``reg``
+    (4 x Hg x Wg: dx, dy, log w, log h), ``reg_mask`` (Hg x Wg, 1 where ``reg`` is set) and
+    ``weight`` (Hg x Wg, 0 over `ignore` boxes, which are neither positives nor negatives:
+    drones too small or too occluded to demand a detection of).
+    """
+    hg, wg = out_hw
+    heat = np.zeros((hg, wg), np.float32)
+    reg = np.zeros((4, hg, wg), np.float32)
+    reg_mask = np.zeros((hg, wg), np.float32)
+    weight = np.ones((hg, wg), np.float32)
+    ys, xs = np.mgrid[0:hg, 0:wg].astype(np.float32)
+    s = grid.pool * grid.stride
+    for b in ignore:
+        gx0, gy0 = int(np.floor(b[0] / s)), int(np.floor(b[1] / s))
+        gx1, gy1 = int(np.ceil(b[2] / s)), int(np.ceil(b[3] / s))
+        weight[max(0, gy0 - 1):max(0, gy1 + 1), max(0, gx0 - 1):max(0, gx1 + 1)] = 0.0
+    for b in boxes:
+        cx, cy, w_in, h_in = grid.to_grid(b)
+        ix, iy = int(np.floor(cx)), int(np.floor(cy))
+        if not (0 <= ix < wg and 0 <= iy < hg) or w_in <= 0 or h_in <= 0:
+            continue
+        sig = gaussian_sigma_cells(w_in, h_in, grid.stride)
+        g = np.exp(-((xs - ix) ** 2 + (ys - iy) ** 2) / (2.0 * sig * sig))
+        np.maximum(heat, g, out=heat)
+        heat[iy, ix] = 1.0
+        reg[:, iy, ix] = (cx - ix, cy - iy, np.log(w_in), np.log(h_in))
+        reg_mask[iy, ix] = 1.0
+        weight[iy, ix] = 1.0
+    return heat, reg, reg_mask, weight
+
+
+def local_peaks(heat: np.ndarray, floor: float) -> tuple[np.ndarray, np.ndarray]:
+    """(rows, cols) of cells that are the maximum of their 3x3 neighbourhood and >= floor."""
+    h = np.asarray(heat, dtype=np.float32)
+    dil = cv2.dilate(h, np.ones((3, 3), np.uint8))
+    rows, cols = np.nonzero((h >= dil) & (h >= floor))
+    return rows, cols
+
+
+def decode_heatmap(heat: np.ndarray, reg: np.ndarray, grid: GridSpec, floor: float,
+                   image_wh: tuple[int, int], max_boxes: int = 50
+                   ) -> list[tuple[tuple[int, int, int, int], float]]:
+    """Inverse of `encode_targets`: (bbox full-res px, confidence) at every heat peak >= floor.
+
+    Boxes are clipped to the image; empty ones are dropped. Highest confidence first.
+    """
+    rows, cols = local_peaks(heat, floor)
+    conf = heat[rows, cols]
+    order = np.argsort(-conf, kind="stable")[:max_boxes]
+    out = []
+    width, height = image_wh
+    s = grid.pool * grid.stride
+    for k in order:
+        r, c = rows[k], cols[k]
+        dx, dy, lw, lh = (float(v) for v in reg[:, r, c])
+        cx, cy = (c + dx) * s, (r + dy) * s
+        w, h = np.exp(np.clip(lw, -5, 8)) * grid.pool, np.exp(np.clip(lh, -5, 8)) * grid.pool
+        x0, y0 = int(round(cx - w / 2)), int(round(cy - h / 2))
+        x1, y1 = int(round(cx + w / 2)), int(round(cy + h / 2))
+        x0, y0, x1, y1 = max(0, x0), max(0, y0), min(width, x1), min(height, y1)
+        if x1 > x0 and y1 > y0:
+            out.append(((x0, y0, x1, y1), float(conf[k])))
+    return out

@@ -1,0 +1,352 @@
+"""`companion train` / `python -m models.train`: generate data, train, export the ONNX detector.
+
+One command does it all and can be stopped and rerun: the frame-sets are generated only when
+their folder has no frames yet, the checkpoint (model, optimiser, step, random state) is
+saved every `--checkpoint-every` steps and on a time limit, and a rerun with the same
+checkpoint path resumes where it stopped. The result depends on `--steps`, not on wall time,
+so a resumed run ends where an uninterrupted one would (up to float non-associativity).
+
+Needs the `train` extra (torch, onnx). Torch threads default to 2 (this project's CPU box).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from models import encoding as enc
+
+log = logging.getLogger("models.train")
+
+# Boxes smaller than this (full-res px, either side) or mostly cut by a crop are "ignore":
+# the network is neither rewarded nor punished there.
+MIN_BOX_PX = 3
+MIN_KEPT_AREA = 0.5
+
+
+@dataclass
+class Sample:
+    """One labelled frame in memory: depth as uint16 in `unit_m`, boxes in full-res px."""
+
+    depth_u16: np.ndarray
+    unit_m: float
+    boxes: list[tuple[float, float, float, float]]
+    ignore: list[tuple[float, float, float, float]]
+
+
+@dataclass
+class TrainConfig:
+    arch: str = "depthnet"
+    encoding: str = "inv1"
+    width: int = 16
+    steps: int = 3000
+    batch: int = 16
+    lr: float = 3e-3
+    weight_decay: float = 1e-4
+    seed: int = 0
+    zoom_min: float = 0.75
+    zoom_max: float = 1.5
+    holes_p: float = 0.5
+    extra: dict = field(default_factory=dict)
+
+
+def load_frameset(dir_: str | Path, limit: int | None = None) -> tuple[list[Sample], float]:
+    """All frames of a FRAMESET folder as `Sample`s, and the camera's fx."""
+    from companion.frameset import iter_frames, read_camera
+
+    camera, unit = read_camera(dir_)
+    out: list[Sample] = []
+    for f in iter_frames(dir_):
+        u16 = np.rint(np.nan_to_num(f.depth_m, nan=0.0, posinf=0.0) / unit).clip(0, 65535)
+        ign = [tuple(float(v) for v in b) for b in f.extra.get("ignore", [])]
+        out.append(Sample(u16.astype(np.uint16), unit, [tuple(map(float, d.bbox)) for d in f.drones], ign))
+        if limit is not None and len(out) >= limit:
+            break
+    if not out:
+        raise ValueError(f"{dir_}: no readable frames")
+    return out, camera.fx
+
+
+def _zoom(depth_m: np.ndarray, k: float, rng: np.random.Generator):
+    """Zoom by `k` about a random point with geometry kept consistent: a scene seen k times
+    larger is k times nearer, so depth is divided by k. Returns the depth and the box map."""
+    h, w = depth_m.shape
+    if k > 1.0:
+        cw, ch = int(round(w / k)), int(round(h / k))
+        x0, y0 = int(rng.integers(0, w - cw + 1)), int(rng.integers(0, h - ch + 1))
+        out = cv2.resize(depth_m[y0:y0 + ch, x0:x0 + cw], (w, h), interpolation=cv2.INTER_NEAREST)
+        sx, sy, ox, oy = w / cw, h / ch, -x0, -y0
+    else:
+        nw, nh = int(round(w * k)), int(round(h * k))
+        small = cv2.resize(depth_m, (nw, nh), interpolation=cv2.INTER_NEAREST)
+        out = np.zeros_like(depth_m)
+        x0, y0 = int(rng.integers(0, w - nw + 1)), int(rng.integers(0, h - nh + 1))
+        out[y0:y0 + nh, x0:x0 + nw] = small
+        sx, sy = nw / w, nh / h
+        ox, oy = x0 / sx, y0 / sy
+    out = np.where(out > 0, out / np.float32(k), np.float32(0.0)).astype(np.float32)
+
+    def move(b):
+        return ((b[0] + ox) * sx, (b[1] + oy) * sy, (b[2] + ox) * sx, (b[3] + oy) * sy)
+    return out, move
+
+
+def _clip_boxes(boxes: list, w: int, h: int) -> tuple[list, list]:
+    """Clip to the image; a box that lost more than half its area goes to the ignore list."""
+    kept, cut = [], []
+    for b in boxes:
+        cb = (max(0.0, b[0]), max(0.0, b[1]), min(float(w), b[2]), min(float(h), b[3]))
+        area = max(0.0, b[2] - b[0]) * max(0.0, b[3] - b[1])
+        carea = max(0.0, cb[2] - cb[0]) * max(0.0, cb[3] - cb[1])
+        if carea > 0:
+            (kept if carea >= MIN_KEPT_AREA * area else cut).append(cb)
+    return kept, cut
+
+
+def _holes(depth_m: np.ndarray, rng: np.random.Generator) -> None:
+    """Punch a few rectangular no-depth holes (stereo failures on textureless patches)."""
+    h, w = depth_m.shape
+    for _ in range(int(rng.integers(1, 6))):
+        hw, hh = int(rng.integers(4, max(5, w // 8))), int(rng.integers(4, max(5, h // 8)))
+        x, y = int(rng.integers(0, max(1, w - hw))), int(rng.integers(0, max(1, h - hh)))
+        depth_m[y:y + hh, x:x + hw] = 0.0
+
+
+def augment(s: Sample, cfg: TrainConfig, rng: np.random.Generator) -> tuple[np.ndarray, list, list]:
+    """Random flip, consistent zoom and holes. Returns depth (m), boxes and ignore boxes."""
+    d = s.depth_u16.astype(np.float32) * np.float32(s.unit_m)
+    boxes, ignore = list(s.boxes), list(s.ignore)
+    h, w = d.shape
+    if rng.random() < 0.5:
+        d = d[:, ::-1].copy()
+        boxes = [(w - b[2], b[1], w - b[0], b[3]) for b in boxes]
+        ignore = [(w - b[2], b[1], w - b[0], b[3]) for b in ignore]
+    cut: list = []
+    if rng.random() < 0.6:
+        k = float(np.exp(rng.uniform(np.log(cfg.zoom_min), np.log(cfg.zoom_max))))
+        d, move = _zoom(d, k, rng)
+        boxes, cut = _clip_boxes([move(b) for b in boxes], w, h)
+        ignore, _ = _clip_boxes([move(b) for b in ignore], w, h)
+    if rng.random() < cfg.holes_p:
+        _holes(d, rng)
+    small = [b for b in boxes if (b[2] - b[0]) < MIN_BOX_PX or (b[3] - b[1]) < MIN_BOX_PX]
+    boxes = [b for b in boxes if b not in small]
+    return d, boxes, ignore + cut + small
+
+
+def make_batch(samples: list[Sample], idx: np.ndarray, cfg: TrainConfig, pool: int, stride: int,
+               multiple: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """Augmented, encoded inputs and CenterNet targets for the samples at `idx`."""
+    grid = enc.GridSpec(pool=enc.effective_pool(cfg.encoding, pool), stride=stride)
+    xs, heats, regs, masks, weights = [], [], [], [], []
+    for i in idx:
+        d, boxes, ignore = augment(samples[int(i)], cfg, rng)
+        x = enc.encode(d, cfg.encoding, pool, multiple)
+        hg, wg = x.shape[1] // stride, x.shape[2] // stride
+        heat, reg, mask, weight = enc.encode_targets(boxes, grid, (hg, wg), ignore)
+        xs.append(x)
+        heats.append(heat)
+        regs.append(reg)
+        masks.append(mask)
+        weights.append(weight)
+    return {"x": np.stack(xs), "heat": np.stack(heats), "reg": np.stack(regs),
+            "reg_mask": np.stack(masks), "weight": np.stack(weights)}
+
+
+def _lr_at(step: int, cfg: TrainConfig) -> float:
+    """Linear warm-up over 3 % of the steps, then cosine decay to 2 % of the peak."""
+    warm = max(1, int(0.03 * cfg.steps))
+    if step < warm:
+        return cfg.lr * (step + 1) / warm
+    t = (step - warm) / max(1, cfg.steps - warm)
+    return cfg.lr * (0.02 + 0.98 * 0.5 * (1.0 + math.cos(math.pi * t)))
+
+
+def train(samples: list[Sample], cfg: TrainConfig, pool: int, checkpoint: Path | None,
+          checkpoint_every: int = 100, max_minutes: float | None = None,
+          progress: bool = True):
+    """Train a network on `samples`; resumes from `checkpoint` when it exists and matches.
+
+    Returns (net, finished). `finished` is False when `max_minutes` stopped it early (the
+    checkpoint then holds the state to resume from).
+    """
+    import torch
+    from tqdm import tqdm
+
+    from models.net import build, detection_loss
+
+    torch.manual_seed(cfg.seed)
+    net = build(cfg.arch, enc.channels(cfg.encoding), cfg.width)
+    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    rng = np.random.default_rng(cfg.seed)
+    step = 0
+    if checkpoint is not None and checkpoint.is_file():
+        state = torch.load(checkpoint, weights_only=False)
+        if state["config"] != asdict(cfg):
+            raise ValueError(f"{checkpoint} was made with another configuration; delete it or "
+                             f"pass another --checkpoint ({state['config']} != {asdict(cfg)})")
+        net.load_state_dict(state["net"])
+        opt.load_state_dict(state["opt"])
+        rng.bit_generator.state = state["rng"]
+        step = int(state["step"])
+        log.info("resumed from %s at step %d", checkpoint, step)
+
+    def save() -> None:
+        if checkpoint is None:
+            return
+        tmp = checkpoint.with_suffix(".tmp")
+        torch.save({"config": asdict(cfg), "net": net.state_dict(), "opt": opt.state_dict(),
+                    "rng": rng.bit_generator.state, "step": step}, tmp)
+        tmp.replace(checkpoint)
+
+    t_start = time.monotonic()
+    net.train()
+    bar = tqdm(total=cfg.steps, initial=step, disable=not progress, mininterval=5.0,
+               file=sys.stderr, desc=f"train {cfg.arch}/{cfg.encoding}")
+    finished = True
+    while step < cfg.steps:
+        idx = rng.integers(0, len(samples), cfg.batch)
+        b = make_batch(samples, idx, cfg, pool, net.stride, net.multiple, rng)
+        for g in opt.param_groups:
+            g["lr"] = _lr_at(step, cfg)
+        out = net(torch.from_numpy(b["x"]))
+        loss, parts = detection_loss(out, *(torch.from_numpy(b[k]) for k in
+                                             ("heat", "reg", "reg_mask", "weight")))
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(net.parameters(), 10.0)
+        opt.step()
+        step += 1
+        bar.update(1)
+        bar.set_postfix(loss=f"{float(loss):.3f}", **{k: f"{v:.3f}" for k, v in parts.items()})
+        if step % checkpoint_every == 0 or step == cfg.steps:
+            save()
+            log.info("step %d loss %.4f %s", step, float(loss), parts)
+        if max_minutes is not None and (time.monotonic() - t_start) > 60.0 * max_minutes:
+            save()
+            finished = step >= cfg.steps
+            break
+    bar.close()
+    net.eval()
+    return net, finished
+
+
+def export_onnx(net, cfg: TrainConfig, path: Path, metadata: dict) -> None:
+    """Write the ONNX model (dynamic H, W) with everything the runtime needs in its metadata."""
+    import onnx
+    import torch
+
+    from models.net import Exported
+
+    c = enc.channels(cfg.encoding)
+    x = torch.zeros(1, c, 192, 352 if net.multiple == 32 else 336)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.onnx.export(Exported(net).eval(), x, str(path), input_names=["input"],
+                      output_names=["heat", "reg"], opset_version=17, dynamo=False,
+                      dynamic_axes={"input": {2: "h", 3: "w"}, "heat": {2: "hg", 3: "wg"},
+                                    "reg": {2: "hg", 3: "wg"}})
+    model = onnx.load(str(path))
+    meta = {"encoding": cfg.encoding, "stride": str(net.stride), "multiple": str(net.multiple),
+            "reference_fx_px": str(enc.REFERENCE_FX_PX), "arch": cfg.arch,
+            "train_config": json.dumps(asdict(cfg)), **{k: str(v) for k, v in metadata.items()}}
+    for k, v in meta.items():
+        p = model.metadata_props.add()
+        p.key, p.value = k, v
+    onnx.save(model, str(path))
+
+
+def ensure_frameset(dir_: Path, frames: int, seed: int, models: list[str] | None, camera: str) -> None:
+    """Generate the frame-set unless `dir_` already holds frames (a rerun reuses them)."""
+    from companion.frameset import frame_names
+
+    if (dir_ / "camera.json").is_file() and len(frame_names(dir_)) >= frames:
+        log.info("reusing %s (%d frames)", dir_, len(frame_names(dir_)))
+        return
+    from sitl.dataset import make_frameset
+
+    make_frameset(dir_, frames=frames, seed=seed, models=models, camera=camera)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="companion train", description=__doc__.splitlines()[0])
+    p.add_argument("--out", type=Path, default=Path("models/depthnet.onnx"), help="ONNX file to write")
+    p.add_argument("--data", type=Path, default=Path("data/train"), help="training frame-set folder")
+    p.add_argument("--frames", type=int, default=3000, help="frames to generate when --data is empty")
+    p.add_argument("--data-seed", type=int, default=1, help="seed of the generated training frames")
+    p.add_argument("--models", nargs="+", default=None, help="drone models (default: TRAIN_MODELS)")
+    p.add_argument("--camera", default="zed-vga")
+    p.add_argument("--limit", type=int, default=None, help="use only the first N training frames")
+    p.add_argument("--val", type=Path, default=None, help="frame-set to score the exported model on")
+    p.add_argument("--val-frames", type=int, default=300)
+    p.add_argument("--val-seed", type=int, default=2)
+    p.add_argument("--arch", default="depthnet", choices=("depthnet", "tinyyolov2"))
+    p.add_argument("--encoding", default="inv1", choices=enc.ENCODINGS)
+    p.add_argument("--width", type=int, default=16, help="DepthNet base width")
+    p.add_argument("--steps", type=int, default=3000)
+    p.add_argument("--batch", type=int, default=16)
+    p.add_argument("--lr", type=float, default=3e-3)
+    p.add_argument("--seed", type=int, default=0, help="training seed (init, sampling, augmentation)")
+    p.add_argument("--checkpoint", type=Path, default=None, help="default: <out>.ckpt")
+    p.add_argument("--checkpoint-every", type=int, default=100)
+    p.add_argument("--max-minutes", type=float, default=None, help="stop (resumable) after this long")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--results", type=Path, default=None, help="append a JSON line of results here")
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    try:
+        import torch
+    except ImportError:
+        print("companion train needs the train extra: pip install -e '.[train]'", file=sys.stderr)
+        return 2
+    torch.set_num_threads(args.threads)
+    ensure_frameset(args.data, args.frames, args.data_seed, args.models, args.camera)
+    samples, fx = load_frameset(args.data, args.limit)
+    pool = enc.pool_for(fx)
+    cfg = TrainConfig(arch=args.arch, encoding=args.encoding, width=args.width, steps=args.steps,
+                      batch=args.batch, lr=args.lr, seed=args.seed)
+    ckpt = args.checkpoint or args.out.with_suffix(".ckpt")
+    ckpt.parent.mkdir(parents=True, exist_ok=True)
+    t0 = time.monotonic()
+    net, finished = train(samples, cfg, pool, ckpt, args.checkpoint_every, args.max_minutes,
+                          progress=not args.no_progress)
+    train_s = time.monotonic() - t0
+    if not finished:
+        log.info("time limit reached; rerun the same command to resume from %s", ckpt)
+        return 3
+    meta = {"train_data": str(args.data), "train_frames": len(samples), "data_seed": args.data_seed,
+            "command": "companion train " + " ".join(argv if argv is not None else sys.argv[1:])}
+    export_onnx(net, cfg, args.out, meta)
+    log.info("wrote %s (%.1f kB)", args.out, args.out.stat().st_size / 1e3)
+    result = {"out": str(args.out), "config": asdict(cfg), "train_frames": len(samples),
+              "train_s_this_run": round(train_s, 1)}
+    if args.val is not None:
+        ensure_frameset(args.val, args.val_frames, args.val_seed, args.models, args.camera)
+        from companion.detector_onnx import OnnxDetector
+        from companion.eval_detector import evaluate
+
+        report = evaluate(args.val, OnnxDetector(args.out, intra_op_threads=args.threads))
+        result["val"] = {k: v for k, v in report.items() if k != "pr_curve"}
+        log.info("validation on %s: %s", args.val, json.dumps(result["val"]))
+    if args.results is not None:
+        with args.results.open("a") as f:
+            f.write(json.dumps(result) + "\n")
+    print(json.dumps(result))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
