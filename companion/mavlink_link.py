@@ -133,30 +133,37 @@ class UdpTransport:
 
 
 class TcpClientTransport:
-    """TCP client (ArduPilot SITL's SERIAL0 on 5760); reconnects at most once a second."""
+    """TCP client (ArduPilot SITL's SERIAL0 on 5760). The first connection is retried for up
+    to `connect_timeout_s` (a SITL started just before us may not listen yet), then raises
+    ConnectionError; a dropped connection is retried at most once a second."""
 
-    def __init__(self, host: str, port: int, *, connect_timeout_s: float = 5.0) -> None:
+    def __init__(self, host: str, port: int, *, connect_timeout_s: float = 10.0) -> None:
         self._addr = (host, port)
-        self._timeout = connect_timeout_s
         self._sock: socket.socket | None = None
         self._next_try = 0.0
-        self._connect(raise_errors=True)
+        t_end = time.monotonic() + connect_timeout_s
+        while True:
+            err = self._connect()
+            if err is None:
+                return
+            if time.monotonic() >= t_end:
+                raise ConnectionError(f"tcp:{host}:{port}: {err}") from err
+            time.sleep(0.2)
 
-    def _connect(self, raise_errors: bool) -> None:
+    def _connect(self) -> OSError | None:
         self._next_try = time.monotonic() + 1.0
         try:
-            s = socket.create_connection(self._addr, timeout=self._timeout)
+            s = socket.create_connection(self._addr, timeout=2.0)
         except OSError as e:
-            if raise_errors:
-                raise ConnectionError(f"tcp:{self._addr[0]}:{self._addr[1]}: {e}") from e
-            return
+            return e
         s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         s.setblocking(False)
         self._sock = s
+        return None
 
     def _ensure(self) -> socket.socket | None:
         if self._sock is None and time.monotonic() >= self._next_try:
-            self._connect(raise_errors=False)
+            self._connect()
         return self._sock
 
     def _drop(self) -> None:
@@ -297,9 +304,10 @@ _HOST_PORT = re.compile(r"^(?P<host>[^:\s]*):(?P<port>\d{1,5})$")
 _SERIAL = re.compile(r"^(?P<dev>(?:/dev/|COM)[^,\s]+),(?P<baud>\d+)$")
 
 
-def open_transport(url: str) -> Transport:
+def open_transport(url: str, *, connect_timeout_s: float = 10.0) -> Transport:
     """Open `udpin:H:P`, `udp:H:P` (= udpin), `udpout:H:P`, `tcp:H:P`, `tcpin:H:P` or
-    `/dev/ttyX,BAUD`. A string of none of these shapes raises ValueError naming it."""
+    `/dev/ttyX,BAUD`. A string of none of these shapes raises ValueError naming it;
+    `connect_timeout_s` bounds the first TCP client connection."""
     scheme, sep, rest = url.partition(":")
     if sep and scheme in ("udpin", "udp", "udpout", "tcp", "tcpin"):
         m = _HOST_PORT.match(rest)
@@ -311,7 +319,7 @@ def open_transport(url: str) -> Transport:
         if scheme == "udpout":
             return UdpTransport(host, port, listen=False)
         if scheme == "tcp":
-            return TcpClientTransport(host, port)
+            return TcpClientTransport(host, port, connect_timeout_s=connect_timeout_s)
         return TcpServerTransport(host, port)
     m = _SERIAL.match(url)
     if m:
@@ -417,9 +425,10 @@ class MavlinkLink:
                  clock_ns: Callable[[], int] = time.monotonic_ns,
                  pose_history: PoseHistory | None = None,
                  heartbeat_period_s: float = 1.0, link_lost_s: float = 5.0,
-                 pump: Callable[[float], None] | None = None, url: str = "") -> None:
+                 pump: Callable[[float], None] | None = None, url: str = "",
+                 connect_timeout_s: float = 10.0) -> None:
         if isinstance(transport, str):
-            url, transport = transport, open_transport(transport)
+            url, transport = transport, open_transport(transport, connect_timeout_s=connect_timeout_s)
         self.transport = transport
         self.url = url
         self.system_id = int(system_id)
@@ -463,8 +472,8 @@ class MavlinkLink:
     # ---- construction ------------------------------------------------------------------
     @classmethod
     def connect(cls, url: str, **kw: Any) -> MavlinkLink:
-        """Open a connection string (see `open_transport`)."""
-        return cls(open_transport(url), url=url, **kw)
+        """Open a connection string (see `open_transport`); same keywords as the constructor."""
+        return cls(url, **kw)
 
     @classmethod
     def from_transport(cls, send_bytes: Callable[[bytes], None], **kw: Any) -> MavlinkLink:

@@ -455,7 +455,24 @@ def test_tcp_client_link_to_pymavlink_server():
 
 def test_tcp_client_to_nothing_is_a_clear_error():
     with pytest.raises(ConnectionError, match="tcp:127.0.0.1"):
-        MavlinkLink.connect(f"tcp:127.0.0.1:{free_tcp_port()}")
+        MavlinkLink.connect(f"tcp:127.0.0.1:{free_tcp_port()}", connect_timeout_s=0.3)
+
+
+def test_tcp_client_waits_for_a_server_that_starts_late():
+    import threading
+
+    port = free_tcp_port()
+    box = {}
+    threading.Timer(0.5, lambda: box.setdefault("ap", mavutil.mavlink_connection(
+        f"tcpin:127.0.0.1:{port}", source_system=1, source_component=1))).start()
+    link = MavlinkLink.connect(f"tcp:127.0.0.1:{port}", connect_timeout_s=5.0).start()
+    try:
+        assert wait_until(lambda: "ap" in box)
+        hb = box["ap"].recv_match(type="HEARTBEAT", blocking=True, timeout=3)
+        assert hb is not None and hb.get_srcComponent() == 196
+    finally:
+        link.close()
+        box["ap"].close()
 
 
 def test_serial_link_over_a_pty():
