@@ -5,7 +5,7 @@ Assumptions (each stated where it is used):
 - the host reaches a commanded velocity with constant acceleration `max_accel_m_s2` and holds it;
 - the command acts `latency_s` after the decision time (capture -> MAVLink -> autopilot), so
   tracks and host are both predicted to that acting time first; until then the autopilot keeps
-  following the setpoints already in flight (`avoidance.pipeline`), so a command
+  following the setpoints already in flight (`avoidance.setpoints`), so a command
   lies within max_accel * (latency_s + reach_time_s) of the current velocity;
 - altitude is -pD in local NED, relative to home (where the vehicle armed).
 
@@ -34,8 +34,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from avoidance.cpa import ramped_closest_approach
-from avoidance.pipeline import SetpointPipeline
 from avoidance.prediction import PredictedTracks, predict_tracks, uncertainty_inflation_m
+from avoidance.setpoints import SetpointsInFlight
 from companion.types import Track, VehicleState, VelocityCommand
 
 log = logging.getLogger(__name__)
@@ -129,7 +129,7 @@ class Avoider:
         self._offsets_h = reach_offsets_h(self.config)
         self._episode: _Episode | None = None
         self._last_t_ns: int | None = None
-        self._pipeline = SetpointPipeline(int(round(self.config.latency_s * 1e9)))
+        self._in_flight = SetpointsInFlight(int(round(self.config.latency_s * 1e9)))
 
     @property
     def threat(self) -> bool:
@@ -138,7 +138,7 @@ class Avoider:
     def reset(self) -> None:
         self._episode = None
         self._last_t_ns = None
-        self._pipeline.clear()
+        self._in_flight.clear()
 
     def decide(self, t_ns: int, tracks: Iterable[Track], vehicle: VehicleState,
                v_desired_ned: np.ndarray | None = None) -> VelocityCommand:
@@ -154,19 +154,20 @@ class Avoider:
         self._last_t_ns = t_ns
         if not (vehicle.armed and not vehicle.landed):
             self._episode = None
-            self._pipeline.clear()
+            self._in_flight.clear()
             return VelocityCommand(t_ns, None, False, "not airborne")
         p_now = np.asarray(vehicle.p_ned_m, dtype=np.float64)
         v_now = np.asarray(vehicle.v_ned_m_s, dtype=np.float64)
         if p_now.shape != (3,) or v_now.shape != (3,) or not np.all(np.isfinite(np.r_[p_now, v_now])):
             log.warning("vehicle state is not finite; no avoidance decision possible")
             self._episode = None
-            self._pipeline.clear()
+            self._in_flight.clear()
             return VelocityCommand(t_ns, None, False, "bad vehicle state")
         v_des = _desired(v_desired_ned, v_now)
         t_act_ns = t_ns + int(round(cfg.latency_s * 1e9))
         # Until the new command acts, the autopilot keeps following the setpoints already in flight.
-        p_act, v_act = self._pipeline.host_at(p_now, v_now, vehicle.t_ns, t_act_ns, cfg.max_accel_m_s2, v_des)
+        p_act, v_act = self._in_flight.host_at(p_now, v_now, vehicle.t_ns, t_act_ns, cfg.max_accel_m_s2,
+                                               v_des)
         pred = predict_tracks(tracks, t_act_ns, accel_sigma_m_s2=cfg.intruder_accel_sigma_m_s2,
                               confirmed_only=cfg.confirmed_only)
         radius = cfg.safety_radius_m + uncertainty_inflation_m(pred.cov_p_ned_m2, cfg.k_sigma,
@@ -180,10 +181,10 @@ class Avoider:
             d_des, t_des = d[0], t[0]
         if not self._update_threat(t_ns, d_des - radius):
             sep, ttc = _worst(d_des, t_des, radius)
-            self._pipeline.record(t_ns, v_des)
+            self._in_flight.record(t_ns, v_des)
             return VelocityCommand(t_ns, None, False, "clear" if len(pred) else "no tracks", sep, ttc)
         cmd = self._plan(t_ns, pred, p_rel, radius, p_act, v_act, v_des)
-        self._pipeline.record(t_ns, cmd.v_ned_m_s)
+        self._in_flight.record(t_ns, cmd.v_ned_m_s)
         return cmd
 
     def _update_threat(self, t_ns: int, margin_des: np.ndarray) -> bool:

@@ -17,7 +17,7 @@ from avoidance.prediction import ramp_state
 _MAX_ITEMS = 64
 
 
-class SetpointPipeline:
+class SetpointsInFlight:
     """Recent (t_issue_ns, v_setpoint_ned) pairs, oldest first. Pure bookkeeping, no clock."""
 
     def __init__(self, latency_ns: int) -> None:
