@@ -46,6 +46,10 @@ class ClassicalDetectorConfig:
     min_area_px: minimum component area at full resolution.
     max_elongation: components longer than this ratio (principal axes) are rejected.
     max_vertical_elongation: vertical components longer than this ratio are rejected (poles).
+    range_limit_sigmas: components whose depth Z has Z + this many sigma_Z beyond the
+        camera's max_depth_m are dropped: there the far surface's noisy pixels straddle the
+        range limit and survive as valid islands among holes, which look like drones
+        against the sky.
     ring_px: width (reduced-resolution pixels) of the ring around a component that must be
         clearly farther than it: a drone floats in front of its background.
     max_attached_fraction: components whose ring has more than this fraction of pixels at
@@ -61,8 +65,9 @@ class ClassicalDetectorConfig:
     min_relative_contrast: float = 0.08
     object_size_m: tuple[float, float] = (0.3, 1.0)
     min_area_px: int = 6
-    max_elongation: float = 6.0
+    max_elongation: float = 12.0
     max_vertical_elongation: float = 2.5
+    range_limit_sigmas: float = 2.5
     ring_px: int = 2
     max_attached_fraction: float = 0.35
     min_confidence: float = 0.25
@@ -111,6 +116,24 @@ def max_pool(img: np.ndarray, s: int) -> np.ndarray:
     return np.ascontiguousarray(grown[::s, ::s])
 
 
+def background(inv_small: np.ndarray, k: int) -> np.ndarray:
+    """Morphological opening with a k x k square: close (bright) structures narrower than k
+    are removed, planes and ramps are kept (the background a drone is seen against).
+
+    The image is padded with the larger of the odd reflection (2 f(edge) - f(edge - i)) and
+    the edge value: a ramp rising into the border (the ground at the bottom rows) continues
+    as a ramp, where a replicated border would flatten it and the near ground would stand
+    out; and a drone touching the border is not mirrored into a valley that would erode the
+    background around it.
+    """
+    r = k // 2
+    padded = np.maximum(np.pad(inv_small, r, mode="reflect", reflect_type="odd"),
+                        np.pad(inv_small, r, mode="edge"))
+    kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (k, k))
+    opened = cv2.morphologyEx(padded, cv2.MORPH_OPEN, kernel, borderType=cv2.BORDER_REPLICATE)
+    return opened[r: r + inv_small.shape[0], r: r + inv_small.shape[1]]
+
+
 class ClassicalDetector:
     """Depth-discontinuity detector; see the module docstring for the method."""
 
@@ -140,39 +163,52 @@ class ClassicalDetector:
         disp = max(c.k_sigma * cam.disparity_noise_px, c.min_contrast_disp_px)
         return disp / (cam.fx * cam.baseline_m)
 
+    def _depth_limit_m(self, cam: CameraModel) -> float:
+        """Largest Z with Z + k sigma_Z(Z) <= max_depth_m, sigma_Z = a Z^2 (a = sigma_d / f B)."""
+        ka = self.config.range_limit_sigmas * cam.disparity_noise_px / (cam.fx * cam.baseline_m)
+        if ka <= 0:
+            return cam.max_depth_m
+        return (np.sqrt(1.0 + 4.0 * ka * cam.max_depth_m) - 1.0) / (2.0 * ka)
+
     def _blobs_at_scale(self, inv: np.ndarray, cam: CameraModel, s: int, window_px: int
                         ) -> list[_Blob]:
         c = self.config
         small = max_pool(inv, s)
         k = max(3, int(round(window_px / s)) | 1)
-        kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (k, k))
-        # Opening removes close (bright) narrow structures and keeps planes/ramps: the
-        # background a drone is seen against.
-        bg = cv2.morphologyEx(small, cv2.MORPH_OPEN, kernel, borderType=cv2.BORDER_REPLICATE)
+        bg = background(small, k)
         contrast = small - bg
         thr = self._threshold_inv(cam)
         mask = (small > 0) & (contrast > thr) & (small > bg * (1.0 + c.min_relative_contrast))
         n, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+        keep = stats[:, cv2.CC_STAT_AREA] * s * s >= c.min_area_px
+        keep[0] = False
+        if not keep.any():
+            return []
+        # Per-component figures for all components at once (a frame has tens of noise
+        # specks; a Python loop over them costs more than the image work).
+        area = np.maximum(stats[:, cv2.CC_STAT_AREA], 1).astype(np.float64)
+        lab = labels.ravel()
+        inv_mean = np.bincount(lab, small.ravel(), n) / area
+        attached = _attached_fractions(small, labels, n, inv_mean, c.ring_px, c.min_relative_contrast)
+        keep &= attached <= c.max_attached_fraction
+        keep &= inv_mean * self._depth_limit_m(cam) >= 1.0
         blobs = []
-        for i in range(1, n):
-            x, y, w, h, area = (int(v) for v in stats[i])
-            if area * s * s < c.min_area_px:
-                continue
+        for i in np.flatnonzero(keep):
+            x, y, w, h = (int(v) for v in stats[i, :4])
             comp = labels[y: y + h, x: x + w] == i
             inv_obj = float(np.median(small[y: y + h, x: x + w][comp]))
-            attached = _attached_fraction(small, (x, y, w, h),
-                                          comp, inv_obj, c.ring_px, c.min_relative_contrast)
-            if attached > c.max_attached_fraction:
-                continue
             blobs.append(self._make_blob(inv, inv_obj, bg[y: y + h, x: x + w][comp], comp,
-                                         (x, y, w, h), s, thr, attached))
+                                         (x, y, w, h), s, thr, float(attached[i]), cam))
         return blobs
 
     def _make_blob(self, inv: np.ndarray, inv_obj: float, bg_comp: np.ndarray, comp: np.ndarray,
-                   xywh: tuple[int, int, int, int], s: int, thr: float, attached: float) -> _Blob:
+                   xywh: tuple[int, int, int, int], s: int, thr: float, attached: float,
+                   cam: CameraModel) -> _Blob:
         x, y, w, h = xywh
         inv_bg = float(np.median(bg_comp))
-        bbox = _refine_box(inv, (x * s, y * s, (x + w) * s, (y + h) * s), s, inv_bg, thr)
+        z_obj = 1.0 / inv_obj
+        z_far = z_obj + self.config.object_size_m[1] + 3.0 * float(cam.depth_sigma_m(z_obj))
+        bbox = _refine_box(inv, (x * s, y * s, (x + w) * s, (y + h) * s), s, inv_bg, thr, 1.0 / z_far)
         ys, xs = np.nonzero(comp)
         elong, vertical = _elongation(xs.astype(np.float64), ys.astype(np.float64))
         return _Blob(bbox=bbox, depth_m=1.0 / inv_obj,
@@ -200,23 +236,32 @@ class ClassicalDetector:
         return float(contrast * size * compact)
 
 
-def _attached_fraction(small: np.ndarray, xywh: tuple[int, int, int, int],
-                       comp: np.ndarray, inv_obj: float, ring_px: int, rel: float) -> float:
-    """Fraction of the ring around a component that is not clearly farther than it."""
-    x, y, w, h = xywh
-    H, W = small.shape
-    x0, y0 = max(0, x - ring_px), max(0, y - ring_px)
-    x1, y1 = min(W, x + w + ring_px), min(H, y + h + ring_px)
-    grown = np.zeros((y1 - y0, x1 - x0), np.uint8)
-    grown[y - y0: y - y0 + h, x - x0: x - x0 + w] = comp
-    inside = grown.astype(bool)
-    ring = cv2.dilate(grown, np.ones((2 * ring_px + 1, 2 * ring_px + 1), np.uint8)).astype(bool)
-    ring &= ~inside
-    if not ring.any():
-        return 0.0
+def _attached_fractions(small: np.ndarray, labels: np.ndarray, n: int, inv_obj: np.ndarray,
+                        ring_px: int, rel: float) -> np.ndarray:
+    """Per component label: the fraction of the *valid* pixels in the ring around it that are
+    not clearly farther than it (0 when the ring has no valid pixel: a drone against the sky).
+
+    The ring is `ring_px` wide; where the rings of two components overlap, one takes the
+    pixel (components are rarely that close but for speckle, where either is right).
+    Invalid ring pixels are left out rather than counted as far: at the ragged far edge of
+    the ground, stereo leaves isolated valid pixels among holes, and those are attached to
+    their valid neighbours at the same depth, not floating in front of anything.
+    """
+    k = np.ones((2 * ring_px + 1, 2 * ring_px + 1), np.uint8)
+    lab = labels.astype(np.float32)  # exact below 2^24 labels
+    hi = cv2.dilate(lab, k)
+    lo = cv2.erode(np.where(labels == 0, np.float32(n), lab), k)
+    # A pixel joins the ring of the highest other label within reach, else the lowest; pixels
+    # of neighbouring components count too (a speckle field is one surface, not many drones).
+    owner = np.where(hi != lab, hi, np.where((lo != lab) & (lo < n), lo, 0)).astype(np.int64)
+    ring = (owner > 0) & (small > 0)
+    owner = owner[ring]
+    vals = small[ring]
     # "Not clearly farther": depth <= Z_obj (1 + rel), i.e. inverse depth >= inv_obj / (1 + rel).
-    near = small[y0:y1, x0:x1][ring] >= inv_obj / (1.0 + rel)
-    return float(near.mean())
+    near = vals >= inv_obj[owner] / (1.0 + rel)
+    n_valid = np.bincount(owner, minlength=n).astype(np.float64)
+    n_near = np.bincount(owner, near.astype(np.float64), minlength=n)
+    return np.divide(n_near, n_valid, out=np.zeros(n), where=n_valid > 0)
 
 
 def _elongation(xs: np.ndarray, ys: np.ndarray) -> tuple[float, bool]:
@@ -233,14 +278,16 @@ def _elongation(xs: np.ndarray, ys: np.ndarray) -> tuple[float, bool]:
 
 
 def _refine_box(inv: np.ndarray, box: tuple[int, int, int, int], s: int, inv_bg: float,
-                thr: float) -> tuple[int, int, int, int]:
-    """Tighten a coarse box to the full-resolution pixels that are clearly in front of the
-    component's background (the coarse grid is s pixels wide)."""
+                thr: float, inv_far: float) -> tuple[int, int, int, int]:
+    """Tighten a coarse box (on an s-pixel grid) to the full-resolution pixels that are
+    clearly in front of the component's background and no farther than the object itself
+    may reach (inverse depth >= `inv_far`): the ground below a drone is often nearer than
+    the drone's median background, but it is far behind the drone."""
     h, w = inv.shape
     x0, y0 = max(0, box[0] - s), max(0, box[1] - s)
     x1, y1 = min(w, box[2] + s), min(h, box[3] + s)
     patch = inv[y0:y1, x0:x1]
-    fg = (patch > 0) & (patch - inv_bg > thr)
+    fg = (patch >= inv_far) & (patch - inv_bg > thr)
     if not fg.any():
         return box
     rows = np.flatnonzero(fg.any(axis=1))

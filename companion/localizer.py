@@ -101,40 +101,70 @@ def choose_pixel(us: np.ndarray, vs: np.ndarray, zs: np.ndarray, z_ref: float,
 class ClusterConfig:
     """Parameters of the `cluster` method.
 
-    extent_m: depth extent of a drone's visible surface, the cluster window is
-        sqrt(extent^2 + (3 sigma_Z)^2) deep.
-    min_fraction, min_pixels: a window is "dense" when it holds at least this fraction of
-        the box's valid pixels and at least this many.
-    surface_offset_m: distance from the seen surface to the drone's centre along the ray.
+    seed_extent_m: depth window that finds the cluster's near edge: a window
+        sqrt(seed_extent^2 + (3 sigma_Z)^2) deep starting at a pixel is "dense" when it holds
+        at least `min_fraction` of the box's valid pixels and at least `min_pixels`.
+    k_sigma: half-width of the cluster in noise sigmas, added (in quadrature) to half the
+        drone's depth extent (taken equal to its lateral extent, from the box).
+    iterations: median-shift steps that move the window onto the cluster's centre.
+    offset_per_size: centre-behind-surface offset as a fraction of the drone's lateral extent
+        (visible pixels are the near side of the drone; the label is its geometric centre).
+        0.086 is the least-squares fit of (Z_centre - median true visible depth) / extent
+        over 400 rendered drones of all six models (noise-free, seed 11, 1-20 m).
+    max_extent_m: cap on the extent taken from the box (a box with background in it).
     """
 
-    extent_m: float = 0.15
+    seed_extent_m: float = 0.15
     min_fraction: float = 0.08
     min_pixels: int = 3
-    surface_offset_m: float = 0.0
+    k_sigma: float = 2.5
+    iterations: int = 4
+    offset_per_size: float = 0.086
+    max_extent_m: float = 2.0
 
 
-def nearest_dense_cluster(zs: np.ndarray, camera: CameraModel, cfg: ClusterConfig) -> np.ndarray:
-    """Boolean mask over `zs` of the nearest dense depth cluster (never empty for non-empty zs).
+def nearest_dense_start(zsort: np.ndarray, camera: CameraModel, cfg: ClusterConfig,
+                        extent_per_depth: float = 0.0) -> int:
+    """Index into sorted depths of the near edge of the nearest dense cluster.
 
-    For each sorted depth z_i, count the samples in [z_i, z_i + w(z_i)]; the first z_i whose
-    count reaches the density bar starts the cluster; one mean-shift step recentres it on
-    its members, so a few flying pixels in front do not set the cluster's near edge.
+    For each sorted depth z_i, count the samples in [z_i, z_i + w(z_i)], w the drone's depth
+    extent (at least `seed_extent_m`) and 3 sigma_Z in quadrature; the first z_i whose count
+    reaches the density bar wins, so stray near pixels (speckle, flying pixels) that are too
+    few to be a drone never set the depth, and a deep drone still counts as one cluster.
     """
-    order = np.argsort(zs, kind="stable")
-    zsort = zs[order]
-    width = np.sqrt(cfg.extent_m ** 2 + (3.0 * camera.depth_sigma_m(zsort)) ** 2)
+    extent = np.clip(extent_per_depth * zsort, cfg.seed_extent_m, max(cfg.seed_extent_m,
+                                                                       cfg.max_extent_m))
+    width = np.sqrt(extent ** 2 + (3.0 * camera.depth_sigma_m(zsort)) ** 2)
     counts = np.searchsorted(zsort, zsort + width, side="right") - np.arange(zsort.size)
     need = max(cfg.min_pixels, int(np.ceil(cfg.min_fraction * zsort.size)))
     need = min(need, int(counts.max()))
-    i = int(np.argmax(counts >= need))
-    members = (zsort >= zsort[i]) & (zsort <= zsort[i] + width[i])
-    centre = float(np.median(zsort[members]))
-    half = 0.5 * float(np.sqrt(cfg.extent_m ** 2 + (3.0 * camera.depth_sigma_m(centre)) ** 2))
-    members = np.abs(zsort - centre) <= half
-    if not members.any():
-        members = np.zeros(zsort.size, bool)
-        members[i] = True
+    return int(np.argmax(counts >= need))
+
+
+def nearest_dense_cluster(zs: np.ndarray, camera: CameraModel, cfg: ClusterConfig,
+                          extent_per_depth: float = 0.0) -> np.ndarray:
+    """Boolean mask over `zs` of the nearest dense depth cluster (never empty for non-empty zs).
+
+    From the near edge z_0 (`nearest_dense_start`), a window of half-width
+    h(c) = sqrt((extent(c) / 2)^2 + (k sigma_Z(c))^2), first [z_0, z_0 + 2 h], is moved onto
+    the median c of its members a few times: it settles on the drone's depth mode, not on
+    the background behind it. extent(c) = min(max_extent_m, extent_per_depth * c) is the
+    drone's depth extent, taken equal to its lateral extent (box size in pixels / fx * Z).
+    """
+    def half(c: float) -> float:
+        extent = min(cfg.max_extent_m, extent_per_depth * c)
+        return float(np.hypot(0.5 * extent, cfg.k_sigma * camera.depth_sigma_m(c)))
+
+    order = np.argsort(zs, kind="stable")
+    zsort = zs[order]
+    i = nearest_dense_start(zsort, camera, cfg, extent_per_depth)
+    members = (zsort >= zsort[i]) & (zsort <= zsort[i] + 2.0 * half(float(zsort[i])))
+    for _ in range(cfg.iterations):
+        c = float(np.median(zsort[members]))
+        window = np.abs(zsort - c) <= half(c)
+        if not window.any() or np.array_equal(window, members):
+            break
+        members = window
     mask = np.zeros(zs.size, bool)
     mask[order[members]] = True
     return mask
@@ -211,17 +241,20 @@ class Localizer:
         vs = vs.astype(np.float64) + y0
         zs = patch[valid].astype(np.float64)
         if self.method == "cluster":
-            return self._locate_cluster(us, vs, zs, camera)
+            return self._locate_cluster(us, vs, zs, camera, box)
         centre = (0.5 * (x0 + x1 - 1), 0.5 * (y0 + y1 - 1))
         i = choose_pixel(us, vs, zs, reference_depth(zs, self.method), centre)
         return BoxPoint(us[i], vs[i], zs[i], reproject_depth(us[i], vs[i], zs[i], camera), zs.size)
 
     def _locate_cluster(self, us: np.ndarray, vs: np.ndarray, zs: np.ndarray,
-                        camera: CameraModel) -> BoxPoint:
-        m = nearest_dense_cluster(zs, camera, self.cluster)
+                        camera: CameraModel, box: tuple[int, int, int, int]) -> BoxPoint:
+        cfg = self.cluster
+        size_px = max(box[2] - box[0], box[3] - box[1])
+        m = nearest_dense_cluster(zs, camera, cfg, size_px / camera.fx)
         u, v, z = float(us[m].mean()), float(vs[m].mean()), float(np.median(zs[m]))
+        extent = min(cfg.max_extent_m, size_px * z / camera.fx)
         p = reproject_depth(u, v, z, camera)
-        p = p + self.cluster.surface_offset_m * p / np.linalg.norm(p)
+        p = p + cfg.offset_per_size * extent * p / np.linalg.norm(p)
         return BoxPoint(u, v, z, p, zs.size)
 
     def covariance(self, point: BoxPoint, camera: CameraModel) -> np.ndarray:

@@ -94,10 +94,12 @@ def test_cluster_ignores_flying_pixels_and_a_dominant_background():
 
 def test_cluster_surface_offset_pushes_the_point_back_along_the_ray():
     depth = np.full((CAM.height, CAM.width), 4.0, np.float32)
-    base = Localizer(method="cluster").locate(depth, CAM, (0, 0, 10, 10))
-    pushed = Localizer(method="cluster", cluster=ClusterConfig(surface_offset_m=0.2)).locate(
-        depth, CAM, (0, 0, 10, 10))
+    box = (0, 0, 10, 10)  # 10 px at 4 m with fx = 100: a 0.4 m drone
+    base = Localizer(method="cluster", cluster=ClusterConfig(offset_per_size=0.0)).locate(depth, CAM, box)
+    pushed = Localizer(method="cluster", cluster=ClusterConfig(offset_per_size=0.5)).locate(
+        depth, CAM, box)
     delta = pushed.p_cam_m - base.p_cam_m
+    assert base.z_m == pushed.z_m == pytest.approx(4.0)
     assert np.linalg.norm(delta) == pytest.approx(0.2)
     np.testing.assert_allclose(np.cross(delta, base.p_cam_m), 0.0, atol=1e-9)
 
@@ -184,10 +186,11 @@ def test_cam_to_ned_with_a_known_pose():
 def test_explicit_pose_overrides_frame_pose_and_no_pose_gives_none():
     depth = np.full((CAM.height, CAM.width), 6.0, np.float32)
     det = [Detection((20, 15, 21, 16), 0.9)]
-    [t] = Localizer().localize(DepthFrame(0, depth, CAM), det)
+    [t] = Localizer(method="min").localize(DepthFrame(0, depth, CAM), det)
     assert t.p_ned_m is None and t.cov_ned_m2 is None
     pose = Pose(0, np.zeros(3), np.eye(3))
-    [t] = Localizer().localize(DepthFrame(0, depth, CAM), det, pose=pose)
+    frame_pose = Pose(0, np.array([100.0, 0.0, 0.0]), np.eye(3))
+    [t] = Localizer(method="min").localize(DepthFrame(0, depth, CAM, pose=frame_pose), det, pose=pose)
     np.testing.assert_allclose(t.p_ned_m, [6.0, 0.0, 0.0], atol=1e-9)  # forward = North
 
 
