@@ -57,6 +57,8 @@ TYPE_MASK_VELOCITY = 0x0DC7  # use vx, vy, vz; ignore position, acceleration, ya
 TYPE_MASK_VELOCITY_YAW_RATE = 0x05C7  # as above, but yaw rate used
 OBSTACLE_DISTANCE_BINS = 72
 STATUSTEXT_CHUNK = 50
+# HEARTBEAT types of peripherals and peers that can share the link but never fly it
+_NOT_A_VEHICLE = frozenset({6, 18, 26, 27, 30, 31, 32, 33, 34, 36, 37, 38, 39, 40, 41, 42, 44, 48})
 _UNIX_TIME_US = 10**15  # time_usec above this (~31 years of uptime) is Unix time, not boot time
 
 
@@ -614,8 +616,7 @@ class MavlinkLink:
 
     def _maybe_learn_autopilot(self, msg: Any, src: tuple[int, int], rx_ns: int) -> None:
         """Adopt the first autopilot heard (or a new one after the link was lost)."""
-        if msg.autopilot == MAV_AUTOPILOT_INVALID or msg.type in (
-                mavlink2.MAV_TYPE_GCS, MAV_TYPE_ONBOARD_CONTROLLER):
+        if msg.autopilot == MAV_AUTOPILOT_INVALID or msg.type in _NOT_A_VEHICLE:
             return
         if self.target_system is None or not self._connected_at(rx_ns):
             if src != (self.target_system, self.target_component):

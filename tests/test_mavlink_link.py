@@ -91,6 +91,8 @@ def test_autopilot_learnt_from_heartbeat_and_lost_after_5s():
     link, peer, clock = lockstep()
     gcs = Peer(system=255, component=190)
     link.feed(gcs.heartbeat(autopilot=mavlink2.MAV_AUTOPILOT_INVALID, mav_type=6))
+    gimbal = Peer(system=1, component=154)  # ArduPilot peripherals may carry autopilot=3
+    link.feed(gimbal.heartbeat(autopilot=ARDU, mav_type=mavlink2.MAV_TYPE_GIMBAL))
     assert link.target_system is None and not link.connected
     link.feed(peer.heartbeat(autopilot=ARDU, custom_mode=4))
     assert (link.target_system, link.target_component) == (1, 1)
