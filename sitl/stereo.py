@@ -13,8 +13,10 @@ The model works in disparity, where a stereo matcher makes its errors, then conv
 4. Sub-pixel quantisation to steps of `quantisation_px` (1/16 for SGBM-style matchers).
 5. Optional streaks: short row runs that copy their first disparity or drop out, like the
    scanline artefacts of semi-global matching.
-6. Holes: textureless surfaces drop out with `textureless_hole_prob`, any pixel with
-   `speckle_prob`; then Z = f B / d, and Z outside [min, max] range (camera's by default) -> 0.
+6. Holes: textureless surfaces drop out with `textureless_hole_prob` (in blobs about
+   `hole_blob_px` across when it is > 0, since matchers fail in patches, not single pixels),
+   any pixel with `speckle_prob`; then Z = f B / d, and Z outside the [min, max] range (the
+   camera's by default) -> 0.
 
 The output is float32 metres with 0 = no depth. For a given rng state it is deterministic.
 """
@@ -22,6 +24,8 @@ The output is float32 metres with 0 = no depth. For a given rng state it is dete
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
+from statistics import NormalDist
 
 import cv2
 import numpy as np
@@ -44,6 +48,7 @@ class StereoNoiseModel:
     correlated_sigma_px: float = 0.02
     correlated_scale_px: int = 24
     streaks_per_100_rows: float = 0.0
+    hole_blob_px: int = 0
     min_depth_m: float | None = None
     max_depth_m: float | None = None
 
@@ -54,8 +59,8 @@ class StereoNoiseModel:
         if min(self.disparity_sigma_px, self.quantisation_px, self.correlated_sigma_px,
                self.streaks_per_100_rows, self.edge_jump_px) < 0 or self.edge_band_px < 0:
             raise ValueError("noise magnitudes, band width and streak rate must be >= 0")
-        if self.correlated_scale_px < 1:
-            raise ValueError("correlated_scale_px must be >= 1")
+        if self.correlated_scale_px < 1 or self.hole_blob_px < 0:
+            raise ValueError("correlated_scale_px must be >= 1 and hole_blob_px >= 0")
 
     @property
     def effective_sigma_px(self) -> float:
@@ -79,6 +84,7 @@ class StereoNoiseModel:
             correlated_sigma_px=float(rng.uniform(0.0, 0.15)),
             correlated_scale_px=int(rng.integers(8, 64)),
             streaks_per_100_rows=float(rng.uniform(0.0, 6.0)),
+            hole_blob_px=int(rng.choice([0, 4, 8, 16])),
         )
 
     def apply(self, rendered: RenderedFrame | np.ndarray, camera: CameraModel,
@@ -94,27 +100,25 @@ class StereoNoiseModel:
                              f"{(camera.height, camera.width)}")
         fb = np.float32(camera.fx * camera.baseline_m)
         with np.errstate(divide="ignore", invalid="ignore"):
-            z = depth.astype(np.float32, copy=False)
-            surface = np.isfinite(z) & (z > 0)
-            disp = np.where(surface, fb / z, np.float32(0.0)).astype(np.float32)
+            disp = fb / depth.astype(np.float32, copy=False)  # sky (inf) -> 0
+            surface = (disp > 0) & (disp < np.inf)
+            disp = np.where(surface, disp, np.float32(0.0))
         disp = self._flying_pixels(disp, rng)
-        disp = self._matching_noise(disp, rng)
+        self._matching_noise(disp, rng)
         if self.quantisation_px > 0:
-            q = np.float32(self.quantisation_px)
-            disp = np.round(disp / q) * q
+            np.round(disp * np.float32(1.0 / self.quantisation_px), out=disp)
+            disp *= np.float32(self.quantisation_px)
         if self.streaks_per_100_rows > 0:
             self._streaks(disp, rng)
-        u = rng.random(disp.shape, dtype=np.float32)
-        hole = ~surface | (u < np.float32(self.speckle_prob))
-        if textureless is not None and self.textureless_hole_prob > 0:
-            hole |= textureless & (u < np.float32(self.textureless_hole_prob))
+        hole = self._holes(surface, textureless, rng)
         with np.errstate(divide="ignore"):
-            out = fb / disp
+            out = fb / disp  # disparity <= 0 gives inf or < 0: out of range below
         z_min = camera.min_depth_m if self.min_depth_m is None else self.min_depth_m
         z_max = camera.max_depth_m if self.max_depth_m is None else self.max_depth_m
-        bad = hole | ~(disp > 0) | (out < z_min) | (out > z_max)
-        out[bad] = 0.0
-        return out.astype(np.float32, copy=False)
+        hole |= out < np.float32(z_min)
+        hole |= ~(out <= np.float32(z_max))
+        out[hole] = 0.0
+        return out
 
     # --- steps ------------------------------------------------------------------------------
 
@@ -124,30 +128,43 @@ class StereoNoiseModel:
         k = np.ones((2 * self.edge_band_px + 1,) * 2, np.uint8)
         d_fg = cv2.dilate(disp, k)
         d_bg = cv2.erode(disp, k)
-        band = np.flatnonzero((d_fg - d_bg) > np.float32(self.edge_jump_px))
+        d_fg -= d_bg  # the jump across the window
+        band = np.flatnonzero(d_fg > np.float32(self.edge_jump_px))
         if band.size == 0:
             return disp
         band = band[rng.random(band.size) < self.edge_mix_prob]
         a = rng.random(band.size, dtype=np.float32)
-        out = disp.copy()
-        flat = out.reshape(-1)
-        fg, bg = d_fg.reshape(-1)[band], d_bg.reshape(-1)[band]
-        flat[band] = bg + a * (fg - bg)
-        return out
+        flat = disp.reshape(-1)
+        flat[band] = d_bg.reshape(-1)[band] + a * d_fg.reshape(-1)[band]
+        return disp
 
-    def _matching_noise(self, disp: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        h, w = disp.shape
-        noise = rng.standard_normal(disp.shape, dtype=np.float32)
+    def _matching_noise(self, disp: np.ndarray, rng: np.random.Generator) -> None:
+        noise = np.take(_normal_table(), _u16(rng, disp.shape))
         noise *= np.float32(self.disparity_sigma_px)
+        disp += noise
         if self.correlated_sigma_px > 0:
-            s = self.correlated_scale_px
-            coarse = rng.standard_normal((max(2, -(-h // s) + 1), max(2, -(-w // s) + 1)),
-                                         dtype=np.float32)
-            field = cv2.resize(coarse, (w, h), interpolation=cv2.INTER_CUBIC)
-            # bicubic upsampling shrinks the variance; rescale so sigma means what it says
-            field *= np.float32(self.correlated_sigma_px / max(float(field.std()), 1e-6))
-            noise += field
-        return disp + noise
+            field = _unit_field(disp.shape, self.correlated_scale_px, rng)
+            field *= np.float32(self.correlated_sigma_px)
+            disp += field
+
+    def _holes(self, surface: np.ndarray, textureless: np.ndarray | None,
+               rng: np.random.Generator) -> np.ndarray:
+        """No match on sky, speckle anywhere, and (clustered if `hole_blob_px`) dropouts on
+        textureless surfaces."""
+        hole = ~surface
+        plain = textureless is not None and self.textureless_hole_prob > 0 and textureless.any()
+        if self.speckle_prob > 0 or (plain and self.hole_blob_px == 0):
+            u = _u16(rng, surface.shape)
+            hole |= u < _u16_threshold(self.speckle_prob)
+        if plain:
+            if self.hole_blob_px > 0:
+                # threshold a unit Gaussian field at the quantile of the hole probability
+                p = min(max(self.textureless_hole_prob, 1e-9), 1 - 1e-9)
+                g = _unit_field(surface.shape, self.hole_blob_px, rng)
+                hole |= textureless & (g < np.float32(NormalDist().inv_cdf(p)))
+            else:
+                hole |= textureless & (u < _u16_threshold(self.textureless_hole_prob))
+        return hole
 
     def _streaks(self, disp: np.ndarray, rng: np.random.Generator) -> None:
         h, w = disp.shape
@@ -158,3 +175,50 @@ class StereoNoiseModel:
         drop = rng.random(n) < 0.5
         for v, u, n_px, dr in zip(rows, starts, lengths, drop, strict=True):
             disp[v, u:u + n_px] = 0.0 if dr else disp[v, u]
+
+
+def _u16(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
+    return rng.integers(0, 1 << 16, size=shape, dtype=np.uint16)
+
+
+def _u16_threshold(p: float) -> np.uint32:
+    """`u16 < threshold` happens with probability p (to 1/65536) for uniform 16-bit u."""
+    return np.uint32(round(p * (1 << 16)))
+
+
+@lru_cache(maxsize=1)
+def _normal_table() -> np.ndarray:
+    """N(0, 1) by inverse CDF of a uniform 16-bit draw: the 65536 mid-quantiles, so the
+    distribution is exact to 1/65536 in probability with tails cut at 4.3 sigma. Several
+    times cheaper than drawing float normals, which dominated the noise step."""
+    nd = NormalDist(0.0, 1.0)
+    q = np.array([nd.inv_cdf((i + 0.5) / (1 << 16)) for i in range(1 << 16)])
+    table = q.astype(np.float32)
+    table.flags.writeable = False
+    return table
+
+
+def _unit_field(shape: tuple[int, int], scale_px: int, rng: np.random.Generator) -> np.ndarray:
+    """Smooth Gaussian noise with unit variance at every pixel: white noise on a grid
+    `scale_px` apart, bicubically upsampled, divided by the interpolation's own spread."""
+    h, w = shape
+    ny, nx = -(-h // scale_px) + 1, -(-w // scale_px) + 1
+    coarse = rng.standard_normal((ny, nx), dtype=np.float32)
+    field = cv2.resize(coarse, (w, h), interpolation=cv2.INTER_CUBIC)
+    field *= _field_gain(h, w, scale_px)
+    return field
+
+
+@lru_cache(maxsize=16)
+def _field_gain(h: int, w: int, scale_px: int) -> np.ndarray:
+    """1 / std of the upsampled field per pixel (separable: product of per-axis sums of
+    squared interpolation weights, found by upsampling unit impulses)."""
+    ny, nx = -(-h // scale_px) + 1, -(-w // scale_px) + 1
+    wx = cv2.resize(np.eye(nx, dtype=np.float32), (w, nx), interpolation=cv2.INTER_CUBIC)
+    wy = cv2.resize(np.eye(ny, dtype=np.float32), (h, ny), interpolation=cv2.INTER_CUBIC)
+    vy = (wy.astype(np.float64) ** 2).sum(axis=0)
+    vx = (wx.astype(np.float64) ** 2).sum(axis=0)
+    var = vy[:, None] * vx[None, :]
+    gain = (1.0 / np.sqrt(var)).astype(np.float32)
+    gain.flags.writeable = False
+    return gain

@@ -167,3 +167,34 @@ def test_any_depth_map_gives_valid_output(depth, seed):
     assert np.all(np.isfinite(out))
     assert np.all((out == 0) | ((out >= cam.min_depth_m) & (out <= cam.max_depth_m)))
     assert np.all(out[~(np.isfinite(depth) & (depth > 0))] == 0)
+
+
+def test_blob_holes_keep_the_rate_but_cluster():
+    frame = DepthRenderer(CAM).render([Box((10.0, 0.0, -2.0), (1, 12, 8), textured=False)],
+                                      Pose(0, np.array([0.0, 0.0, -2.0]), np.eye(3)))
+    plain = frame.textureless
+    rates, same = [], []
+    for blob in (0, 8):
+        m = StereoNoiseModel(textureless_hole_prob=0.5, speckle_prob=0.0, hole_blob_px=blob, edge_band_px=0)
+        out = m.apply(frame, CAM, np.random.default_rng(1))
+        hole = (out == 0) & plain
+        rates.append(hole[plain].mean())
+        both = plain[:, 1:] & plain[:, :-1]
+        same.append(np.mean(hole[:, 1:][both] == hole[:, :-1][both]))
+    assert rates[0] == pytest.approx(0.5, abs=0.02) and rates[1] == pytest.approx(0.5, abs=0.1)
+    assert same[0] == pytest.approx(0.5, abs=0.03)  # independent pixels
+    assert same[1] > 0.85                            # neighbours share a blob
+
+
+def test_gaussian_sources_have_unit_spread():
+    from sitl.stereo import _normal_table, _unit_field
+
+    t = _normal_table().astype(np.float64)
+    assert abs(t.mean()) < 1e-6 and t.std() == pytest.approx(1.0, abs=2e-3)
+    assert 4.0 < t.max() < 4.5 and np.all(np.diff(t) > 0)
+    rng = np.random.default_rng(0)
+    fields = np.stack([_unit_field((47, 84), 12, rng) for _ in range(300)])
+    var = fields.var(axis=0)
+    assert var.mean() == pytest.approx(1.0, abs=0.03)
+    # the per-pixel gain makes it stationary: grid points and mid-cells alike
+    assert var[::12, ::12].mean() == pytest.approx(var[6::12, 6::12].mean(), abs=0.1)
