@@ -863,6 +863,15 @@ class MavlinkLink:
         self._send(self._mav.heartbeat_encode(MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID,
                                               0, 0, mavlink2.MAV_STATE_ACTIVE))
 
+    def send_sys_status(self, *, healthy: bool, enabled: bool = True, load_permille: int = 0) -> None:
+        """SYS_STATUS with the MAV_SYS_STATUS_OBSTACLE_AVOIDANCE bit present / enabled /
+        healthy, so a ground station can show whether avoidance is working; battery fields
+        are "unknown" (-1 / UINT16_MAX), as for a component without a battery."""
+        bit = MAV_SYS_STATUS_OBSTACLE_AVOIDANCE
+        self._send(self._mav.sys_status_encode(
+            bit, bit if enabled else 0, bit if healthy else 0, int(np.clip(load_permille, 0, 1000)),
+            0xFFFF, -1, -1, 0, 0, 0, 0, 0, 0))
+
     def send_velocity_ned(self, v_ned_m_s: Sequence[float] | np.ndarray,
                           yaw_rate_rad_s: float | None = None) -> None:
         """SET_POSITION_TARGET_LOCAL_NED with velocity only (and yaw rate if given)."""

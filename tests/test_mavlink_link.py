@@ -319,6 +319,16 @@ def test_statustext_long_text_is_chunked_and_collision_fields():
     assert c.time_to_minimum_delta == pytest.approx(3.5)
 
 
+def test_sys_status_reports_obstacle_avoidance_health():
+    link, peer, _ = lockstep()
+    link.send_sys_status(healthy=False)
+    link.send_sys_status(healthy=True, load_permille=250)
+    bad, good = peer.of_type("SYS_STATUS")
+    assert bad.onboard_control_sensors_present == 0x20000000 == bad.onboard_control_sensors_enabled
+    assert bad.onboard_control_sensors_health == 0 and good.onboard_control_sensors_health == 0x20000000
+    assert good.load == 250 and good.battery_remaining == -1
+
+
 # ---- commands ----------------------------------------------------------------------------
 class AckingAutopilot:
     """Lockstep responder: answers COMMAND_LONG with COMMAND_ACK, optionally dropping some."""
