@@ -44,10 +44,15 @@ def _cases(rng: np.random.Generator, n: int) -> list[tuple[Pose, list[DroneInsta
     return cases
 
 
-def _stats(ms: list[float]) -> dict:
-    a = np.asarray(ms)
+def _stats(wall_ms: list[float], cpu_ms: list[float]) -> dict:
+    """Wall-clock figures, and this thread's CPU time (what one idle core would take; the
+    wall figures grow when other processes share the cores)."""
+    a, c = np.asarray(wall_ms), np.asarray(cpu_ms)
     return {"median_ms": round(float(np.median(a)), 2), "p90_ms": round(float(np.percentile(a, 90)), 2),
-            "fps": round(1000.0 / float(np.median(a)), 1)}
+            "fps": round(1000.0 / float(np.median(a)), 1),
+            "cpu_median_ms": round(float(np.median(c)), 2),
+            "cpu_p90_ms": round(float(np.percentile(c, 90)), 2),
+            "cpu_fps": round(1000.0 / float(np.median(c)), 1)}
 
 
 def bench_camera(name: str, frames: int, seed: int = 0) -> dict:
@@ -58,18 +63,22 @@ def bench_camera(name: str, frames: int, seed: int = 0) -> dict:
     rng = np.random.default_rng(seed)
     cases = _cases(rng, frames)
     renderer.render(scene, *cases[0])  # compile the scene and drone models once
-    render_ms, noise_ms, total_ms = [], [], []
+    noise.apply(renderer.render(scene, *cases[0]), cam, rng)  # and the noise tables
+    wall: dict[str, list[float]] = {"render": [], "noise": [], "render_plus_noise": []}
+    cpu: dict[str, list[float]] = {k: [] for k in wall}
     for pose, drones in cases:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         frame = renderer.render(scene, pose, drones)
-        t1 = time.perf_counter()
+        t1, c1 = time.perf_counter(), time.thread_time()
         noise.apply(frame, cam, rng)
-        t2 = time.perf_counter()
-        render_ms.append((t1 - t0) * 1e3)
-        noise_ms.append((t2 - t1) * 1e3)
-        total_ms.append((t2 - t0) * 1e3)
-    return {"width": cam.width, "height": cam.height, "frames": frames, "render": _stats(render_ms),
-            "noise": _stats(noise_ms), "render_plus_noise": _stats(total_ms)}
+        t2, c2 = time.perf_counter(), time.thread_time()
+        for key, (w, c) in {"render": (t1 - t0, c1 - c0), "noise": (t2 - t1, c2 - c1),
+                            "render_plus_noise": (t2 - t0, c2 - c0)}.items():
+            wall[key].append(w * 1e3)
+            cpu[key].append(c * 1e3)
+    out = {"width": cam.width, "height": cam.height, "frames": frames}
+    out.update({k: _stats(wall[k], cpu[k]) for k in wall})
+    return out
 
 
 def main() -> None:
@@ -78,6 +87,7 @@ def main() -> None:
     args = ap.parse_args()
     cv2.setNumThreads(1)
     out = {"bench": "render", "threads": 1, "numpy": np.__version__,
+           "load_avg_1min": round(os.getloadavg()[0], 2), "cpu_count": os.cpu_count(),
            "cameras": {name: bench_camera(name, args.frames) for name in CAMERA_PRESETS}}
     print(json.dumps(out))
 
