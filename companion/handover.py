@@ -36,7 +36,7 @@ from enum import Enum
 
 import numpy as np
 
-from companion.autopilot_modes import ModeSet, modes_for
+from companion.autopilot_modes import ModeSet, custom_mode, modes_for
 from companion.types import VehicleState, VelocityCommand
 
 log = logging.getLogger(__name__)
@@ -104,6 +104,7 @@ class Handover:
         self._autopilot = autopilot
         self.state = State.IDLE
         self.resume_mode: str | None = None
+        self._start_mode = ""
         self._threat_steps = 0
         self._clear_since_ns: int | None = None
         self._stream_start_ns = 0
@@ -158,8 +159,11 @@ class Handover:
             return []
         assert command is not None and command.v_ned_m_s is not None
         self.takeovers += 1
-        # already in the offboard mode (someone else's guided flight): give back to hold
-        self.resume_mode = vehicle.mode if vehicle.mode != modes.offboard else modes.hold
+        # already in the offboard mode (someone else's guided flight), or in a mode we could
+        # not ask for by name: give back to hold
+        self.resume_mode = vehicle.mode if vehicle.mode != modes.offboard \
+            and _known_mode(self._ap, vehicle.mode) else modes.hold
+        self._start_mode = vehicle.mode
         why = f": {command.reason}" if command.reason else ""
         out: list[Action] = [StatusText(f"avoidance: taking over from {self.resume_mode}{why}")]
         self._engage_after_ns = t_ns
@@ -177,7 +181,7 @@ class Handover:
 
     def _prestream(self, t_ns: int, vehicle: VehicleState, command: VelocityCommand | None,
                    modes: ModeSet) -> list[Action]:
-        if vehicle.mode != self.resume_mode and vehicle.mode != modes.offboard:
+        if vehicle.mode not in (self._start_mode, modes.offboard):
             return self._override(vehicle)
         if self._clear_for_hold(t_ns):
             self.state = State.IDLE  # never switched: nothing to give back
@@ -193,7 +197,7 @@ class Handover:
         if vehicle.mode == modes.offboard and t_ns >= self._engage_after_ns:
             self.state = State.ACTIVE
             return self._active(t_ns, vehicle, command, modes)
-        if vehicle.mode not in (self.resume_mode, modes.offboard):
+        if vehicle.mode not in (self._start_mode, self.resume_mode, modes.offboard):
             return self._override(vehicle)
         retry = self._retry(t_ns, modes.offboard, on_give_up=self._refused)
         if self.state is not State.ENGAGING:
@@ -301,6 +305,14 @@ class Handover:
     def _fallback_autopilot(self) -> str:
         ap = self._autopilot
         return ap() if callable(ap) else ap
+
+
+def _known_mode(autopilot: str, name: str) -> bool:
+    try:
+        custom_mode(autopilot, name)
+    except (ValueError, KeyError):
+        return False
+    return True
 
 
 def _is_threat(command: VelocityCommand | None) -> bool:

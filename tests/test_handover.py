@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from companion.handover import (
     Handover,
@@ -242,6 +244,72 @@ def test_autopilot_fallback_when_vehicle_does_not_know():
     assert [a.name for _, a in of(log, SetMode)] == ["GUIDED"]
 
 
+def test_unknown_mode_is_handed_back_as_hold():
+    h = Handover()
+    ap = FakeAutopilot("ardupilot", "MODE99", latency_s=0.3)  # a mode our table does not know
+    log = run(h, ap, lambda t: t < 1.0, 3.0)
+    assert [a.name for _, a in of(log, SetMode)] == ["GUIDED", "LOITER"] and h.overrides == 0
+
+
 def test_bad_config_raises():
     with pytest.raises(ValueError):
         HandoverConfig(min_threat_steps=0)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.sampled_from([("px4", "AUTO.MISSION"), ("ardupilot", "AUTO")]),
+       st.lists(st.booleans(), min_size=120, max_size=120),
+       st.lists(st.tuples(st.integers(0, 119), st.sampled_from(["pilot", "disarm", "land"])),
+                max_size=3),
+       st.integers(1, 6))
+def test_invariants_under_random_threats_and_interventions(ap_mode, threat_steps, events, latency):
+    """Whatever the threat pattern and interventions: nothing is sent while disarmed or
+    landed, PX4 OFFBOARD is only asked after >= 1.5 s of setpoints, nothing is sent between
+    an override and the end of its threat, and setpoints never pause more than 0.1 s while
+    the vehicle is in the offboard mode by our request."""
+    autopilot, mission = ap_mode
+    h = Handover()
+    ap = FakeAutopilot(autopilot, mission, latency_s=0.05 * latency)
+    offboard = "OFFBOARD" if autopilot == "px4" else "GUIDED"
+    pilot_mode = "POSCTL" if autopilot == "px4" else "LOITER"
+    by_step = {k: e for k, e in events}
+    sent: list[int] = []
+    locked_until_clear = False
+    clear_since = None
+    for k in range(240):  # 12 s; the threat pattern repeats at half resolution
+        t_ns = k * DT_NS
+        ev = by_step.get(k // 2) if k % 2 == 0 else None
+        if ev == "pilot":
+            ap.mode = pilot_mode
+        elif ev == "disarm":
+            ap.armed = False
+        elif ev == "land":
+            ap.landed = True
+        v = ap.vehicle(t_ns)
+        threat = threat_steps[k // 2]
+        cmd = threat_cmd(t_ns) if threat else clear_cmd(t_ns)
+        state_before = h.state
+        actions = h.step(t_ns, v, cmd)
+        ap.apply(t_ns, actions)
+        clear_since = None if threat else (t_ns if clear_since is None else clear_since)
+        if h.state is State.OVERRIDDEN and state_before is not State.OVERRIDDEN:
+            locked_until_clear = True
+        if locked_until_clear and clear_since is not None and t_ns - clear_since >= 1_000_000_000:
+            locked_until_clear = False
+        commands = [a for a in actions if isinstance(a, SendVelocity | SetMode)]
+        if not v.armed or v.landed:
+            assert commands == []
+        if locked_until_clear and h.state is State.OVERRIDDEN:
+            assert commands == []
+        for a in actions:
+            if isinstance(a, SendVelocity):
+                sent.append(t_ns)
+            if isinstance(a, SetMode) and a.name == offboard and autopilot == "px4":
+                run_start = sent[-1]
+                for earlier in reversed(sent[:-1]):
+                    if run_start - earlier > 300_000_000:
+                        break
+                    run_start = earlier
+                assert t_ns - run_start >= 1_500_000_000
+        if h.state is State.ACTIVE and v.mode == offboard and sent:
+            assert t_ns - sent[-1] <= 100_000_000
