@@ -9,9 +9,12 @@ The model works in disparity, where a stereo matcher makes its errors, then conv
    straddles the edge. Against sky (d_bg = 0) this throws points far behind the object.
 3. Matching noise: white Gaussian N(0, sigma_d^2) plus optional spatially correlated noise
    (Gaussian field at 1/`correlated_scale_px` resolution, bicubically upsampled), so
-   sigma_Z ~= Z^2 sigma_d / (f B).
+   sigma_Z ~= Z^2 sigma_d / (f B). Normals come from a 16-bit inverse-CDF table (exact
+   quantiles, tails cut at 4.3 sigma), which is several times cheaper than float draws.
 4. Sub-pixel quantisation to steps of `quantisation_px` (1/16 for SGBM-style matchers).
-5. Optional streaks: short row runs that copy their first disparity or drop out, like the
+5. Optional median post-filter (`median_px` 3 or 5, as SGBM/ZED post-processing does):
+   it rounds corners and erases structures thinner than about half the window (rotor arms).
+   Optional streaks: short row runs that copy their first disparity or drop out, like the
    scanline artefacts of semi-global matching.
 6. Holes: textureless surfaces drop out with `textureless_hole_prob` (in blobs about
    `hole_blob_px` across when it is > 0, since matchers fail in patches, not single pixels),
@@ -49,6 +52,7 @@ class StereoNoiseModel:
     correlated_scale_px: int = 24
     streaks_per_100_rows: float = 0.0
     hole_blob_px: int = 0
+    median_px: int = 0
     min_depth_m: float | None = None
     max_depth_m: float | None = None
 
@@ -61,10 +65,13 @@ class StereoNoiseModel:
             raise ValueError("noise magnitudes, band width and streak rate must be >= 0")
         if self.correlated_scale_px < 1 or self.hole_blob_px < 0:
             raise ValueError("correlated_scale_px must be >= 1 and hole_blob_px >= 0")
+        if self.median_px not in (0, 3, 5):
+            raise ValueError("median_px must be 0 (off), 3 or 5")
 
     @property
     def effective_sigma_px(self) -> float:
-        """RMS disparity error on a flat textured surface: white, correlated and rounding."""
+        """RMS disparity error on a flat textured surface: white, correlated and rounding
+        (without the median filter, which lowers it)."""
         return float(np.sqrt(self.disparity_sigma_px ** 2 + self.correlated_sigma_px ** 2
                              + self.quantisation_px ** 2 / 12.0))
 
@@ -85,6 +92,7 @@ class StereoNoiseModel:
             correlated_scale_px=int(rng.integers(8, 64)),
             streaks_per_100_rows=float(rng.uniform(0.0, 6.0)),
             hole_blob_px=int(rng.choice([0, 4, 8, 16])),
+            median_px=int(rng.choice([0, 3, 5])),
         )
 
     def apply(self, rendered: RenderedFrame | np.ndarray, camera: CameraModel,
@@ -108,6 +116,8 @@ class StereoNoiseModel:
         if self.quantisation_px > 0:
             np.round(disp * np.float32(1.0 / self.quantisation_px), out=disp)
             disp *= np.float32(self.quantisation_px)
+        if self.median_px:
+            disp = cv2.medianBlur(disp, self.median_px)
         if self.streaks_per_100_rows > 0:
             self._streaks(disp, rng)
         hole = self._holes(surface, textureless, rng)

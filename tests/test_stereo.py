@@ -198,3 +198,16 @@ def test_gaussian_sources_have_unit_spread():
     assert var.mean() == pytest.approx(1.0, abs=0.03)
     # the per-pixel gain makes it stationary: grid points and mid-cells alike
     assert var[::12, ::12].mean() == pytest.approx(var[6::12, 6::12].mean(), abs=0.1)
+
+
+def test_median_filter_erases_thin_structures_and_keeps_wide_ones():
+    depth = np.full(SHAPE, np.inf, np.float32)
+    depth[100:102, 50:600] = 5.0     # a 2 px thin arm
+    depth[200:260, 200:300] = 5.0    # a body
+    quiet = dict(disparity_sigma_px=0.0, correlated_sigma_px=0.0, speckle_prob=0.0, edge_band_px=0)
+    raw = StereoNoiseModel(**quiet).apply(depth, CAM, np.random.default_rng(0))
+    med = StereoNoiseModel(median_px=5, **quiet).apply(depth, CAM, np.random.default_rng(0))
+    assert np.all(raw[100:102, 50:600] > 0) and not med[95:107].any()
+    np.testing.assert_array_equal(med[203:257, 203:297], raw[203:257, 203:297])
+    with pytest.raises(ValueError):
+        StereoNoiseModel(median_px=4)
