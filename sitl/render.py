@@ -193,6 +193,10 @@ class DepthRenderer:
 
     def _scene_group(self, scene: Sequence[Primitive]) -> _Group:
         key = tuple(scene)
+        try:
+            hash(key)
+        except TypeError:  # primitives holding arrays: fine to draw, not to cache
+            return _Group(key)
         group = self._scene_cache.get(key)
         if group is None:
             group = _Group(key)

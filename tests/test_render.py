@@ -267,3 +267,8 @@ def test_batched_and_one_by_one_intersection_agree(monkeypatch, seed):
     for x, y in zip(a.drones, b.drones, strict=True):
         assert (x.bbox, x.visible_px, x.occluded_fraction) == (y.bbox, y.visible_px, y.occluded_fraction)
     assert sum(x.visible_px for x in a.drones) > 100
+
+
+def test_unhashable_primitives_still_render(renderer):
+    f = renderer.render([Sphere(np.array([6.0, 0.0, -10.0]), 0.5)], LEVEL)
+    assert f.depth_m[188, 336] == pytest.approx(5.5, abs=1e-3)
