@@ -313,3 +313,48 @@ def test_invariants_under_random_threats_and_interventions(ap_mode, threat_steps
                 assert t_ns - run_start >= 1_500_000_000
         if h.state is State.ACTIVE and v.mode == offboard and sent:
             assert t_ns - sent[-1] <= 100_000_000
+
+
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+def test_take_over_and_give_back_in_lockstep_with_sim_autopilot(flavour):
+    """Link + mission client + hand-over against the simulated autopilot, on the wire."""
+    from companion.mavlink_link import MavlinkLink
+    from companion.mission_client import arm_and_takeoff, start_mission, upload_mission
+    from sitl.autopilot import SimAutopilot
+
+    clock = {"t": 0}
+    ap = SimAutopilot(flavour=flavour)
+    box: dict = {}
+
+    def pump(dt_s: float) -> None:
+        clock["t"] += int(round(dt_s * 1e9))
+        box["link"].feed(b"".join(ap.step(clock["t"])))
+        box["link"].tick()
+
+    link = MavlinkLink.from_transport(lambda b: ap.feed(b, clock["t"]), clock_ns=lambda: clock["t"],
+                                      pump=pump)
+    box["link"] = link
+    link.wait_heartbeat(5.0)
+    upload_mission(link, [(60.0, 0.0, -8.0), (60.0, 60.0, -8.0)], speed_m_s=3.0)
+    arm_and_takeoff(link, 8.0)
+    start_mission(link)
+    mission, offboard = ("AUTO.MISSION", "OFFBOARD") if flavour == "px4" else ("AUTO", "GUIDED")
+    h = Handover()
+    t0 = clock["t"]
+    modes = [link.mode]
+    e_at_start = link.vehicle.p_ned_m[1]
+    for _ in range(200):  # 10 s at 20 Hz; a threat from 2 s to 5 s asks for 2 m/s east
+        pump(0.05)
+        t_s = (clock["t"] - t0) * 1e-9
+        threat = 2.0 <= t_s < 5.0
+        cmd = VelocityCommand(clock["t"], AWAY.copy() if threat else None, threat)
+        for a in h.step(clock["t"], link.vehicle, cmd):
+            if isinstance(a, SendVelocity):
+                link.send_velocity_ned(a.v_ned_m_s)
+            elif isinstance(a, SetMode):
+                link.set_mode_async(a.name)
+        if link.mode != modes[-1]:
+            modes.append(link.mode)
+    assert modes == [mission, offboard, mission] and ap.mode == mission
+    assert link.vehicle.p_ned_m[1] - e_at_start > 3.0  # it did side-step east
+    assert h.overrides == 0 and h.state is State.IDLE
