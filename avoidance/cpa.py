@@ -32,15 +32,19 @@ def closest_approach(p_rel_ned: np.ndarray, v_rel_ned: np.ndarray,
     horizon = np.asarray(horizon_s, dtype=np.float64)
     if np.any(horizon < 0):
         raise ValueError("horizon_s must be >= 0")
-    pv = np.einsum("...i,...i->...", p, v)
-    vv = np.einsum("...i,...i->...", v, v)
+    pv = _dot(p, v)
+    vv = _dot(v, v)
     moving = vv > _V2_EPS
     with np.errstate(divide="ignore", invalid="ignore"):
         t_star = np.where(moving, -pv / np.where(moving, vv, 1.0), 0.0)
     t = np.clip(t_star, 0.0, horizon)
-    r = p + v * t[..., None]
-    d = np.sqrt(np.einsum("...i,...i->...", r, r))
-    return t, d
+    r = p + v * t[..., None]  # not the expanded quadratic: it cancels badly for near misses
+    return t, np.sqrt(_dot(r, r))
+
+
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise dot product over the last axis (length 3); faster than einsum for these sizes."""
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
 
 
 def separation_at(p_rel_ned: np.ndarray, v_rel_ned: np.ndarray, t_s: float | np.ndarray) -> np.ndarray:
