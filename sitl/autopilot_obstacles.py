@@ -32,6 +32,7 @@ STALE_NS = 500_000_000
 N_BINS = 72
 BIN_DEG = 5.0
 _NEVER = -(1 << 62)
+_BIN_ANGLES_RAD = np.radians(np.arange(N_BINS) * BIN_DEG)
 
 
 def message_increment_deg(msg) -> float:
@@ -43,11 +44,11 @@ def message_increment_deg(msg) -> float:
     return inc
 
 
-def max_speed_from_distance(jerk_m_s3: float, accel_m_s2: float, dist_m: float) -> float:
-    """PX4 math::trajectory::computeMaxSpeedFromDistance with final speed 0."""
+def max_speed_from_distance(jerk_m_s3: float, accel_m_s2: float, dist_m):
+    """PX4 math::trajectory::computeMaxSpeedFromDistance with final speed 0 (numpy-aware)."""
     b = 4.0 * accel_m_s2 * accel_m_s2 / jerk_m_s3
-    c = -2.0 * accel_m_s2 * max(dist_m, 0.0)
-    return 0.5 * (-b + math.sqrt(b * b - 4.0 * c))
+    c = -2.0 * accel_m_s2 * np.maximum(dist_m, 0.0)
+    return 0.5 * (-b + np.sqrt(b * b - 4.0 * c))
 
 
 @dataclass(frozen=True)
@@ -114,17 +115,19 @@ class Px4ObstacleMap:
         direction = v[:2] / speed
         d = self.current(t_ns)
         vel_max = speed
-        angles = np.radians(np.arange(N_BINS) * BIN_DEG)
-        for j in np.flatnonzero(np.isfinite(d)):
-            u = np.array([math.cos(angles[j]), math.sin(angles[j])])
-            proj = float(u @ direction)
-            if proj <= 0.01:
-                continue
-            v_par = max(0.0, float(u @ v_now_ned[:2]))
-            stop = max(0.0, float(d[j]) - params.cp_dist_m - v_par * params.cp_delay_s)
-            v_bin = min(params.xy_p * stop, max_speed_from_distance(params.jerk_m_s3,
-                                                                    params.accel_m_s2, stop))
-            vel_max = min(vel_max, v_bin / proj)
+        known = np.isfinite(d)
+        if np.any(known):
+            ang = _BIN_ANGLES_RAD[known]
+            u = np.stack([np.cos(ang), np.sin(ang)], axis=1)
+            proj = u @ direction
+            ahead = proj > 0.01
+            if np.any(ahead):
+                u, proj, dist = u[ahead], proj[ahead], d[known][ahead]
+                v_par = np.maximum(0.0, u @ np.asarray(v_now_ned[:2], dtype=np.float64))
+                stop = np.maximum(0.0, dist - params.cp_dist_m - v_par * params.cp_delay_s)
+                v_smooth = max_speed_from_distance(params.jerk_m_s3, params.accel_m_s2, stop)
+                v_bin = np.minimum(params.xy_p * stop, v_smooth) / proj
+                vel_max = min(vel_max, float(np.min(v_bin)))
         sp_bin = int(round(math.degrees(math.atan2(direction[1], direction[0])) / BIN_DEG)) % N_BINS
         if np.isnan(d[sp_bin]) and not params.go_no_data:
             vel_max = 0.0

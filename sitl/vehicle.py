@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from companion.frames import R_from_euler, euler_from_R, quat_from_R
+from companion.frames import R_from_euler, quat_from_R
 
 GRAVITY_M_S2 = 9.80665
 
@@ -206,21 +206,23 @@ class Vehicle:
 
     def _limit(self, v_des: np.ndarray) -> np.ndarray:
         lim = self.limits
-        v = v_des.copy()
-        h = float(np.hypot(v[0], v[1]))
+        vn, ve, vd = float(v_des[0]), float(v_des[1]), float(v_des[2])
+        h = math.hypot(vn, ve)
         if h > lim.max_speed_h_m_s:
-            v[:2] *= lim.max_speed_h_m_s / h
-        v[2] = float(np.clip(v[2], -lim.max_climb_m_s, lim.max_descent_m_s))
-        return v
+            k = lim.max_speed_h_m_s / h
+            vn, ve = vn * k, ve * k
+        vd = min(max(vd, -lim.max_climb_m_s), lim.max_descent_m_s)
+        return np.array([vn, ve, vd])
 
     def _acceleration(self, v_des: np.ndarray) -> np.ndarray:
         lim = self.limits
-        a = (v_des - self.v_ned_m_s) / lim.tau_v_s
-        h = float(np.hypot(a[0], a[1]))
+        an, ae, ad = ((float(v_des[i]) - float(self.v_ned_m_s[i])) / lim.tau_v_s for i in range(3))
+        h = math.hypot(an, ae)
         if h > lim.max_accel_h_m_s2:
-            a[:2] *= lim.max_accel_h_m_s2 / h
-        a[2] = float(np.clip(a[2], -lim.max_accel_v_m_s2, lim.max_accel_v_m_s2))
-        return a
+            k = lim.max_accel_h_m_s2 / h
+            an, ae = an * k, ae * k
+        ad = min(max(ad, -lim.max_accel_v_m_s2), lim.max_accel_v_m_s2)
+        return np.array([an, ae, ad])
 
     def step(self, dt_s: float) -> None:
         """Advance by dt_s seconds (semi-implicit Euler; keep dt_s <= 0.02 for smooth output)."""
@@ -288,14 +290,16 @@ class Vehicle:
         self.roll_rad, self.pitch_rad = roll, pitch
 
     def _tilt_from_accel(self) -> tuple[float, float]:
-        """Roll and pitch that point the thrust (-body z) along a - g, yaw kept."""
-        z_b = np.array([0.0, 0.0, GRAVITY_M_S2]) - self.a_ned_m_s2
-        z_b /= np.linalg.norm(z_b)
-        x_c = np.array([math.cos(self.yaw_rad), math.sin(self.yaw_rad), 0.0])
-        y_b = np.cross(z_b, x_c)
-        y_b /= np.linalg.norm(y_b)
-        x_b = np.cross(y_b, z_b)
-        roll, pitch, _ = euler_from_R(np.column_stack([x_b, y_b, z_b]))
+        """Roll and pitch (ZYX, yaw kept) that point the thrust (-body z) along a - g: in the
+        heading frame body z is (sin p cos r, -sin r, cos p cos r) = (-a_fwd, -a_right, g - a_d)/n."""
+        a = self.a_ned_m_s2
+        cy, sy = math.cos(self.yaw_rad), math.sin(self.yaw_rad)
+        a_fwd = cy * float(a[0]) + sy * float(a[1])
+        a_right = -sy * float(a[0]) + cy * float(a[1])
+        up = GRAVITY_M_S2 - float(a[2])
+        n = math.sqrt(a_fwd * a_fwd + a_right * a_right + up * up)
+        roll = math.asin(max(-1.0, min(1.0, a_right / n)))
+        pitch = math.atan2(-a_fwd, up)
         tilt = math.hypot(roll, pitch)
         if tilt > self.limits.max_tilt_rad:
             roll, pitch = (roll * self.limits.max_tilt_rad / tilt, pitch * self.limits.max_tilt_rad / tilt)

@@ -29,6 +29,7 @@ from sitl.scenario import get_scenario
 NS = 1_000_000_000
 VEL_ONLY = 0x0DC7
 VEL_YAW_RATE = 0x05C7
+_FAST_STREAMS = {30, 31, 32, 33, 331}  # ATTITUDE(_QUATERNION), LOCAL/GLOBAL_POSITION, ODOMETRY
 
 
 class Lockstep:
@@ -41,6 +42,7 @@ class Lockstep:
         self.t_ns = 0
         self.log: list = []
         self.on_tick = None
+        self.decode_all = False  # decoding every 50 Hz stream costs more than the simulation
 
     def send(self, msg) -> None:
         self.ap.handle(msg, self.t_ns)
@@ -53,7 +55,8 @@ class Lockstep:
                 self.on_tick(self)
             for pkt in self.ap.step(self.t_ns):
                 assert pkt[0] == 0xFD  # MAVLink 2 framing
-                got += self.rx.parse_buffer(pkt) or []
+                if self.decode_all or int.from_bytes(pkt[7:10], "little") not in _FAST_STREAMS:
+                    got += self.rx.parse_buffer(pkt) or []
         self.log += got
         return got
 
@@ -130,6 +133,7 @@ def test_heartbeat_identifies_autopilot_and_mode(flavour, autopilot, mode):
 
 def test_telemetry_rates_follow_the_table_and_set_message_interval():
     h = Lockstep(flavour="px4")
+    h.decode_all = True
     h.run(0.5, dt_s=0.005)
     got = h.run(2.0, dt_s=0.005)
     count = {k: sum(m.get_type() == k for m in got) for k in
@@ -145,6 +149,7 @@ def test_telemetry_rates_follow_the_table_and_set_message_interval():
 
 def test_time_boot_ms_comes_from_injected_time():
     h = Lockstep(flavour="px4", boot_t_ns=5 * NS)
+    h.decode_all = True
     h.t_ns = 5 * NS
     got = h.run(1.0)
     att = [m for m in got if m.get_type() == "ATTITUDE"]
@@ -382,6 +387,7 @@ def test_velocity_and_acceleration_limits_in_offboard():
     h.on_tick = lambda s: s.velocity((30.0, 0.0, -9.0)) if s.t_ns % (NS // 10) == 0 else None
     h.run(1.5)
     h.set_mode("OFFBOARD")
+    h.decode_all = True
     got = h.run(6.0, dt_s=0.01)
     lp = [m for m in got if m.get_type() == "LOCAL_POSITION_NED"]
     v = np.array([[m.vx, m.vy, m.vz] for m in lp])
