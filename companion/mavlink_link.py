@@ -470,6 +470,7 @@ class MavlinkLink:
         self.bytes_received = 0
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
+        self._raw_taps: list[Callable[[str, int, bytes], None]] = []
 
     # ---- construction ------------------------------------------------------------------
     @classmethod
@@ -531,11 +532,26 @@ class MavlinkLink:
             if callback in self._listeners:
                 self._listeners.remove(callback)
 
+    def add_raw_tap(self, tap: Callable[[str, int, bytes], None]) -> None:
+        """Call `tap(direction, t_ns, data)` with every byte chunk received ("rx") and every
+        packed frame sent ("tx"), e.g. to write a .tlog beside the flight log."""
+        with self._lock:
+            self._raw_taps.append(tap)
+
+    def _tap(self, direction: str, t_ns: int, data: bytes) -> None:
+        for tap in list(self._raw_taps):
+            try:
+                tap(direction, t_ns, data)
+            except Exception:
+                log.exception("raw tap failed")
+
     def feed(self, data: bytes) -> int:
         """Parse received bytes; returns the number of valid messages handled."""
         if not data:
             return 0
         rx_ns = self.clock_ns()
+        if self._raw_taps:
+            self._tap("rx", rx_ns, bytes(data))
         n = 0
         with self._lock:
             self.bytes_received += len(data)
@@ -1051,8 +1067,12 @@ class _Writer:
         self._link = link
 
     def write(self, buf: bytes) -> None:
-        self._link.transport.write(bytes(buf))
-        self._link._wrote(len(buf))
+        data = bytes(buf)
+        link = self._link
+        link.transport.write(data)
+        link._wrote(len(data))
+        if link._raw_taps:
+            link._tap("tx", link.clock_ns(), data)
 
 
 _HANDLERS: dict[str, Callable[[MavlinkLink, Any, int], None]] = {

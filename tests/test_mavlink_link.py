@@ -329,6 +329,17 @@ def test_sys_status_reports_obstacle_avoidance_health():
     assert good.load == 250 and good.battery_remaining == -1
 
 
+def test_raw_tap_sees_both_directions():
+    link, peer, clock = lockstep()
+    seen: list[tuple[str, int, bytes]] = []
+    link.add_raw_tap(lambda d, t, b: seen.append((d, t, b)))
+    hb = peer.heartbeat()
+    link.feed(hb)
+    link.tick()
+    assert seen[0] == ("rx", clock.t_ns, hb)
+    assert seen[1][0] == "tx" and seen[1][2] == peer.raw[-1]
+
+
 # ---- commands ----------------------------------------------------------------------------
 class AckingAutopilot:
     """Lockstep responder: answers COMMAND_LONG with COMMAND_ACK, optionally dropping some."""
