@@ -142,10 +142,14 @@ class Avoider:
 
     def decide(self, t_ns: int, tracks: Iterable[Track], vehicle: VehicleState,
                v_desired_ned: np.ndarray | None = None) -> VelocityCommand:
-        """Command for decision time `t_ns` (capture time of the newest data).
+        """Command for decision time `t_ns` (the injected clock; `latency_s` runs from it to when the
+        command acts). Tracks and vehicle may be stamped earlier: each is predicted from its own stamp.
 
         `v_desired_ned` is what the mission wants; None means "keep the current velocity".
-        Returns a VelocityCommand whose v_ned_m_s is None when no override is needed.
+        Returns a VelocityCommand whose v_ned_m_s is None when no override is needed, with the
+        smallest predicted miss distance and the time from `t_ns` to that closest approach.
+        The latency model assumes the returned setpoints (or, with None, the mission's) are what
+        the autopilot is given.
         """
         cfg = self.config
         if self._last_t_ns is not None and t_ns < self._last_t_ns:
@@ -180,7 +184,7 @@ class Avoider:
                                               cfg.horizon_s)
             d_des, t_des = d[0], t[0]
         if not self._update_threat(t_ns, d_des - radius):
-            sep, ttc = _worst(d_des, t_des, radius)
+            sep, ttc = _worst(d_des, t_des, radius, cfg.latency_s)
             self._in_flight.record(t_ns, v_des)
             return VelocityCommand(t_ns, None, False, "clear" if len(pred) else "no tracks", sep, ttc)
         cmd = self._plan(t_ns, pred, p_rel, radius, p_act, v_act, v_des)
@@ -247,7 +251,7 @@ class Avoider:
             ep.side = 1 if lateral[i] > 0 else -1
         v_cmd = cand[i].copy()
         ep.last_cmd = v_cmd
-        sep, ttc = _worst(d[i], t[i], radius)
+        sep, ttc = _worst(d[i], t[i], radius, cfg.latency_s)
         return VelocityCommand(t_ns, v_cmd, True, reason, sep, ttc)
 
     def _candidates(self, v_act: np.ndarray, v_down: np.ndarray, extra: np.ndarray,
@@ -322,12 +326,13 @@ def _right_unit(v_des: np.ndarray, p_rel: np.ndarray, margin: np.ndarray) -> np.
     return np.array([-h[1], h[0]])
 
 
-def _worst(d: np.ndarray, t: np.ndarray, radius: np.ndarray) -> tuple[float, float]:
-    """Smallest miss distance and the CPA time of the track with the smallest margin."""
+def _worst(d: np.ndarray, t: np.ndarray, radius: np.ndarray, latency_s: float) -> tuple[float, float]:
+    """Smallest miss distance and the CPA time (from the decision, so + latency) of the track with the
+    smallest margin."""
     if len(d) == 0:
         return float("inf"), float("inf")
     k = int(np.argmin(d - radius))
-    return float(d.min()), float(t[k])
+    return float(d.min()), float(t[k]) + latency_s
 
 
 def _describe(lateral: float, dz: float, v: np.ndarray, v_des: np.ndarray) -> str:

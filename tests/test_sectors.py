@@ -2,6 +2,8 @@
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from avoidance.sectors import UINT16_MAX, obstacle_points_3d, obstacle_sectors
 from companion.frames import R_from_euler
@@ -130,3 +132,14 @@ def test_points_3d_radius_and_range_filter():
     pts = obstacle_points_3d(tr, vehicle(), T0, object_radius_m=0.5, max_distance_m=20.0)
     assert len(pts) == 1
     np.testing.assert_allclose(pts[0], [9.5, 0.0, 0.0], atol=1e-9)
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.floats(-179.0, 179.0), st.floats(1.0, 19.0), st.floats(-180.0, 180.0))
+def test_property_bearing_sector_holds_the_range(bearing_deg, rng_m, yaw_deg):
+    m = sectors([bearing_track(bearing_deg, rng_m, yaw_deg)], vehicle(yaw_deg=yaw_deg), object_radius_m=0.5)
+    i = int(np.round((bearing_deg % 360.0) / 5.0)) % 72
+    assert m.distances_cm[i] == max(30, int(np.round((rng_m - 0.5) * 100)))
+    # Every other entry is either that same distance (the track's angular extent) or untouched.
+    others = np.delete(m.distances_cm, i)
+    assert np.all(np.isin(others, [m.distances_cm[i], 2001, UINT16_MAX]))
