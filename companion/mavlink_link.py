@@ -18,6 +18,7 @@ messages from other systems or components are counted but not used.
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import os
 import re
@@ -60,6 +61,7 @@ STATUSTEXT_CHUNK = 50
 # HEARTBEAT types of peripherals and peers that can share the link but never fly it
 _NOT_A_VEHICLE = frozenset({6, 18, 26, 27, 30, 31, 32, 33, 34, 36, 37, 38, 39, 40, 41, 42, 44, 48})
 _UNIX_TIME_US = 10**15  # time_usec above this (~31 years of uptime) is Unix time, not boot time
+_SIGNING_EPOCH_S = 1420070400  # 2015-01-01 00:00:00 UTC
 
 
 # ---------------------------------------------------------------------------------------
@@ -428,7 +430,9 @@ class MavlinkLink:
                  pose_history: PoseHistory | None = None,
                  heartbeat_period_s: float = 1.0, link_lost_s: float = 5.0,
                  pump: Callable[[float], None] | None = None, url: str = "",
-                 connect_timeout_s: float = 10.0) -> None:
+                 connect_timeout_s: float = 10.0, signing_key: bytes | str | None = None,
+                 signing_link_id: int = 0, allow_unsigned: bool = False,
+                 wall_time_s: Callable[[], float] = time.time) -> None:
         if isinstance(transport, str):
             url, transport = transport, open_transport(transport, connect_timeout_s=connect_timeout_s)
         self.transport = transport
@@ -447,6 +451,9 @@ class MavlinkLink:
         self._mav = mavlink2.MAVLink(_Writer(self), srcSystem=self.system_id,
                                      srcComponent=self.component_id)
         self._mav.robust_parsing = True
+        self.rejected_signature = 0
+        if signing_key is not None:
+            self._setup_signing(signing_key, signing_link_id, allow_unsigned, wall_time_s)
         self._t0_ns = clock_ns()
         self._last_hb_sent_ns: int | None = None
         self._last_ap_hb_ns: int | None = None
@@ -471,6 +478,23 @@ class MavlinkLink:
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._raw_taps: list[Callable[[str, int, bytes], None]] = []
+
+    def _setup_signing(self, key: bytes | str, link_id: int, allow_unsigned: bool,
+                       wall_time_s: Callable[[], float]) -> None:
+        """MAVLink 2 signing: a 32-byte key (or a passphrase, hashed with SHA-256 as
+        MAVProxy and QGroundControl do). The signing timestamp counts 10 us since
+        2015-01-01 UTC by definition, hence wall time here (and only here)."""
+        if isinstance(key, str):
+            key = hashlib.sha256(key.encode()).digest()
+        if len(key) != 32:
+            raise ValueError(f"MAVLink signing key must be 32 bytes, got {len(key)}")
+        sig = self._mav.signing
+        sig.secret_key = bytes(key)
+        sig.sign_outgoing = True
+        sig.link_id = int(link_id) & 0xFF
+        sig.timestamp = max(0, int((wall_time_s() - _SIGNING_EPOCH_S) * 100_000))
+        if allow_unsigned:
+            sig.allow_unsigned_callback = lambda _mav, _msg_id: True
 
     # ---- construction ------------------------------------------------------------------
     @classmethod
@@ -565,7 +589,9 @@ class MavlinkLink:
         out: list[Any] = []
         m = self._parse_one(data)
         while m is not None:
-            if isinstance(m, mavlink2.MAVLink_bad_data):
+            if isinstance(m, mavlink2.MAVLink_bad_data) and "signature" in str(m.reason):
+                self.rejected_signature += 1  # a whole, CRC-valid frame: no resync needed
+            elif isinstance(m, mavlink2.MAVLink_bad_data):
                 self.bad_data += 1
                 self._resync(m)
             elif isinstance(m, mavlink2.MAVLink_unknown):
@@ -810,7 +836,8 @@ class MavlinkLink:
             return {"url": self.url, "autopilot": self._autopilot,
                     "target": [self.target_system, self.target_component],
                     "sent": dict(self.sent), "received": dict(self.received),
-                    "bad_data": self.bad_data, "unknown": self.unknown, "ignored": self.ignored,
+                    "bad_data": self.bad_data, "unknown": self.unknown,
+                    "rejected_signature": self.rejected_signature, "ignored": self.ignored,
                     "bytes_sent": self.bytes_sent, "bytes_received": self.bytes_received,
                     "clock_offset_ns": self.clock_map.offset_ns,
                     "autopilot_reboots": self.clock_map.reboots}

@@ -340,6 +340,35 @@ def test_raw_tap_sees_both_directions():
     assert seen[1][0] == "tx" and seen[1][2] == peer.raw[-1]
 
 
+def test_signed_link_signs_and_rejects_unsigned_or_replayed():
+    key = bytes(range(32))
+    link, peer, _ = lockstep(signing_key=key, wall_time_s=lambda: 1.7e9)
+    peer.rx.signing.secret_key = key  # the autopilot checks our signatures
+    peer.mav.signing.secret_key, peer.mav.signing.sign_outgoing = key, True
+    peer.mav.signing.timestamp = int((1.7e9 - 1420070400) * 1e5)
+    link.tick()
+    raw = peer.raw[-1]
+    assert raw[2] & 0x01 and len(raw) == 10 + 9 + 2 + 13  # signed heartbeat (9-byte payload)
+    assert peer.of_type("HEARTBEAT") and peer.rx.signing.goodsig_count == 1
+    signed = peer.heartbeat()
+    link.feed(signed)
+    assert link.autopilot == "px4"
+    link.feed(signed)  # a replay: same timestamp
+    unsigned = Peer()
+    link.feed(unsigned.pack(unsigned.mav.mission_current_encode(4)))
+    assert link.rejected_signature == 2 and link.mission_current_seq is None
+    assert link.bad_data == 0
+    with pytest.raises(ValueError, match="32 bytes"):
+        lockstep(signing_key=b"short")
+
+
+def test_signing_passphrase_and_allow_unsigned():
+    link, _, _ = lockstep(signing_key="correct horse", allow_unsigned=True)
+    unsigned = Peer()
+    link.feed(unsigned.heartbeat())
+    assert link.autopilot == "px4" and link.rejected_signature == 0
+
+
 # ---- commands ----------------------------------------------------------------------------
 class AckingAutopilot:
     """Lockstep responder: answers COMMAND_LONG with COMMAND_ACK, optionally dropping some."""
