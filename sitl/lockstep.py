@@ -46,9 +46,11 @@ class LockstepOptions:
     out_hz: float = 20.0
     physics_dt_s: float = 0.01
     perception_latency_s: float = 0.12
+    perception: bool = True  # False: no camera/perception at all (the no-avoidance baseline)
     cp_dist_m: float | None = None  # default: 3 m in obstacle-distance mode, off otherwise
     avoidance: AvoidanceConfig = field(default_factory=AvoidanceConfig)
-    settle_s: float = 4.0  # after the scenario's duration, wait for the mission to finish
+    max_extra_s: float = 40.0  # after the scenario's duration, wait this long at most for the
+    # mission to finish and the companion to hand control back
 
 
 class _Pipe:
@@ -105,8 +107,10 @@ def _build(world: LockstepWorld, scenario: Scenario, opts: LockstepOptions, seed
     return comp, source
 
 
-def run_encounter(scenario: Scenario, *, seed: int, opts: LockstepOptions | None = None) -> dict:
-    """Fly one encounter; returns its summary (separation, collision, mission delay, ...)."""
+def run_encounter(scenario: Scenario, *, seed: int, opts: LockstepOptions | None = None,
+                  record_trajectory: bool = False) -> dict:
+    """Fly one encounter; returns its summary (separation, collision, mission timing, ...).
+    With `record_trajectory`, host and intruder NED positions at 5 Hz are included."""
     opts = opts or LockstepOptions()
     wall0 = time.perf_counter()
     world = LockstepWorld(scenario, opts)
@@ -128,6 +132,9 @@ def run_encounter(scenario: Scenario, *, seed: int, opts: LockstepOptions | None
     trackset: TrackSet | None = None
     decision = None
     max_deviation = 0.0
+    traj_host: list[list[float]] = []
+    traj_intr: list[list[list[float]]] = []
+    next_traj = 0
     took_over = False
     t_limit = None
     while True:
@@ -135,12 +142,14 @@ def run_encounter(scenario: Scenario, *, seed: int, opts: LockstepOptions | None
         vehicle = link.vehicle
         clock.observe(vehicle, t)
         if clock.t0_ns is not None and t_limit is None:
-            t_limit = clock.t0_ns + int((scenario.duration_s + opts.settle_s) * NS)
+            t_limit = clock.t0_ns + int(scenario.duration_s * NS)
         if t_limit is not None and t >= t_limit:
-            break
+            done = world.autopilot.truth.mission_finished and not comp.handover.in_control
+            if done or t >= t_limit + int(opts.max_extra_s * NS):
+                break
         if clock.t0_ns is None and t > 120 * NS:
             raise RuntimeError("lockstep: the mission never started")
-        if t >= next_cam:
+        if opts.perception and t >= next_cam:
             next_cam += cam_dt
             frame = comp.capture(t)
             if frame is not None:
@@ -162,12 +171,16 @@ def run_encounter(scenario: Scenario, *, seed: int, opts: LockstepOptions | None
             took_over = took_over or comp.handover.in_control
             if clock.t0_ns is not None:
                 max_deviation = max(max_deviation, _deviation(vehicle.p_ned_m, scenario))
+                if record_trajectory and t >= next_traj:
+                    next_traj = t + NS // 5
+                    traj_host.append([round(float(x), 3) for x in world.autopilot.vehicle.p_ned_m])
+                    traj_intr.append(world.autopilot.intruder_positions(t).round(3).tolist())
         world.advance(opts.physics_dt_s)
 
     truth = world.autopilot.truth_summary()
     d = truth["min_separation_m"]
     d = float("inf") if d is None else float(d)
-    return {
+    result = {
         "scenario": scenario.name, "seed": seed, "mode": opts.output, "flavour": opts.flavour,
         "collided": d < 1.0, "min_separation_m": round(d, 3),
         "near_miss": d < scenario.safety_radius_m,
@@ -180,6 +193,9 @@ def run_encounter(scenario: Scenario, *, seed: int, opts: LockstepOptions | None
         "sim_s": round((world.t_ns - (clock.t0_ns or 0)) / NS, 2),
         "wall_s": round(time.perf_counter() - wall0, 2),
     }
+    if record_trajectory:
+        result["trajectory"] = {"host": traj_host, "intruders": traj_intr}
+    return result
 
 
 def _deviation(p_ned_m: np.ndarray, scenario: Scenario) -> float:

@@ -1,0 +1,282 @@
+"""`companion campaign`: randomised closed-loop encounters with the full perception chain.
+
+Every run is `run_spec(spec)`: a pure function of its (geometry, seed, mode, options) tuple,
+so the list of specs maps onto a local process pool (`--workers K`) or, unchanged, onto a
+cluster engine (`dask.distributed.Client().map(run_spec, specs)`, `ray.util.multiprocessing.Pool`).
+
+Modes, side by side on the same encounters:
+- `none`: no avoidance (the baseline a threat is measured against);
+- `obstacle-distance`: the companion publishes tracked intruders as OBSTACLE_DISTANCE and the
+  simulated autopilot's collision prevention slows/stops (what PX4 CP users get today);
+- `velocity`: the companion takes over with velocity setpoints and hands back.
+
+Runs outside the physical envelope (avoidance/envelope.py: seen too late for the vehicle's
+acceleration to open the safety radius) are reported apart, not hidden.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from sitl.encounters import GEOMETRIES, MAX_ACCEL_M_S2, EncounterSpec, make_scenario, make_spec
+
+log = logging.getLogger("companion.campaign")
+MODES = ("none", "obstacle-distance", "velocity")
+
+
+def envelope_check(spec: EncounterSpec, *, detection_range_m: float, latency_s: float,
+                   safety_radius_m: float = 2.0, max_speed_m_s: float = 4.0) -> dict:
+    """Is every intruder of this encounter avoidable at all? (avoidance/envelope.py)."""
+    from avoidance.envelope import detectable_in_time
+
+    scenario = make_scenario(spec)
+    p_host = np.array([0.0, 0.0, -scenario.takeoff_alt_m])
+    v_host = np.array([spec.host_speed_m_s, 0.0, 0.0])
+    checks = []
+    for path in scenario.intruders:
+        # judge from the part of the path that leads into the conflict (turning: after the turn)
+        k = max(0, len(path.t_s) - 3)
+        t_k = path.t_s[k]
+        p_i = path.position(t_k)
+        v_i = path.velocity(t_k + 1e-3)
+        from sitl.encounters import host_nominal_n
+
+        p_h = p_host + np.array([host_nominal_n(t_k, spec.host_speed_m_s), 0.0, 0.0])
+        chk = detectable_in_time(p_h, v_host, p_i, v_i, fov_deg_body=(-43.8, 43.8),
+                                 detection_range_m=detection_range_m,
+                                 safety_radius_m=safety_radius_m, latency_s=latency_s,
+                                 max_accel_m_s2=MAX_ACCEL_M_S2, max_speed_m_s=max_speed_m_s,
+                                 yaw_rad=0.0, vfov_deg=56.4)
+        checks.append(chk)
+    inside = all(c.avoidable for c in checks)
+    closing = max((c.closing_speed_m_s for c in checks if np.isfinite(c.closing_speed_m_s)),
+                  default=float("nan"))
+    return {"in_envelope": bool(inside), "closing_speed_m_s": round(float(closing), 2),
+            "margin_m": round(float(min(c.margin_m for c in checks)), 2) if checks else None}
+
+
+def run_spec(job: dict) -> dict:
+    """One run. `job` = {"geometry", "seed", "mode", "flavour", "detector", ...} (plain data)."""
+    from sitl.lockstep import LockstepOptions, run_encounter
+
+    spec = make_spec(job["geometry"], job["seed"])
+    scenario = make_scenario(spec)
+    opts = LockstepOptions(output=job["mode"], flavour=job.get("flavour", "px4"),
+                           detector=job.get("detector", "onnx"),
+                           camera_hz=job.get("camera_hz", 10.0),
+                           perception=job["mode"] != "none")
+    try:
+        result = run_encounter(scenario, seed=job["seed"], opts=opts,
+                               record_trajectory=job.get("record_trajectory", False))
+    except Exception as e:  # noqa: BLE001 - one broken run is reported, the campaign goes on
+        log.exception("run %s failed", job)
+        result = {"error": f"{type(e).__name__}: {e}", "collided": False,
+                  "min_separation_m": float("nan")}
+    env = envelope_check(spec, detection_range_m=job.get("detection_range_m", 15.0),
+                         latency_s=job.get("latency_s", 0.4))
+    return {**job, **asdict(spec), **env, **result}
+
+
+def make_jobs(args: argparse.Namespace) -> list[dict]:
+    geoms = args.geometry or list(GEOMETRIES)
+    modes = MODES if args.mode == "all" else (args.mode,)
+    jobs = []
+    for i in range(args.runs):
+        g = geoms[i % len(geoms)]
+        seed = args.seed * 100_000 + i
+        for m in modes:
+            jobs.append({"geometry": g, "seed": seed, "mode": m, "flavour": args.flavour,
+                         "detector": args.detector, "camera_hz": args.camera_hz,
+                         "detection_range_m": args.detection_range, "latency_s": args.latency,
+                         "record_trajectory": bool(args.plots) and i < 6})
+    return jobs
+
+
+def _pct(xs: list[float], q: float) -> float | None:
+    a = np.asarray([x for x in xs if np.isfinite(x)], float)
+    return round(float(np.percentile(a, q)), 3) if a.size else None
+
+
+def aggregate(results: list[dict], safety_radius_m: float = 2.0) -> dict:
+    """The campaign summary, per mode and per geometry."""
+    out: dict = {"runs": 0, "per_mode": {}}
+    by_mode: dict[str, list[dict]] = {}
+    for r in results:
+        by_mode.setdefault(r["mode"], []).append(r)
+    nominal = {r["seed"]: r.get("mission_finished_t_s") for r in by_mode.get("none", [])}
+    for mode, rs in by_mode.items():
+        out["per_mode"][mode] = _mode_stats(rs, nominal if mode != "none" else {}, safety_radius_m)
+    main_mode = "velocity" if "velocity" in by_mode else next(iter(by_mode), None)
+    if main_mode is not None:
+        out.update({k: v for k, v in out["per_mode"][main_mode].items()})
+        out["mode"] = main_mode
+    out["runs_total"] = len(results)
+    return out
+
+
+def _mode_stats(rs: list[dict], nominal_finish: dict, safety_radius_m: float) -> dict:
+    inside = [r for r in rs if r.get("in_envelope")]
+    seps = [float(r["min_separation_m"]) for r in rs]
+    delays = [r["mission_finished_t_s"] - nominal_finish[r["seed"]] for r in rs
+              if r.get("mission_finished_t_s") is not None and nominal_finish.get(r["seed"]) is not None]
+    stats = {
+        "runs": len(rs),
+        "errors": sum(1 for r in rs if "error" in r),
+        "collisions": sum(1 for r in rs if r.get("collided")),
+        "collisions_in_envelope": sum(1 for r in inside if r.get("collided")),
+        "near_misses_in_envelope": sum(1 for r in inside if r["min_separation_m"] < safety_radius_m),
+        "runs_outside_envelope": len(rs) - len(inside),
+        "collisions_outside_envelope": sum(1 for r in rs if not r.get("in_envelope") and r.get("collided")),
+        "min_separation_m": {"min": _pct(seps, 0), "p5": _pct(seps, 5), "median": _pct(seps, 50)},
+        "min_separation_in_envelope_m": {"min": _pct([float(r["min_separation_m"]) for r in inside], 0)},
+        "mission_finished": sum(1 for r in rs if r.get("mission_finished")),
+        "handed_back": sum(1 for r in rs if r.get("handed_back", True)),
+        "took_over": sum(1 for r in rs if r.get("took_over")),
+        "mission_delay_s": {"median": _pct(delays, 50), "p95": _pct(delays, 95)},
+        "path_deviation_m": {"median": _pct([r.get("path_deviation_m", np.nan) for r in rs], 50),
+                             "max": _pct([r.get("path_deviation_m", np.nan) for r in rs], 100)},
+        "wall_s_per_run": _pct([r.get("wall_s", np.nan) for r in rs], 50),
+        "per_geometry": {},
+    }
+    for g in sorted({r["geometry"] for r in rs}):
+        gr = [r for r in rs if r["geometry"] == g]
+        gi = [r for r in gr if r.get("in_envelope")]
+        stats["per_geometry"][g] = {
+            "runs": len(gr), "collisions": sum(1 for r in gr if r.get("collided")),
+            "collisions_in_envelope": sum(1 for r in gi if r.get("collided")),
+            "near_misses_in_envelope": sum(1 for r in gi if r["min_separation_m"] < safety_radius_m),
+            "outside_envelope": len(gr) - len(gi),
+            "min_separation_m_median": _pct([float(r["min_separation_m"]) for r in gr], 50)}
+    return stats
+
+
+def write_plots(results: list[dict], out_dir: str, safety_radius_m: float = 2.0) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    modes = [m for m in MODES if any(r["mode"] == m for r in results)]
+    fig, ax = plt.subplots(figsize=(7, 4), dpi=110)
+    bins = np.linspace(0, 15, 61)
+    for m in modes:
+        seps = [min(float(r["min_separation_m"]), 15.0) for r in results if r["mode"] == m
+                and np.isfinite(r["min_separation_m"])]
+        ax.hist(seps, bins=bins, histtype="step", lw=1.5, label=m)
+    ax.axvline(1.0, color="k", ls="--", lw=1, label="collision (1 m)")
+    ax.axvline(safety_radius_m, color="tab:orange", ls=":", lw=1, label="safety radius")
+    ax.set_xlabel("minimum centre separation [m]")
+    ax.set_ylabel("runs")
+    ax.legend()
+    fig.tight_layout()
+    paths.append(str(out / "separation_hist.png"))
+    fig.savefig(paths[-1])
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(7, 4), dpi=110)
+    for m in modes:
+        rs = [r for r in results if r["mode"] == m]
+        ax.scatter([r["closing_speed_m_s"] for r in rs], [r["min_separation_m"] for r in rs], s=10,
+                   label=m, alpha=0.7)
+    ax.axhline(safety_radius_m, color="tab:orange", ls=":", lw=1)
+    ax.axhline(1.0, color="k", ls="--", lw=1)
+    ax.set_xlabel("closing speed at detection [m/s]")
+    ax.set_ylabel("minimum separation [m]")
+    ax.legend()
+    fig.tight_layout()
+    paths.append(str(out / "closing_vs_separation.png"))
+    fig.savefig(paths[-1])
+    plt.close(fig)
+    traj = [r for r in results if r.get("trajectory")]
+    if traj:
+        n = min(6, len(traj))
+        fig, axes = plt.subplots(1, n, figsize=(3.2 * n, 4), dpi=100, squeeze=False)
+        for ax, r in zip(axes[0], traj[:n], strict=False):
+            host = np.asarray(r["trajectory"]["host"])
+            ax.plot(host[:, 1], host[:, 0], color="tab:blue")
+            for intr in np.asarray(r["trajectory"]["intruders"]).transpose(1, 0, 2):
+                ax.plot(intr[:, 1], intr[:, 0], color="tab:red")
+            ax.set_title(f"{r['geometry']} {r['mode']}\nmin {r['min_separation_m']:.1f} m", fontsize=8)
+            ax.set_aspect("equal", adjustable="datalim")
+        fig.tight_layout()
+        paths.append(str(out / "trajectories.png"))
+        fig.savefig(paths[-1])
+        plt.close(fig)
+    return paths
+
+
+def parse_args(argv: list[str]) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(prog="companion campaign", description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=int, default=24, help="encounters (each flown in every --mode)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--geometry", action="append", choices=GEOMETRIES,
+                    help="restrict to these geometries (repeatable); default: all, round-robin")
+    ap.add_argument("--mode", default="all", choices=(*MODES, "all"))
+    ap.add_argument("--flavour", default="px4", choices=("px4", "ardupilot"))
+    ap.add_argument("--detector", default="onnx", choices=("onnx", "classical"))
+    ap.add_argument("--camera-hz", type=float, default=10.0)
+    ap.add_argument("--detection-range", type=float, default=15.0,
+                    help="detection range assumed by the envelope [m]")
+    ap.add_argument("--latency", type=float, default=0.4,
+                    help="capture-to-acting latency assumed by the envelope [s]")
+    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--json", action="store_true")
+    ap.add_argument("--plots", default=None, help="folder for plots")
+    ap.add_argument("--results", default=None, help="write every run's record here (JSON lines)")
+    ap.add_argument("--autopilot", default=None,
+                    help="URL of an external PX4/ArduPilot SITL (real time, one run at a time)")
+    return ap.parse_args(argv)
+
+
+def main(argv: list[str]) -> int:
+    args = parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(name)s %(levelname)s %(message)s")
+    if args.autopilot:
+        from sitl.campaign_external import run_external
+
+        return run_external(args)
+    jobs = make_jobs(args)
+    results = run_jobs(jobs, args.workers)
+    if args.results:
+        with open(args.results, "w") as f:
+            for r in results:
+                f.write(json.dumps(r, default=float) + "\n")
+    summary = aggregate(results)
+    if args.plots:
+        summary["plots"] = write_plots(results, args.plots)
+    print(json.dumps(summary, default=float) if args.json else _table(summary))
+    return 0
+
+
+def run_jobs(jobs: list[dict], workers: int) -> list[dict]:
+    from tqdm import tqdm
+
+    if workers <= 1:
+        return [run_spec(j) for j in tqdm(jobs, desc="campaign", file=sys.stderr)]
+    import multiprocessing as mp
+
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    with mp.get_context("spawn").Pool(workers) as pool:
+        return list(tqdm(pool.imap(run_spec, jobs), total=len(jobs), desc="campaign",
+                         file=sys.stderr))
+
+
+def _table(summary: dict) -> str:
+    rows = ["mode                runs  coll  coll_in_env  near_in_env  outside  "
+            "min_sep(min/p5/med)  delay_med"]
+    for m, s in summary["per_mode"].items():
+        ms = s["min_separation_m"]
+        rows.append(f"{m:<18} {s['runs']:>5} {s['collisions']:>5} {s['collisions_in_envelope']:>12} "
+                    f"{s['near_misses_in_envelope']:>12} {s['runs_outside_envelope']:>8}  "
+                    f"{ms['min']}/{ms['p5']}/{ms['median']}  {s['mission_delay_s']['median']}")
+    return "\n".join(rows)
