@@ -42,6 +42,8 @@ log = logging.getLogger(__name__)
 
 # Horizontal desired speeds below this give no usable heading for "left" and "right".
 _MIN_HEADING_SPEED_M_S = 0.5
+# Reasons of commands flown when no sampled velocity keeps every bubble clear start with this.
+INFEASIBLE_REASON = "no admissible velocity"
 # Fallback ties: candidates whose worst margin is within this of the best one are "equally bad".
 _FALLBACK_TIE_M = 0.05
 
@@ -246,7 +248,7 @@ class Avoider:
             worst = margin.min(axis=1, initial=np.inf)
             near = worst >= worst.max() - _FALLBACK_TIE_M
             i = int(np.argmax(np.where(near, d_end.min(axis=1, initial=np.inf), -np.inf)))
-            reason = "no admissible velocity: maximising miss distance"
+            reason = f"{INFEASIBLE_REASON}: maximising miss distance"
         if ep.side == 0 and abs(lateral[i]) >= cfg.side_lock_m_s:
             ep.side = 1 if lateral[i] > 0 else -1
         v_cmd = cand[i].copy()

@@ -18,6 +18,7 @@ that is still acted on; `zero_when_touching=True` reports MAVLink's 0 = touching
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Iterable
 from dataclasses import dataclass
 
@@ -25,6 +26,8 @@ import numpy as np
 
 from avoidance.prediction import predict_tracks
 from companion.types import Track, VehicleState
+
+log = logging.getLogger(__name__)
 
 UINT16_MAX = 65535
 N_SECTORS = 72
@@ -43,6 +46,15 @@ class SectorMap:
     def sector_angles_deg(self) -> np.ndarray:
         """Body yaw angle (deg, clockwise from the nose) each of the 72 entries points at."""
         return self.angle_offset_deg + self.increment_deg * np.arange(N_SECTORS)
+
+
+def _vehicle_ok(vehicle: VehicleState) -> bool:
+    arrays = (vehicle.p_ned_m, vehicle.v_ned_m_s, vehicle.R_ned_body)
+    shapes = ((3,), (3,), (3, 3))
+    ok = all(np.shape(a) == s and np.all(np.isfinite(a)) for a, s in zip(arrays, shapes, strict=True))
+    if not ok:
+        log.warning("vehicle state is not finite; obstacle map reports everything unknown")
+    return ok
 
 
 def _yaw_rotation_body_ned(vehicle: VehicleState) -> np.ndarray:
@@ -84,6 +96,10 @@ def obstacle_sectors(tracks: Iterable[Track], vehicle: VehicleState, t_send_ns: 
     used = np.arange(N_SECTORS) * increment_deg < 360.0 - 1e-9
     in_fov = used & _in_fov(angles, fov_deg_body)
     out = np.where(in_fov, max_distance_cm + 1, UINT16_MAX).astype(np.int64)
+    if not _vehicle_ok(vehicle):
+        out[:] = UINT16_MAX
+        return SectorMap(out.astype(np.uint16), float(increment_deg), float(angle_offset_deg),
+                         int(min_distance_cm), int(max_distance_cm))
     pred = predict_tracks(tracks, t_send_ns, confirmed_only=confirmed_only)
     if len(pred):
         rel = pred.p_ned_m - _host_at(vehicle, t_send_ns)
@@ -135,6 +151,8 @@ def obstacle_points_3d(tracks: Iterable[Track], vehicle: VehicleState, t_send_ns
     With `object_radius_m` > 0 each point moves that far toward the host (the nearest surface of a
     sphere), never past it. Points beyond `max_distance_m` are left out when it is given.
     """
+    if not _vehicle_ok(vehicle):
+        return []
     pred = predict_tracks(tracks, t_send_ns, confirmed_only=confirmed_only)
     if len(pred) == 0:
         return []

@@ -143,3 +143,10 @@ def test_property_bearing_sector_holds_the_range(bearing_deg, rng_m, yaw_deg):
     # Every other entry is either that same distance (the track's angular extent) or untouched.
     others = np.delete(m.distances_cm, i)
     assert np.all(np.isin(others, [m.distances_cm[i], 2001, UINT16_MAX]))
+
+
+def test_non_finite_vehicle_reports_unknown():
+    bad = VehicleState(T0, np.array([np.nan, 0.0, -10.0]), np.zeros(3), np.eye(3), True, False)
+    m = sectors([bearing_track(0.0, 10.0)], bad)
+    assert np.all(m.distances_cm == UINT16_MAX)
+    assert obstacle_points_3d([bearing_track(0.0, 10.0)], bad, T0) == []
