@@ -31,6 +31,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from avoidance.cpa import closest_approach, time_to_breach
+from companion.types import CameraModel
+
+
+def detection_range_m(camera: CameraModel, object_size_m: float, min_pixels: float) -> float:
+    """Range (m) at which an object of `object_size_m` spans `min_pixels` horizontally, f s / n, capped
+    at the camera's usable depth. `min_pixels` is what the detector needs (measure it; no default)."""
+    _check_positive(object_size_m=object_size_m, min_pixels=min_pixels)
+    return float(min(camera.fx * object_size_m / min_pixels, camera.max_depth_m))
 
 
 def lateral_displacement_m(t_s: float, max_accel_m_s2: float, max_speed_m_s: float) -> float:

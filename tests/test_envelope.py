@@ -8,12 +8,14 @@ from hypothesis import strategies as st
 from avoidance.envelope import (
     closing_speed_table,
     detectable_in_time,
+    detection_range_m,
     encounter_avoidable,
     lateral_displacement_m,
     max_closing_speed,
     time_available_s,
     time_for_lateral_m,
 )
+from companion.types import camera_preset
 
 LIM = dict(max_accel_m_s2=3.0, max_speed_m_s=4.0)
 ENC = dict(safety_radius_m=2.0, latency_s=0.25, **LIM)
@@ -119,3 +121,11 @@ def test_vertical_fov_limits_detection():
     assert c.conflict and not c.detected
     wide = check((15.0, 0.0, -10.0), (-2.0, 0.0, 4.0), vfov_deg=90.0)
     assert wide.detected and wide.t_detect_s == 0.0
+
+
+def test_detection_range_from_pixels_and_depth_cap():
+    cam = camera_preset("zed-vga")  # fx 350.4, usable to 25 m
+    assert detection_range_m(cam, 0.5, 10.0) == pytest.approx(350.4 * 0.5 / 10.0)
+    assert detection_range_m(cam, 0.5, 2.0) == 25.0
+    with pytest.raises(ValueError):
+        detection_range_m(cam, 0.5, 0.0)
