@@ -320,7 +320,13 @@ class DepthRenderer:
         c, r = P.point[idx], P.radius[idx]
         b = self._lin(c, X, Y)
         cc = np.einsum("ki,ki->k", c, c) - r * r
-        root = np.sqrt(b * b - dd2 * _col(cc))
+        # b^2 - dd2 cc written as dd2 r^2 - |d x c|^2, free of cancellation for small far
+        # spheres; each component of d x c is linear in the ray
+        zero = np.zeros(len(c), _F32)
+        cross2 = sum(self._lin(n, X, Y) ** 2 for n in (
+            np.stack([zero, c[:, 2], -c[:, 1]], 1), np.stack([-c[:, 2], zero, c[:, 0]], 1),
+            np.stack([c[:, 1], -c[:, 0], zero], 1)))
+        root = np.sqrt(dd2 * _col(r * r) - cross2)
         if (cc < 0).any():  # camera inside a sphere sees its far side
             root *= _col(np.where(cc < 0, _F32(-1.0), _F32(1.0)))
         hit = (b - root) / dd2
@@ -345,7 +351,10 @@ class DepthRenderer:
         da = self._lin(a, X, Y)
         B = self._lin(wp, X, Y)
         A = dd2 - da * da
-        root = np.sqrt(B * B - A * _col(cc))
+        # B^2 - A cc rewritten as A r^2 - (d . (wp x a))^2: no cancellation for thin, far
+        # cylinders (a 5 cm wire at 60 m) in float32
+        m = self._lin(np.cross(wp, a), X, Y)
+        root = np.sqrt(A * _col(r * r) - m * m)
         hit = (-B - root) / A
         s = _col(wa) + hit * da
         hit[~((hit > _NEAR_M) & (s >= 0) & (s <= _col(length)))] = np.inf

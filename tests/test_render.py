@@ -272,3 +272,54 @@ def test_batched_and_one_by_one_intersection_agree(monkeypatch, seed):
 def test_unhashable_primitives_still_render(renderer):
     f = renderer.render([Sphere(np.array([6.0, 0.0, -10.0]), 0.5)], LEVEL)
     assert f.depth_m[188, 336] == pytest.approx(5.5, abs=1e-3)
+
+
+def _cylinder_ref(cam: CameraModel, base_cam, axis_cam, r, length) -> np.ndarray:
+    """float64 reference: depth of the open lateral surface of a cylinder, per pixel."""
+    u, v = np.meshgrid(np.arange(cam.width), np.arange(cam.height))
+    d = np.stack([(u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy, np.ones(u.shape)], axis=-1)
+    a = np.asarray(axis_cam, float) / np.linalg.norm(axis_cam)
+    w = -np.asarray(base_cam, float)
+    dp = d - (d @ a)[..., None] * a
+    wp = w - (w @ a) * a
+    A, B, C = (dp * dp).sum(-1), dp @ wp, wp @ wp - r * r
+    disc = B * B - A * C
+    t = (-B - np.sqrt(np.where(disc >= 0, disc, np.nan))) / A
+    s = w @ a + t * (d @ a)
+    return np.where((t > 0) & (s >= 0) & (s <= length), t, np.inf)
+
+
+@pytest.mark.parametrize("z, radius", [(3.0, 0.005), (20.0, 0.02), (60.0, 0.05), (90.0, 0.1)])
+def test_thin_far_cylinders_match_a_float64_reference(renderer, z, radius):
+    # a horizontal wire across the view, slightly tilted, seen from the side (no caps in view)
+    base_cam = np.array([-0.4 * z, -0.02 * z, z])
+    axis_cam = np.array([1.0, 0.03, 0.1])
+    R_nc = LEVEL.R_ned_body @ CAM.R_body_cam
+    base_ned = R_nc @ base_cam + LEVEL.p_ned_m
+    axis_ned = R_nc @ (axis_cam / np.linalg.norm(axis_cam))
+    wire = Cylinder(tuple(base_ned), tuple(axis_ned), radius, 0.8 * z)
+    f = renderer.render([wire], LEVEL)
+    ref = _cylinder_ref(CAM, base_cam, axis_cam, radius, 0.8 * z)
+    hit, ref_hit = np.isfinite(f.depth_m), np.isfinite(ref)
+    assert ref_hit.sum() > 50
+    # only rays grazing the silhouette may disagree
+    assert (hit != ref_hit).sum() <= 0.02 * ref_hit.sum() + 2
+    both = hit & ref_hit
+    np.testing.assert_allclose(f.depth_m[both], ref[both], rtol=1e-3)
+
+
+@pytest.mark.parametrize("z, radius", [(2.0, 0.3), (25.0, 0.1), (80.0, 0.3)])
+def test_small_far_spheres_match_a_float64_reference(renderer, z, radius):
+    c_cam = np.array([0.1 * z, -0.05 * z, z])
+    c_ned = LEVEL.R_ned_body @ CAM.R_body_cam @ c_cam + LEVEL.p_ned_m
+    f = renderer.render([Sphere(tuple(c_ned), radius)], LEVEL)
+    u, v = np.meshgrid(np.arange(CAM.width), np.arange(CAM.height))
+    d = np.stack([(u - CAM.cx) / CAM.fx, (v - CAM.cy) / CAM.fy, np.ones(u.shape)], axis=-1)
+    dd, b = (d * d).sum(-1), d @ c_cam
+    disc = b * b - dd * (c_cam @ c_cam - radius ** 2)
+    ref = np.where(disc >= 0, (b - np.sqrt(np.abs(disc))) / dd, np.inf)
+    hit, ref_hit = np.isfinite(f.depth_m), np.isfinite(ref)
+    assert ref_hit.sum() >= 3
+    assert (hit != ref_hit).sum() <= 0.03 * ref_hit.sum() + 1
+    both = hit & ref_hit
+    np.testing.assert_allclose(f.depth_m[both], ref[both], rtol=1e-3)
