@@ -81,6 +81,21 @@ def make_frameset(out_dir: Path, n_frames: int, rng: np.random.Generator,
     return written
 
 
+def _verdict(report: dict) -> dict:
+    """The targets: cluster's RMS depth error below min's in every bin, and below 2 % of
+    range (RMS of dZ / Z) in each bin of [0, 10) m."""
+    ours, paper1 = report["methods"]["cluster"]["bins"], report["methods"]["min"]["bins"]
+    return {"cluster_beats_min_every_bin": all(
+                o["rms_z_m"] is not None and p["rms_z_m"] is not None and o["rms_z_m"] < p["rms_z_m"]
+                for o, p in zip(ours, paper1, strict=True)),
+            "cluster_rms_z_rel_below_2pct_0_10m": all(
+                b["rms_z_rel"] is not None and b["rms_z_rel"] < 0.02 for b in ours[:2]),
+            "rms_z_m": {m: [b["rms_z_m"] for b in s["bins"]] for m, s in report["methods"].items()},
+            "rms_z_rel": {m: [b["rms_z_rel"] for b in s["bins"]] for m, s in report["methods"].items()},
+            "rms_3d_m": {m: [b["rms_3d_m"] for b in s["bins"]] for m, s in report["methods"].items()},
+            "count": [b["count"] for b in ours]}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--frames", type=int, default=300)
@@ -93,17 +108,15 @@ def main(argv: list[str] | None = None) -> int:
         make_frameset(out, args.frames, np.random.default_rng(args.seed))
         t_make = time.perf_counter() - t0
         report = evaluate(out, METHODS)
+        untruncated = evaluate(out, METHODS, skip_truncated=True)
     print(format_table(report), file=sys.stderr)
-    rms = {m: [b["rms_z_m"] for b in s["bins"]] for m, s in report["methods"].items()}
-    ours_better = all(o is not None and b is not None and o < b
-                      for o, b in zip(rms["cluster"], rms["min"], strict=True))
-    rel = report["methods"]["cluster"]
-    under_2pct = [b["rms_z_rel"] is not None and b["rms_z_rel"] < 0.02 for b in rel["bins"][:2]]
+    print(format_table(untruncated), file=sys.stderr)
     print(json.dumps({"bench": "localizer", "frames": report["frames"], "seed": args.seed,
                       "camera": "zed-vga", "noise": "StereoNoiseModel()", "make_s": round(t_make, 1),
-                      "cluster_beats_min_every_bin": ours_better,
-                      "cluster_rms_z_rel_below_2pct_0_10m": all(under_2pct),
-                      "methods": report["methods"]}))
+                      "bins_m": [b["range_m"] for b in report["methods"]["cluster"]["bins"]],
+                      "all_boxes": _verdict(report),
+                      "untruncated": {"truncated_skipped": untruncated["truncated_skipped"],
+                                      **_verdict(untruncated)}}))
     return 0
 
 

@@ -9,6 +9,9 @@ depth error relative to the true depth, and how many boxes had no valid depth ("
 Boxes come from the labels (`--boxes gt`, the default: this isolates the localizer) or from
 a detector (`--boxes detector`): then only detector boxes matched to a drone (IoU >= 0.5,
 greedy, highest confidence first, as eval-detector) are scored.
+
+`--skip-truncated` leaves out drones whose labelled box touches the image border: part of
+such a drone is outside the image, its centre often too, and no box method can see it.
 """
 
 from __future__ import annotations
@@ -83,14 +86,19 @@ def _make_detector(name: str):
     raise ValueError(f"unknown detector {name!r} (classical | onnx)")
 
 
+def touches_border(bbox: tuple[int, int, int, int], width: int, height: int) -> bool:
+    return bbox[0] <= 0 or bbox[1] <= 0 or bbox[2] >= width or bbox[3] >= height
+
+
 def evaluate(dir_: str | Path, methods: tuple[str, ...] = ("cluster",), boxes: str = "gt",
              detector=None, predictions: dict | None = None,
-             predictions_method: str | None = None) -> dict:
+             predictions_method: str | None = None, skip_truncated: bool = False) -> dict:
     """Localize every box of `dir_` with each method and score it against `center_m`.
 
     `boxes` is "gt" or "detector" (then `detector` must be given). When `predictions` is a
     dict it is filled (frame name -> boxes with `center_m` from `predictions_method`, by
-    default the first method) in the FRAMESET predictions format.
+    default the first method) in the FRAMESET predictions format. `skip_truncated` leaves
+    drones whose box touches the image border out of the scores (not out of `predictions`).
     """
     if boxes not in ("gt", "detector"):
         raise ValueError(f"boxes must be 'gt' or 'detector', got {boxes!r}")
@@ -102,7 +110,7 @@ def evaluate(dir_: str | Path, methods: tuple[str, ...] = ("cluster",), boxes: s
     if pred_method not in localizers:
         localizers[pred_method] = Localizer(method=pred_method)
     errors = {m: MethodErrors() for m in methods}
-    n_frames = n_gt = n_boxes = n_matched = 0
+    n_frames = n_gt = n_boxes = n_matched = n_truncated = 0
     for k, f in enumerate(iter_frames(dir_)):
         n_frames += 1
         n_gt += len(f.drones)
@@ -114,6 +122,10 @@ def evaluate(dir_: str | Path, methods: tuple[str, ...] = ("cluster",), boxes: s
             dets = detector.detect(frame)
             matched = match([d.bbox for d in f.drones], [(d.bbox, d.confidence) for d in dets])
         n_boxes += len(dets)
+        if skip_truncated:
+            cut = {j for j, d in enumerate(f.drones) if touches_border(d.bbox, camera.width, camera.height)}
+            n_truncated += len(cut)
+            matched = [None if j in cut else j for j in matched]
         n_matched += sum(j is not None for j in matched)
         points = {m: [loc.locate(f.depth_m, camera, d.bbox) for d in dets]
                   for m, loc in localizers.items()}
@@ -130,7 +142,7 @@ def evaluate(dir_: str | Path, methods: tuple[str, ...] = ("cluster",), boxes: s
     if n_frames == 0:
         raise ValueError(f"{dir_}: no readable frames")
     return {"dir": str(dir_), "boxes": boxes, "frames": n_frames, "drones": n_gt,
-            "boxes_scored": n_matched, "boxes_total": n_boxes,
+            "boxes_scored": n_matched, "boxes_total": n_boxes, "truncated_skipped": n_truncated,
             "methods": {m: summarize(e) for m, e in errors.items()}}
 
 
@@ -141,7 +153,9 @@ def _fmt(v: float | None, scale: float = 1.0, digits: int = 3) -> str:
 def format_table(report: dict) -> str:
     """A readable table: one block per method, one row per range bin."""
     lines = [f"{report['dir']}: {report['frames']} frames, {report['drones']} drones, "
-             f"{report['boxes_scored']} boxes scored ({report['boxes']} boxes)"]
+             f"{report['boxes_scored']} boxes scored ({report['boxes']} boxes"
+             + (f", {report['truncated_skipped']} truncated left out)" if report["truncated_skipped"]
+                else ")")]
     head = (f"{'method':<10} {'range m':<9} {'n':>5} {'miss':>4} {'rmsZ m':>8} {'maxZ m':>8} "
             f"{'rmsZ %':>7} {'rms3D m':>8} {'max3D m':>8} {'biasZ m':>8}")
     lines += [head, "-" * len(head)]
@@ -165,6 +179,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="detector for --boxes detector (default: classical)")
     p.add_argument("--predictions", type=Path, help="write the boxes with their center_m here "
                    "(with --method all, the centres are those of cluster)")
+    p.add_argument("--skip-truncated", action="store_true",
+                   help="leave out drones whose labelled box touches the image border")
     p.add_argument("--json", action="store_true", help="print one JSON object as the last line")
     return p
 
@@ -176,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
         detector = _make_detector(args.detector) if args.boxes == "detector" else None
         preds: dict | None = {} if args.predictions else None
         report = evaluate(args.dir, methods, args.boxes, detector, preds,
-                          "cluster" if args.method == "all" else args.method)
+                          "cluster" if args.method == "all" else args.method, args.skip_truncated)
     except (FileNotFoundError, ValueError, RuntimeError, OSError) as e:
         print(f"companion eval-localizer: {e}", file=sys.stderr)
         return 1

@@ -21,7 +21,7 @@ from sitl.stereo import StereoNoiseModel
 CAM = camera_preset("zed-vga")
 # (model, centre in the camera frame): against the sky and against the ground.
 DRONES = [("quad", (-1.0, -1.2, 4.0)), ("x-quad", (2.0, -0.8, 8.0)), ("hex", (-3.0, 1.5, 12.0)),
-          ("fpv", (0.5, 1.0, 3.0))]
+          ("fpv", (0.5, 1.0, 3.0)), ("quad", (-2.9, 0.0, 3.0))]  # the last one cut by the border
 
 
 @pytest.fixture(scope="module")
@@ -66,10 +66,10 @@ def test_summarize_bins_rms_and_max():
 def test_cli_all_methods_on_gt_boxes(frameset, capsys):
     assert main([str(frameset), "--method", "all", "--json"]) == 0
     report = _last_json(capsys)
-    assert report["frames"] == 5 and report["drones"] == 4 and report["boxes_scored"] == 4
+    assert report["frames"] == 6 and report["drones"] == 5 and report["boxes_scored"] == 5
     assert set(report["methods"]) == {"min", "q1-mean", "q1-median", "cluster"}
     for m in report["methods"].values():
-        assert [b["count"] for b in m["bins"]] == [2, 1, 1, 0]
+        assert [b["count"] for b in m["bins"]] == [3, 1, 1, 0]
     cluster, minimum = report["methods"]["cluster"]["all"], report["methods"]["min"]["all"]
     assert cluster["rms_z_m"] < minimum["rms_z_m"]
     assert cluster["rms_3d_m"] < 0.5  # 3-12 m drones, a few decimetres at most
@@ -85,19 +85,28 @@ def test_cli_writes_predictions_with_centres(frameset, tmp_path, capsys):
     path = tmp_path / "pred.json"
     assert main([str(frameset), "--predictions", str(path), "--json"]) == 0
     preds = read_predictions(path)
-    assert sorted(preds) == [f"{k:06d}" for k in range(5)]
-    assert preds["000004"] == []
-    for k, (_, p_cam) in enumerate(DRONES):
+    assert sorted(preds) == [f"{k:06d}" for k in range(6)]
+    assert preds["000005"] == []
+    for k, (_, p_cam) in enumerate(DRONES[:4]):
         [box] = preds[f"{k:06d}"]
         assert len(box["bbox"]) == 4 and box["confidence"] == 1.0
         assert np.linalg.norm(np.subtract(box["center_m"], p_cam)) < 0.6
+
+
+def test_skip_truncated_leaves_out_the_border_drone(frameset, capsys):
+    assert main([str(frameset), "--skip-truncated", "--json"]) == 0
+    report = _last_json(capsys)
+    assert report["truncated_skipped"] == 1 and report["boxes_scored"] == 4
+    assert [b["count"] for b in report["methods"]["cluster"]["bins"]] == [2, 1, 1, 0]
+    assert main([str(frameset), "--skip-truncated"]) == 0
+    assert "1 truncated left out" in capsys.readouterr().out
 
 
 def test_cli_with_detector_boxes(frameset, capsys):
     assert main([str(frameset), "--boxes", "detector", "--detector", "classical", "--json"]) == 0
     report = _last_json(capsys)
     assert report["boxes"] == "detector"
-    assert 1 <= report["boxes_scored"] <= 4
+    assert 1 <= report["boxes_scored"] <= 5
     assert report["methods"]["cluster"]["all"]["count"] == report["boxes_scored"]
 
 
