@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import math
 import os
 import re
 import select
@@ -38,7 +39,7 @@ from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # noqa: E402
 
 from companion import autopilot_modes  # noqa: E402
-from companion.frames import R_from_euler, R_from_quat  # noqa: E402
+from companion.frames import R_from_quat  # noqa: E402
 from companion.pose_history import PoseHistory  # noqa: E402
 from companion.types import Pose, VehicleState  # noqa: E402
 
@@ -410,7 +411,7 @@ class _Telemetry:
     t_ns: int = 0
     p_ned_m: np.ndarray | None = None
     v_ned_m_s: np.ndarray | None = None
-    R_ned_body: np.ndarray | None = None
+    q_ned_body: np.ndarray | None = None  # [w, x, y, z], body -> NED
     armed: bool = False
     landed_state: int | None = None
     custom_mode: int | None = None
@@ -690,55 +691,56 @@ class MavlinkLink:
 
     def _on_attitude(self, msg: Any, rx_ns: int) -> None:
         t_ns = self._stamp_ms(msg.time_boot_ms, rx_ns)
-        R = R_from_euler(msg.roll, msg.pitch, msg.yaw)
-        self._set_attitude(t_ns, R)
+        self._set_attitude(t_ns, _quat_from_euler(msg.roll, msg.pitch, msg.yaw))
 
     def _on_attitude_quaternion(self, msg: Any, rx_ns: int) -> None:
-        q = np.array([msg.q1, msg.q2, msg.q3, msg.q4], dtype=np.float64)
-        if not np.all(np.isfinite(q)) or np.linalg.norm(q) < 1e-6:
-            raise ValueError(f"bad quaternion {q}")
-        self._set_attitude(self._stamp_ms(msg.time_boot_ms, rx_ns), R_from_quat(q))
+        q = (msg.q1, msg.q2, msg.q3, msg.q4)
+        self._set_attitude(self._stamp_ms(msg.time_boot_ms, rx_ns), q)
 
-    def _set_attitude(self, t_ns: int, R: np.ndarray) -> None:
-        if not np.all(np.isfinite(R)):
-            raise ValueError("non-finite attitude")
-        self._tel.R_ned_body = R
+    def _set_attitude(self, t_ns: int, q: Sequence[float]) -> None:
+        """Attitude as a body->NED quaternion [w, x, y, z] (scalars checked without numpy:
+        this runs ~100 times a second)."""
+        if not all(math.isfinite(c) for c in q):
+            raise ValueError(f"non-finite quaternion {q}")
+        n = math.sqrt(sum(c * c for c in q))
+        if n < 1e-6:
+            raise ValueError(f"zero quaternion {q}")
+        qn = np.array(q, dtype=np.float64) / n
+        self._tel.q_ned_body = qn
         self._tel.t_ns = max(self._tel.t_ns, t_ns)
-        self.pose_history.add_attitude(t_ns, R)
+        self.pose_history.add_attitude_quat(t_ns, qn)
 
     def _on_local_position_ned(self, msg: Any, rx_ns: int) -> None:
         t_ns = self._stamp_ms(msg.time_boot_ms, rx_ns)
-        p = np.array([msg.x, msg.y, msg.z], dtype=np.float64)
-        v = np.array([msg.vx, msg.vy, msg.vz], dtype=np.float64)
-        self._set_position(t_ns, p, v)
+        self._set_position(t_ns, (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz))
 
-    def _set_position(self, t_ns: int, p: np.ndarray, v: np.ndarray | None) -> None:
-        if not np.all(np.isfinite(p)):
+    def _set_position(self, t_ns: int, p: Sequence[float], v: Sequence[float] | None) -> None:
+        if not all(math.isfinite(c) for c in p):
             raise ValueError("non-finite position")
-        if v is not None and not np.all(np.isfinite(v)):
+        if v is not None and not all(math.isfinite(c) for c in v):
             v = None
-        self._tel.p_ned_m = p
-        if v is not None:
-            self._tel.v_ned_m_s = v
+        p_arr = np.array(p, dtype=np.float64)
+        v_arr = None if v is None else np.array(v, dtype=np.float64)
+        self._tel.p_ned_m = p_arr
+        if v_arr is not None:
+            self._tel.v_ned_m_s = v_arr
         self._tel.t_ns = max(self._tel.t_ns, t_ns)
-        self.pose_history.add_position(t_ns, p, v)
+        self.pose_history.add_position(t_ns, p_arr, v_arr)
 
     def _on_odometry(self, msg: Any, rx_ns: int) -> None:
         if msg.frame_id != mavlink2.MAV_FRAME_LOCAL_NED:
             return  # e.g. LOCAL_FRD is not north-aligned: not our local NED
         t_ns = self._stamp_us(msg.time_usec, rx_ns)
-        q = np.asarray(msg.q, dtype=np.float64)
-        p = np.array([msg.x, msg.y, msg.z], dtype=np.float64)
-        v = np.array([msg.vx, msg.vy, msg.vz], dtype=np.float64)
-        R = None
-        if np.all(np.isfinite(q)) and np.linalg.norm(q) > 1e-6:
-            R = R_from_quat(q)
-            self._set_attitude(t_ns, R)
+        v: Sequence[float] | None = (msg.vx, msg.vy, msg.vz)
+        q_ok = all(math.isfinite(c) for c in msg.q) and any(abs(c) > 1e-6 for c in msg.q)
+        if q_ok:
+            self._set_attitude(t_ns, msg.q)
         if msg.child_frame_id == mavlink2.MAV_FRAME_BODY_FRD:
-            v = R @ v if R is not None else None  # velocity is in the body frame
+            # velocity is in the body frame
+            v = R_from_quat(np.asarray(msg.q, float)) @ np.asarray(v, float) if q_ok else None
         elif msg.child_frame_id not in (mavlink2.MAV_FRAME_LOCAL_NED, mavlink2.MAV_FRAME_BODY_NED):
             v = None
-        self._set_position(t_ns, p, v)
+        self._set_position(t_ns, (msg.x, msg.y, msg.z), v)
 
     def _on_extended_sys_state(self, msg: Any, rx_ns: int) -> None:
         self._tel.landed_state = int(msg.landed_state)
@@ -805,11 +807,11 @@ class MavlinkLink:
         """Latest vehicle state, or None until both a position and an attitude arrived."""
         with self._lock:
             t = self._tel
-            if t.p_ned_m is None or t.R_ned_body is None:
+            if t.p_ned_m is None or t.q_ned_body is None:
                 return None
             v = t.v_ned_m_s if t.v_ned_m_s is not None else np.zeros(3)
             return VehicleState(t_ns=t.t_ns, p_ned_m=t.p_ned_m.copy(), v_ned_m_s=v.copy(),
-                                R_ned_body=t.R_ned_body.copy(), armed=t.armed,
+                                R_ned_body=R_from_quat(t.q_ned_body), armed=t.armed,
                                 landed=self._landed(), mode=t.mode, autopilot=self._autopilot)
 
     def pose_at(self, t_ns: int) -> Pose | None:
@@ -822,7 +824,7 @@ class MavlinkLink:
 
     def wait_vehicle(self, timeout_s: float = 10.0) -> VehicleState | None:
         """Wait for the first full vehicle state (position and attitude)."""
-        self.wait_for(lambda: self._tel.p_ned_m is not None and self._tel.R_ned_body is not None,
+        self.wait_for(lambda: self._tel.p_ned_m is not None and self._tel.q_ned_body is not None,
                       timeout_s)
         return self.vehicle
 
@@ -1115,3 +1117,12 @@ _HANDLERS: dict[str, Callable[[MavlinkLink, Any, int], None]] = {
     "COMMAND_ACK": MavlinkLink._on_command_ack,
     "STATUSTEXT": MavlinkLink._on_statustext,
 }
+
+
+def _quat_from_euler(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
+    """[w, x, y, z] of the ZYX (yaw, pitch, roll) rotation, as `frames.R_from_euler`."""
+    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
+    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
+    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
+    return (cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy)

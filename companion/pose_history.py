@@ -115,6 +115,15 @@ class PoseHistory:
         with self._lock:
             self._att.add(int(t_ns), q)
 
+    def add_attitude_quat(self, t_ns: int, q_wxyz: Sequence[float] | np.ndarray) -> None:
+        """One attitude sample as a body->NED unit quaternion [w, x, y, z]."""
+        q = _finite_vec(q_wxyz, 4, "q_wxyz")
+        n = float(np.linalg.norm(q))
+        if n < 1e-6:
+            raise ValueError(f"q_wxyz must be non-zero, got {q_wxyz!r}")
+        with self._lock:
+            self._att.add(int(t_ns), q / n)
+
     def add_pose(self, pose: Pose, v_ned_m_s: np.ndarray | None = None) -> None:
         """Position and attitude measured together (e.g. ODOMETRY)."""
         self.add_position(pose.t_ns, pose.p_ned_m, v_ned_m_s)

@@ -138,6 +138,19 @@ def test_local_position_ned_and_attitude_to_vehicle_state():
     assert v.autopilot == "px4" and v.mode == "AUTO.MISSION" and v.armed
 
 
+@settings(max_examples=50, deadline=None)
+@given(st.floats(-3.1, 3.1), st.floats(-1.5, 1.5), st.floats(-3.14, 3.14))
+def test_attitude_euler_matches_frames_convention(roll, pitch, yaw):
+    from companion.frames import R_from_euler
+
+    link, peer, _ = lockstep()
+    feed_state(link, peer)
+    link.feed(peer.pack(peer.mav.attitude_encode(2000, roll, pitch, yaw, 0, 0, 0)))
+    # float32 on the wire
+    r, p, y = (float(np.float32(a)) for a in (roll, pitch, yaw))
+    np.testing.assert_allclose(link.vehicle.R_ned_body, R_from_euler(r, p, y), atol=1e-9)
+
+
 def test_attitude_quaternion_and_pose_history():
     link, peer, clock = lockstep()
     link.feed(peer.heartbeat())

@@ -94,6 +94,18 @@ def test_out_of_order_samples_are_sorted_and_bad_input_raises():
         h.add_attitude(0, np.eye(2))
 
 
+def test_quaternion_input_either_sign_interpolates_the_short_way():
+    h = PoseHistory()
+    h.add_position(0, [0, 0, 0])
+    h.add_position(100 * MS, [0, 0, 0])
+    a, b = 0.2, 0.4
+    h.add_attitude_quat(0, [np.cos(a / 2), 0, 0, np.sin(a / 2)])
+    h.add_attitude_quat(100 * MS, [-np.cos(b / 2), 0, 0, -np.sin(b / 2)])  # same rotation as +q
+    assert euler_from_R(h.pose_at(50 * MS).R_ned_body)[2] == pytest.approx(0.3, abs=1e-6)
+    with pytest.raises(ValueError):
+        h.add_attitude_quat(0, [0, 0, 0, 0])
+
+
 def test_add_pose_and_latest():
     h = PoseHistory()
     h.add_pose(Pose(5 * MS, np.array([1.0, 2.0, 3.0]), yaw_R(0.3)))
