@@ -117,7 +117,8 @@ class Companion:
     def _camera_step(self) -> bool:
         if not self._camera_rate.wait():
             return False
-        frame = self.capture(self.clock_ns())
+        with self.stats.timed("camera"):
+            frame = self.capture(self.clock_ns())
         if frame is None:
             return False
         self.frames.put(frame)
@@ -147,7 +148,8 @@ class Companion:
         frame = self.frames.get(timeout_s=0.2)
         if frame is None:
             return False
-        p = self.perceive(frame)
+        with self.stats.timed("perception"):
+            p = self.perceive(frame)
         if p is not None:
             self.perceived.put(p)
             self.stats.add("capture_to_perceived", (self.clock_ns() - frame.t_ns) * 1e-6)
@@ -157,7 +159,8 @@ class Companion:
         p = self.perceived.get(timeout_s=0.2)
         if p is None:
             return False
-        tracks = self.tracker.update(p.t_capture_ns, p.targets)
+        with self.stats.timed("tracker"):
+            tracks = self.tracker.update(p.t_capture_ns, p.targets)
         confirmed = sum(1 for t in tracks if t.confirmed)
         self.counters.max_confirmed_tracks = max(self.counters.max_confirmed_tracks, confirmed)
         self.tracksets.put(TrackSet(p.t_capture_ns, tuple(tracks)))
@@ -180,7 +183,9 @@ class Companion:
         vehicle = self.link.vehicle
         if vehicle is None:
             return False
-        self.decisions.put(self.decide(self.clock_ns(), vehicle, self.tracksets.peek()))
+        with self.stats.timed("avoidance"):
+            decision = self.decide(self.clock_ns(), vehicle, self.tracksets.peek())
+        self.decisions.put(decision)
         return True
 
     def act(self, t_ns: int, vehicle: VehicleState, decision: Decision | None) -> None:
@@ -229,7 +234,8 @@ class Companion:
             self.on_tick(t_ns, vehicle)
         if vehicle is None:
             return False
-        self.act(t_ns, vehicle, self.decisions.peek())
+        with self.stats.timed("mavlink_out"):
+            self.act(t_ns, vehicle, self.decisions.peek())
         return True
 
     # --- lifecycle ---------------------------------------------------------------------
@@ -237,7 +243,7 @@ class Companion:
         steps = [("camera", self._camera_step), ("perception", self._perception_step),
                  ("tracker", self._tracker_step), ("avoidance", self._avoid_step),
                  ("mavlink_out", self._out_step)]
-        self._threads = [StageThread(n, s, self._stop, self.stats) for n, s in steps]
+        self._threads = [StageThread(n, s, self._stop) for n, s in steps]
         for t in self._threads:
             t.start()
 
@@ -256,7 +262,8 @@ class Companion:
             "max_confirmed_tracks": c.max_confirmed_tracks,
             "threat_decisions": c.threat_decisions, "setpoints_sent": c.setpoints_sent,
             "obstacle_distance_sent": c.obstacle_distance_sent,
-            "dropped": {s.name: s.dropped for s in (self.frames, self.perceived, self.tracksets)},
+            # tracks and decisions are read as latest values (peek) at the consumer's rate
+            "dropped": {s.name: s.dropped for s in (self.frames, self.perceived)},
             "stage_errors": {t.name: t.errors for t in self._threads},
             "latency_ms": self.stats.summary(),
             "events": self.events[-50:],

@@ -12,7 +12,8 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any, Generic, TypeVar
 
@@ -75,6 +76,15 @@ class LatencyStats:
         with self._lock:
             self.samples_ms.setdefault(name, []).append(float(ms))
 
+    @contextmanager
+    def timed(self, name: str) -> Iterator[None]:
+        """Record the duration of the enclosed work (not the waiting around it)."""
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.add(name, (time.perf_counter() - t0) * 1e3)
+
     def summary(self) -> dict[str, dict[str, float]]:
         with self._lock:
             out = {}
@@ -88,27 +98,22 @@ class LatencyStats:
 
 class StageThread(threading.Thread):
     """Runs `step()` until stopped; a step that raises is logged and the loop goes on, so one
-    bad input never takes the companion down."""
+    bad input never takes the companion down. Steps time their own work (`LatencyStats.timed`)
+    so that waiting for input or for the next tick is not counted as work."""
 
-    def __init__(self, name: str, step: Callable[[], Any], stop: threading.Event,
-                 stats: LatencyStats | None = None) -> None:
+    def __init__(self, name: str, step: Callable[[], Any], stop: threading.Event) -> None:
         super().__init__(name=name, daemon=True)
         self._step = step
         self._stop_event = stop
-        self._stats = stats
         self.errors = 0
 
     def run(self) -> None:
         while not self._stop_event.is_set():
-            t0 = time.perf_counter()
             try:
-                did_work = self._step()
+                self._step()
             except Exception:  # noqa: BLE001 - a stage must survive any single bad input
                 self.errors += 1
                 log.exception("stage %s failed on one input; continuing", self.name)
-                did_work = False
-            if did_work and self._stats is not None:
-                self._stats.add(self.name, (time.perf_counter() - t0) * 1e3)
 
 
 class RateLimiter:

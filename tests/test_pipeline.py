@@ -38,12 +38,13 @@ def test_stage_thread_survives_exceptions_and_records_durations():
         calls["n"] += 1
         if calls["n"] % 2:
             raise ValueError("bad input")
-        time.sleep(0.001)
+        time.sleep(0.002)  # waiting for input: not counted
+        with stats.timed("s"):
+            time.sleep(0.001)
         if calls["n"] >= 10:
             stop.set()
-        return True
 
-    th = StageThread("s", step, stop, stats)
+    th = StageThread("s", step, stop)
     th.start()
     th.join(timeout=5)
     assert not th.is_alive()
