@@ -64,7 +64,9 @@ MAV_SEVERITY_WARNING = 4
 MAV_SEVERITY_INFO = 6
 MAV_TYPE_QUADROTOR = 2
 MAV_FRAME_LOCAL_NED = 1
+MAV_FRAME_LOCAL_OFFSET_NED = 7
 MAV_FRAME_BODY_NED = 8
+MAV_FRAME_BODY_OFFSET_NED = 9
 MAV_FRAME_BODY_FRD = 12
 FORCE_MAGIC = 21196
 
@@ -98,6 +100,7 @@ _AP_GUIDED_TIMEOUT_NS = int(3.0 * NS)
 _MANUAL_TIMEOUT_NS = int(0.5 * NS)
 _MISSION_RETRY_NS = int(0.5 * NS)
 _MISSION_RETRIES = 5
+_MAX_TRUTH_EVENTS = 10_000
 
 
 @dataclass
@@ -115,6 +118,7 @@ class Truth:
     offboard_rejections: int = 0
     setpoint_timeouts: int = 0
     max_speed_h_m_s: float = 0.0
+    events: list[tuple[int, str]] = field(default_factory=list)
 
 
 @dataclass(frozen=True)
@@ -168,7 +172,7 @@ class SimAutopilot:
         self.armed = False
         self.mode = "AUTO.LOITER" if self.px4 else "STABILIZE"
         self.truth = Truth()
-        self.events: list[str] = []
+        self.events: deque[str] = deque(maxlen=1000)  # undrained (lockstep use) stays bounded
         self.rx_messages = 0
         self.rx_bad_packets = 0
         self.rx_rejected = 0
@@ -259,7 +263,8 @@ class SimAutopilot:
 
     def drain_events(self) -> list[str]:
         """Event lines since the last call (armed, mode changes, mission start/end, ...)."""
-        ev, self.events = self.events, []
+        ev = list(self.events)
+        self.events.clear()
         return ev
 
     def scenario_time_s(self, t_ns: int | None = None) -> float | None:
@@ -318,7 +323,10 @@ class SimAutopilot:
         self._mav.seq = (self._mav.seq + 1) % 256
 
     def _event(self, text: str) -> None:
-        self.events.append(f"[{(self.t_ns - self.boot_t_ns) / NS:9.3f}s] {text}")
+        t_ns = max(self.t_ns, self._t_sub)
+        self.events.append(f"[{(t_ns - self.boot_t_ns) / NS:9.3f}s] {text}")
+        if len(self.truth.events) < _MAX_TRUTH_EVENTS:
+            self.truth.events.append((t_ns, text))
 
     def _statustext(self, text: str, severity: int = MAV_SEVERITY_INFO) -> None:
         self._emit(self._mav.statustext_encode(severity, text.encode("ascii", "replace")[:50]))
@@ -720,8 +728,12 @@ class SimAutopilot:
         if not self._for_me(msg):
             return
         frame, mask = int(msg.coordinate_frame), int(msg.type_mask)
-        if frame not in (MAV_FRAME_LOCAL_NED, MAV_FRAME_BODY_NED):
+        # PX4 takes LOCAL_NED and BODY_NED; ArduPilot also the two OFFSET frames
+        frames = (MAV_FRAME_LOCAL_NED, MAV_FRAME_BODY_NED) if self.px4 else (
+            MAV_FRAME_LOCAL_NED, MAV_FRAME_LOCAL_OFFSET_NED, MAV_FRAME_BODY_NED, MAV_FRAME_BODY_OFFSET_NED)
+        if frame not in frames:
             raise ValueError(f"unsupported coordinate_frame {frame}")
+        body = frame in (MAV_FRAME_BODY_NED, MAV_FRAME_BODY_OFFSET_NED)
         use_pos = (mask & _POS_IGNORE) != _POS_IGNORE
         use_vel = (mask & _VEL_IGNORE) != _VEL_IGNORE
         if not use_pos and not use_vel:
@@ -732,11 +744,13 @@ class SimAutopilot:
         p = v = None
         if use_pos:
             p = np.array([msg.x, msg.y, msg.z], dtype=np.float64)
-            if frame == MAV_FRAME_BODY_NED:
+            if body:
                 p = self.vehicle.p_ned_m + rot @ p
+            elif frame == MAV_FRAME_LOCAL_OFFSET_NED:
+                p = self.vehicle.p_ned_m + p
         if use_vel:
             v = np.array([msg.vx, msg.vy, msg.vz], dtype=np.float64)
-            if frame == MAV_FRAME_BODY_NED:
+            if body:
                 v = rot @ v  # BODY_NED: velocity in the heading-rotated frame
         for arr in (p, v):
             if arr is not None and not np.all(np.isfinite(arr)):

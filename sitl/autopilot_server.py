@@ -175,6 +175,7 @@ def truth_log(sim: SimAutopilot) -> dict:
         "summary": sim.truth_summary(),
         "host": [[(t - boot) / 1e9, n, e, d] for t, n, e, d in sim.truth.host],
         "intruders": [[(t - boot) / 1e9, pos] for t, pos in sim.truth.intruders],
+        "events": [[(t - boot) / 1e9, text] for t, text in sim.truth.events],
     }
 
 

@@ -12,6 +12,8 @@ import time
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as m2
 
 from companion.autopilot_modes import (
@@ -609,6 +611,11 @@ def test_server_process_sends_heartbeats_and_stops_cleanly(flavour, tmp_path):
                 break
         assert ack is not None and ack.command == 512 and ack.result == 0
         assert conn.recv_match(type="HEARTBEAT", blocking=True, timeout=3) is not None
+        if flavour == "ardupilot":  # a client that goes away and comes back is served again
+            conn.close()
+            conn = mavutil.mavlink_connection(client, source_system=255, source_component=190,
+                                              autoreconnect=False)
+            assert conn.recv_match(type="HEARTBEAT", blocking=True, timeout=5) is not None
     finally:
         proc.terminate()
         _, err = proc.communicate(timeout=10)
@@ -619,3 +626,97 @@ def test_server_process_sends_heartbeats_and_stops_cleanly(flavour, tmp_path):
 
     data = json.loads(truth.read_text())
     assert data["summary"]["flavour"] == flavour and data["summary"]["rx_bad_packets"] > 0
+
+
+# ---------------------------------------------------------------- more modes, maps and fuzz
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+def test_rtl_returns_home_lands_and_disarms(flavour):
+    h = Lockstep(flavour=flavour, rtl_alt_m=8.0)
+    (takeoff_px4 if flavour == "px4" else takeoff_ap)(h, 5.0)
+    if flavour == "px4":
+        h.on_tick = lambda s: s.velocity((3.0, 3.0, 0.0)) if s.t_ns % (NS // 10) == 0 else None
+        h.run(1.5)
+        assert h.set_mode("OFFBOARD") == 0
+    else:
+        h.on_tick = lambda s: s.velocity((3.0, 3.0, 0.0)) if s.t_ns % (NS // 10) == 0 else None
+    h.run(4.0)
+    h.on_tick = None
+    assert np.hypot(*h.p()[:2]) > 10.0
+    assert h.cmd(20) == 0
+    peak = 0.0
+    for _ in range(40):
+        h.run(1.0)
+        peak = max(peak, -h.p()[2])
+        if not h.ap.armed:
+            break
+    assert peak > 7.5  # climbed to RTL altitude first
+    assert not h.ap.armed and np.hypot(*h.p()[:2]) < 1.0 and h.ap.vehicle.on_ground
+
+
+def test_land_command_lands_where_it_is():
+    h = Lockstep(flavour="px4")
+    takeoff_px4(h, 4.0)
+    assert h.cmd(21) == 0 and h.ap.mode == "AUTO.LAND"
+    h.run(9.0)
+    assert h.ap.vehicle.on_ground
+    h.run(2.5)
+    assert not h.ap.armed  # COM_DISARM_LAND
+
+
+@settings(max_examples=40, deadline=None)
+@given(body_deg=st.floats(-180, 180), yaw_deg=st.floats(-180, 180), dist_cm=st.integers(50, 1900))
+def test_px4_map_stores_a_body_reading_at_its_ned_heading(body_deg, yaw_deg, dist_cm):
+    from sitl.autopilot_obstacles import Px4ObstacleMap
+
+    gcs = m2.MAVLink(None)
+    d = [2001] * 72
+    d[0] = dist_cm
+    msg = gcs.obstacle_distance_encode(0, 0, d, 5, 20, 2000, 5.0, body_deg, 12)
+    m = Px4ObstacleMap()
+    m.add_obstacle_distance(msg, math.radians(yaw_deg), 0)
+    cur = m.current(0)
+    j = int(np.nanargmin(np.where(np.isinf(cur), np.nan, cur)))
+    ned_deg = (body_deg + yaw_deg) % 360.0
+    assert min(abs(j * 5 - ned_deg), 360 - abs(j * 5 - ned_deg)) <= 2.5 + 1e-6
+    assert cur[j] == dist_cm / 100.0
+    assert np.all(np.isnan(m.current(600_000_000)))  # stale after 0.5 s
+
+
+def test_ardupilot_sectors_keep_the_nearest_and_skip_invalid():
+    from sitl.autopilot_obstacles import ArduProximity
+
+    gcs = m2.MAVLink(None)
+    d = [65535] * 72
+    d[0], d[1], d[2], d[3] = 800, 500, 0, 65535  # forward: nearest valid is 5 m, 0 skipped
+    d[18] = 300  # 90 deg: right
+    d[30] = 5000  # beyond max: skipped
+    prox = ArduProximity()
+    prox.add_obstacle_distance(gcs.obstacle_distance_encode(0, 0, d, 5, 20, 2000, 5.0, 0.0, 12), 0)
+    cur = prox.current(0)
+    assert cur[0] == 5.0 and cur[2] == 3.0 and np.isinf(cur[4])
+    assert np.all(np.isinf(prox.current(600_000_000)))
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.lists(st.binary(min_size=1, max_size=200), min_size=1, max_size=10))
+def test_feeding_random_bytes_never_raises(chunks):
+    ap = SimAutopilot(flavour="px4")
+    t = 0
+    for c in chunks:
+        t += 10_000_000
+        ap.feed(c, t)
+        ap.step(t)
+    gcs = m2.MAVLink(None, srcSystem=255, srcComponent=190)
+    ap.feed(bytes(300), t)  # flush whatever half packet the noise left
+    assert ap.feed(gcs.command_long_encode(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0).pack(gcs), t) == 1
+    assert ap.armed
+
+
+def test_events_are_logged_for_the_server():
+    h = Lockstep(flavour="px4")
+    h.set_mode("OFFBOARD")
+    takeoff_px4(h)
+    ev = h.ap.drain_events()
+    assert any("OFFBOARD rejected" in e for e in ev) and any("armed" in e for e in ev)
+    assert any("takeoff complete" in e for e in ev) and h.ap.drain_events() == []
+    assert any("OFFBOARD rejected" in text for _, text in h.ap.truth.events)
