@@ -2,11 +2,14 @@
 
 The model works in disparity, where a stereo matcher makes its errors, then converts back:
 
-1. d = f B / Z for every surface pixel; sky (Z = inf) has no match and always ends as 0.
-2. Flying pixels: where the disparity inside a (2w+1)^2 window jumps by more than
-   `edge_jump_px` (a depth discontinuity), a share `edge_mix_prob` of the pixels within the
-   band take d_bg + a (d_fg - d_bg), a ~ U(0, 1), as block matchers do when their window
-   straddles the edge. Against sky (d_bg = 0) this throws points far behind the object.
+1. d = f B / Z for every surface pixel; sky (Z = inf) has no match and ends as 0, except
+   for the foreground fattening of step 2.
+2. Edges: where the disparity inside a (2w+1)^2 window (w = `edge_band_px`) jumps by more
+   than `edge_jump_px` (a depth discontinuity), a block matcher's window straddles the edge.
+   Between two surfaces a share `edge_mix_prob` of the band's pixels take
+   d_bg + a (d_fg - d_bg), a ~ U(0, 1) (flying pixels). Against sky, whose only texture in
+   the window is the foreground's, a share `edge_fatten_prob` of the sky pixels in the band
+   take d_fg: the object grows by up to w pixels, as in real stereo depth.
 3. Matching noise: white Gaussian N(0, sigma_d^2) plus optional spatially correlated noise
    (Gaussian field at 1/`correlated_scale_px` resolution, bicubically upsampled), so
    sigma_Z ~= Z^2 sigma_d / (f B). Normals come from a 16-bit inverse-CDF table (exact
@@ -46,6 +49,7 @@ class StereoNoiseModel:
     edge_band_px: int = 1
     edge_jump_px: float = 0.75
     edge_mix_prob: float = 0.5
+    edge_fatten_prob: float = 0.5
     textureless_hole_prob: float = 0.9
     speckle_prob: float = 0.002
     correlated_sigma_px: float = 0.02
@@ -57,7 +61,7 @@ class StereoNoiseModel:
     max_depth_m: float | None = None
 
     def __post_init__(self) -> None:
-        probs = (self.edge_mix_prob, self.textureless_hole_prob, self.speckle_prob)
+        probs = (self.edge_mix_prob, self.edge_fatten_prob, self.textureless_hole_prob, self.speckle_prob)
         if any(not 0.0 <= p <= 1.0 for p in probs):
             raise ValueError("probabilities must lie in [0, 1]")
         if min(self.disparity_sigma_px, self.quantisation_px, self.correlated_sigma_px,
@@ -86,6 +90,7 @@ class StereoNoiseModel:
             edge_band_px=int(rng.integers(1, 4)),
             edge_jump_px=float(rng.uniform(0.4, 1.5)),
             edge_mix_prob=float(rng.uniform(0.2, 0.9)),
+            edge_fatten_prob=float(rng.uniform(0.0, 1.0)),
             textureless_hole_prob=float(rng.uniform(0.5, 1.0)),
             speckle_prob=float(rng.uniform(0.0, 0.03)),
             correlated_sigma_px=float(rng.uniform(0.0, 0.15)),
@@ -111,7 +116,7 @@ class StereoNoiseModel:
             disp = fb / depth.astype(np.float32, copy=False)  # sky (inf) -> 0
             surface = (disp > 0) & (disp < np.inf)
             disp = np.where(surface, disp, np.float32(0.0))
-        disp = self._flying_pixels(disp, rng)
+        disp, surface = self._edges(disp, surface, rng)
         self._matching_noise(disp, rng)
         if self.quantisation_px > 0:
             np.round(disp * np.float32(1.0 / self.quantisation_px), out=disp)
@@ -132,21 +137,28 @@ class StereoNoiseModel:
 
     # --- steps ------------------------------------------------------------------------------
 
-    def _flying_pixels(self, disp: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        if self.edge_band_px == 0 or self.edge_mix_prob == 0:
-            return disp
+    def _edges(self, disp: np.ndarray, surface: np.ndarray,
+               rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """Flying pixels between two surfaces, foreground fattening into the sky (in place)."""
+        if self.edge_band_px == 0 or (self.edge_mix_prob == 0 and self.edge_fatten_prob == 0):
+            return disp, surface
         k = np.ones((2 * self.edge_band_px + 1,) * 2, np.uint8)
-        d_fg = cv2.dilate(disp, k)
-        d_bg = cv2.erode(disp, k)
-        d_fg -= d_bg  # the jump across the window
-        band = np.flatnonzero(d_fg > np.float32(self.edge_jump_px))
+        d_fg = cv2.dilate(disp, k).reshape(-1)
+        d_bg = cv2.erode(disp, k).reshape(-1)
+        band = np.flatnonzero((d_fg - d_bg) > np.float32(self.edge_jump_px))
         if band.size == 0:
-            return disp
-        band = band[rng.random(band.size) < self.edge_mix_prob]
-        a = rng.random(band.size, dtype=np.float32)
-        flat = disp.reshape(-1)
-        flat[band] = d_bg.reshape(-1)[band] + a * d_fg.reshape(-1)[band]
-        return disp
+            return disp, surface
+        flat, surf = disp.reshape(-1), surface.reshape(-1)
+        bg = d_bg[band]
+        # a window straddling two surfaces matches somewhere between them
+        mix = band[(bg > 0) & (rng.random(band.size) < self.edge_mix_prob)]
+        a = rng.random(mix.size, dtype=np.float32)
+        flat[mix] = d_bg[mix] + a * (d_fg[mix] - d_bg[mix])
+        # against untextured sky the window matches the foreground's texture: it bleeds out
+        sky = band[(bg == 0) & ~surf[band] & (rng.random(band.size) < self.edge_fatten_prob)]
+        flat[sky] = d_fg[sky]
+        surf[sky] = True
+        return disp, surface
 
     def _matching_noise(self, disp: np.ndarray, rng: np.random.Generator) -> None:
         noise = np.take(_normal_table(), _u16(rng, disp.shape))

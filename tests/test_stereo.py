@@ -1,5 +1,6 @@
 from dataclasses import fields
 
+import cv2
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -60,7 +61,8 @@ def test_sky_and_invalid_input_give_no_depth():
     depth[110:120] = -1.0
     depth[120:130] = 0.0
     out = StereoNoiseModel().apply(depth, CAM, np.random.default_rng(0))
-    assert np.all(out[:130] == 0)
+    # the one-pixel band above the surface may take its depth (fattening), nothing else
+    assert np.all(out[:129] == 0)
     assert np.mean(out[140:] > 0) > 0.99
 
 
@@ -166,7 +168,9 @@ def test_any_depth_map_gives_valid_output(depth, seed):
     assert out.dtype == np.float32 and out.shape == depth.shape
     assert np.all(np.isfinite(out))
     assert np.all((out == 0) | ((out >= cam.min_depth_m) & (out <= cam.max_depth_m)))
-    assert np.all(out[~(np.isfinite(depth) & (depth > 0))] == 0)
+    surface = (np.isfinite(depth) & (depth > 0)).astype(np.uint8)
+    near = cv2.dilate(surface, np.ones((2 * model.edge_band_px + 1,) * 2, np.uint8)) > 0
+    assert np.all(out[~near] == 0)  # no depth out of nothing, beyond the fattening band
 
 
 def test_blob_holes_keep_the_rate_but_cluster():
@@ -211,3 +215,17 @@ def test_median_filter_erases_thin_structures_and_keeps_wide_ones():
     np.testing.assert_array_equal(med[203:257, 203:297], raw[203:257, 203:297])
     with pytest.raises(ValueError):
         StereoNoiseModel(median_px=4)
+
+
+def test_foreground_fattens_into_the_sky_by_the_band_width():
+    depth = np.full(SHAPE, np.inf, np.float32)
+    depth[150:200, 300:380] = 6.0
+    quiet = dict(disparity_sigma_px=0.0, correlated_sigma_px=0.0, speckle_prob=0.0, edge_mix_prob=0.0)
+    grown = StereoNoiseModel(edge_band_px=2, edge_fatten_prob=1.0, **quiet).apply(
+        depth, CAM, np.random.default_rng(0))
+    assert np.array_equal(np.flatnonzero(grown.any(axis=1)), np.arange(148, 202))
+    assert np.array_equal(np.flatnonzero(grown.any(axis=0)), np.arange(298, 382))
+    np.testing.assert_allclose(grown[grown > 0], grown[175, 340])  # the foreground's depth
+    kept = StereoNoiseModel(edge_band_px=2, edge_fatten_prob=0.0, **quiet).apply(
+        depth, CAM, np.random.default_rng(0))
+    assert np.array_equal(kept > 0, np.isfinite(depth))
