@@ -1,6 +1,6 @@
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from companion.frames import R_from_euler, ned_to_cam
@@ -226,12 +226,18 @@ def test_scene_cache_is_by_value(renderer):
     assert np.array_equal(a.depth_m, b.depth_m)
 
 
+_RENDERERS: dict[str, DepthRenderer] = {}
+
+
 @given(roll=st.floats(-np.pi, np.pi), pitch=st.floats(-1.5, 1.5), yaw=st.floats(-np.pi, np.pi),
        alt=st.floats(0.5, 60.0), offs=st.lists(st.tuples(st.floats(-30, 30), st.floats(-30, 30),
                                                            st.floats(-30, 30)), max_size=3),
-       models=st.lists(st.sampled_from(DRONE_MODELS), min_size=3, max_size=3))
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-def test_random_poses_give_valid_frames(renderer, roll, pitch, yaw, alt, offs, models):
+       models=st.lists(st.sampled_from(DRONE_MODELS), min_size=3, max_size=3),
+       cam_name=st.sampled_from(["zed-vga", "zed-hd720", "d435"]))
+@settings(max_examples=25, deadline=None)
+def test_random_poses_give_valid_frames(roll, pitch, yaw, alt, offs, models, cam_name):
+    cam = camera_preset(cam_name)
+    renderer = _RENDERERS.setdefault(cam_name, DepthRenderer(cam))
     pose = Pose(0, np.array([10.0, 0.0, -alt]), R_from_euler(roll, pitch, yaw))
     drones = [DroneInstance(m, pose.p_ned_m + np.array(o), R_from_euler(o[0] / 10, o[1] / 20, o[2]))
               for m, o in zip(models, offs, strict=False)]
@@ -245,7 +251,8 @@ def test_random_poses_give_valid_frames(renderer, roll, pitch, yaw, alt, offs, m
         assert 0.0 <= t.occluded_fraction <= 1.0
         if t.bbox is not None:
             x0, y0, x1, y1 = t.bbox
-            assert 0 <= x0 < x1 <= CAM.width and 0 <= y0 < y1 <= CAM.height
+            assert 0 <= x0 < x1 <= cam.width and 0 <= y0 < y1 <= cam.height
+            assert np.count_nonzero(f.seg[y0:y1, x0:x1] == k) == t.visible_px
 
 
 @pytest.mark.parametrize("seed", range(3))
