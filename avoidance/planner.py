@@ -119,6 +119,7 @@ class _Episode:
     since_ns: int
     clear_since_ns: int | None = None
     side: int = 0                    # +1 right, -1 left, 0 not taken yet
+    right_ned: np.ndarray | None = None  # horizontal unit "right", fixed at the episode's start
     last_cmd: np.ndarray | None = None
 
 
@@ -236,8 +237,11 @@ class Avoider:
                                  np.vstack([d_end, e2]))
             ok = np.all(d - radius >= required, axis=1)
         margin = d - radius[None, :]
-        right = _right_unit(v_des, p_rel, margin)
-        lateral = (cand[:, :2] - v_des[:2]) @ right
+        # Fixed for the episode: when hovering it comes from the bearing to the intruder, which swings
+        # round as the intruder passes and would otherwise turn "keep right" into a reversal.
+        if ep.right_ned is None:
+            ep.right_ned = _right_unit(v_des, p_rel, margin)
+        lateral = (cand[:, :2] - v_des[:2]) @ ep.right_ned
         if np.any(ok):
             cost = self._cost(cand, v_des, lateral, ep)
             i = int(np.argmin(np.where(ok, cost, np.inf)))

@@ -99,6 +99,16 @@ def test_hovering_host_steps_right_of_the_intruder():
     assert cmd.threat and cmd.v_ned_m_s[1] > 0.3 and "right" in cmd.reason
 
 
+def test_hovering_host_keeps_its_side_while_the_intruder_passes():
+    v_des = np.zeros(3)
+    kw = dict(start=(15.0, 0.0, -10.0), v=(-3.0, 0.0, 0.0))
+    log = fly(Avoider(), lambda t: [head_on(t, **kw)], v_des, steps=160, v0=(0.0, 0.0, 0.0))
+    east = [c.v_ned_m_s[1] for *_, c in log if c.v_ned_m_s is not None and abs(c.v_ned_m_s[1]) > 0.2]
+    assert east and all(e > 0 for e in east)
+    sep = min(np.linalg.norm(head_on(t, **kw).p_ned_m - p) for t, p, _, _ in log)
+    assert sep >= CFG.safety_radius_m
+
+
 def test_commands_stay_within_latency_and_reach_of_the_current_velocity():
     v_des = np.array([4.0, 0.0, 0.0])
     kws = [dict(start=(20.0, 0.0, -10.0), v=(-4.0, 0.0, 0.0), tid=1)]
