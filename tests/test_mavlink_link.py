@@ -234,6 +234,50 @@ def test_time_boot_ms_mapped_onto_companion_clock():
     assert link.pose_history.pose_at(50_000_000_000 - 1) is None  # before any position
 
 
+def test_autopilot_reboot_keeps_companion_time_monotonic():
+    link, peer, clock = lockstep()
+    link.feed(peer.heartbeat())
+    clock.t_ns = 100_000_000_000
+    for k in range(10):  # autopilot up for 60 s
+        clock.t_ns += 20_000_000
+        link.feed(peer.pack(peer.mav.attitude_encode(60_000 + 20 * k, 0, 0, 0, 0, 0, 0)))
+        link.feed(peer.pack(peer.mav.local_position_ned_encode(60_000 + 20 * k, k, 0, 0, 0, 0, 0)))
+    t_before = link.vehicle.t_ns
+    clock.t_ns += 3_000_000_000  # it reboots; 3 s later it talks again with boot time 0.5 s
+    link.feed(peer.pack(peer.mav.attitude_encode(500, 0, 0, 0, 0, 0, 0)))
+    link.feed(peer.pack(peer.mav.local_position_ned_encode(500, 0, 0, 0, 0, 0, 0)))
+    assert link.clock_map.reboots == 1
+    assert link.vehicle.t_ns == clock.t_ns > t_before
+    assert link.pose_history.pose_at(clock.t_ns) is not None
+
+
+def test_vehicle_property_is_safe_under_concurrent_feeding():
+    import threading
+
+    link, peer, _ = lockstep()
+    link.feed(peer.heartbeat())
+    packets = [peer.pack(peer.mav.attitude_encode(k, 0.0, 0.0, k * 1e-3, 0, 0, 0))
+               + peer.pack(peer.mav.local_position_ned_encode(k, k * 0.01, 0, -1, 0, 0, 0))
+               for k in range(1, 1500)]
+    errors: list[BaseException] = []
+
+    def reader() -> None:
+        try:
+            for _ in range(1500):
+                v = link.vehicle
+                if v is not None:
+                    assert np.allclose(v.R_ned_body @ v.R_ned_body.T, np.eye(3))
+        except BaseException as e:  # noqa: BLE001 - surfaces in the assertion below
+            errors.append(e)
+
+    th = threading.Thread(target=reader)
+    th.start()
+    for p in packets:
+        link.feed(p)
+    th.join()
+    assert not errors and link.received["ATTITUDE"] == len(packets)
+
+
 # ---- robustness --------------------------------------------------------------------------
 @settings(max_examples=40, deadline=None)
 @given(st.lists(st.binary(min_size=0, max_size=60), min_size=6, max_size=6),
