@@ -50,35 +50,42 @@ class Gating:
 def gate(x: np.ndarray, P: np.ndarray, z: np.ndarray, R: np.ndarray, threshold: float) -> Gating:
     """Innovations, likelihoods and the gate of tracks ``x (n,6), P (n,6,6)`` against
     measurements ``z (m,3), R (m,3,3)``. Pass ``threshold=np.inf`` to keep every pair."""
-    innov = z[None, :, :] - x[:, None, :MEAS_DIM]
-    S = P[:, None, :MEAS_DIM, :MEAS_DIM] + R[None, :, :, :]
-    cof, det = _cofactors_sym3(S)
+    # the six distinct entries of each S_ij = P_i + R_j as contiguous (n, m) arrays: far
+    # cheaper than slicing a (n, m, 3, 3) stack, which matters at hundreds of pairs
+    Pu, Ru = P[:, _ROWS, _COLS].T, R[:, _ROWS, _COLS].T  # (6, n), (6, m)
+    S6 = [Pu[k][:, None] + Ru[k][None, :] for k in range(6)]
+    cof, det = _cofactors_sym3(*S6)
+    u, v, w = (z[None, :, k] - x[:, None, k] for k in range(MEAS_DIM))
+    A, B, C, D, E, F = cof
     ok = det > 0.0
-    with np.errstate(divide="ignore", invalid="ignore"):
-        # nu^T adj(S) nu / det(S), with adj(S) = [[A B C] [B D E] [C E F]]
-        u, v, w = innov[..., 0], innov[..., 1], innov[..., 2]
-        A, B, C, D, E, F = cof
-        q = A * u * u + D * v * v + F * w * w + 2.0 * (B * u * v + C * u * w + E * v * w)
-        d2 = np.where(ok, q / np.where(ok, det, 1.0), np.inf)
-        log_pdf = np.where(ok, -0.5 * (d2 + np.log(np.where(ok, det, 1.0)) + MEAS_DIM * _LOG_2PI), -np.inf)
+    safe_det = np.where(ok, det, 1.0)
+    # nu^T adj(S) nu / det(S), with adj(S) = [[A B C] [B D E] [C E F]]
+    q = A * u * u + D * v * v + F * w * w + 2.0 * (B * u * v + C * u * w + E * v * w)
+    d2 = np.where(ok, q / safe_det, np.inf)
+    log_pdf = np.where(ok, -0.5 * (d2 + np.log(safe_det) + MEAS_DIM * _LOG_2PI), -np.inf)
     valid = ok & (d2 <= threshold)
     track, meas = np.nonzero(valid)
-    adj = np.stack([c[track, meas] for c in (A, B, C, B, D, E, C, E, F)], axis=-1).reshape(-1, 3, 3)
-    S_inv = adj / det[track, meas][:, None, None]
-    return Gating(d2, log_pdf, valid, track, meas, innov[track, meas], S_inv)
+    # one gather per quantity for the gated pairs only
+    cof_p = np.stack([A, B, C, D, E, F, det])[:, track, meas]  # (7, p)
+    adj = cof_p[_ADJ_FROM_COF].T.reshape(-1, MEAS_DIM, MEAS_DIM)
+    innov = np.stack([u, v, w])[:, track, meas].T
+    return Gating(d2, log_pdf, valid, track, meas, innov, adj / cof_p[6][:, None, None])
 
 
-def _cofactors_sym3(S: np.ndarray) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
+_ROWS = np.array([0, 0, 0, 1, 1, 2])  # upper triangle a b c / d e / f
+_COLS = np.array([0, 1, 2, 1, 2, 2])
+_ADJ_FROM_COF = np.array([0, 1, 2, 1, 3, 4, 2, 4, 5])  # [[A B C] [B D E] [C E F]] row-major
+
+
+def _cofactors_sym3(a, b, c, d, e, f) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
     """Cofactors (A, B, C, D, E, F) of the adjugate ``[[A B C] [B D E] [C E F]]`` and the
-    determinant of a stack of symmetric 3x3 matrices.
+    determinant of symmetric 3x3 matrices ``[[a b c] [b d e] [c e f]]`` given entry-wise.
 
     Much faster than batched LAPACK for hundreds of 3x3 blocks, and only the pairs inside
     the gate ever need the full inverse. Innovation covariances are symmetric positive
     definite by construction (P and R are); a non-positive determinant marks a degenerate
     pair, which `gate` keeps out of the gate.
     """
-    a, b, c = S[..., 0, 0], S[..., 0, 1], S[..., 0, 2]
-    d, e, f = S[..., 1, 1], S[..., 1, 2], S[..., 2, 2]
     A, B, C = d * f - e * e, c * e - b * f, b * e - c * d
     D, E, F = a * f - c * c, b * c - a * e, a * d - b * b
     return (A, B, C, D, E, F), a * A + b * B + c * C

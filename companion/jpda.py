@@ -95,11 +95,12 @@ def pda_marginals(log_miss: float, log_det: np.ndarray) -> np.ndarray:
     return w / w.sum(axis=1, keepdims=True)
 
 
-def _exact_cluster(log_miss: float, log_det: np.ndarray, max_events: int) -> np.ndarray | None:
+def _exact_cluster(log_miss: float, log_det: np.ndarray, max_events: int,
+                   n_gated: list[int]) -> np.ndarray | None:
     """Exact JPDA marginals ``(k, m_c + 1)`` for one cluster (k tracks, m_c gated
-    measurements), or None if the number of feasible joint events exceeds `max_events`."""
-    n_opts = np.isfinite(log_det).sum(axis=1) + 1
-    if float(np.prod(n_opts.astype(float))) <= min(_SMALL_PRODUCT, max_events):
+    measurements; `n_gated` measurements per track), or None if the number of feasible
+    joint events exceeds `max_events`."""
+    if math.prod(g + 1 for g in n_gated) <= min(_SMALL_PRODUCT, max_events):
         return _exact_small(log_miss, log_det)
     return _exact_vectorised(log_miss, log_det, max_events)
 
@@ -193,17 +194,18 @@ def marginals(log_miss: float, log_det: np.ndarray, valid: np.ndarray,
     groups = clusters(valid) if n else []
     n_fallback = 0
     for members in groups:
-        meas = np.flatnonzero(valid[members].any(axis=0))
+        sub_valid = valid[members]
+        meas = np.flatnonzero(sub_valid.any(axis=0))
         exact = None
         if len(meas) <= _MAX_BITMASK_MEAS:
-            exact = _exact_cluster(log_miss, log_det[members][:, meas], max_joint_events)
+            exact = _exact_cluster(log_miss, log_det[np.ix_(members, meas)], max_joint_events,
+                                   sub_valid.sum(axis=1).tolist())
         if exact is None:
             n_fallback += 1
             continue
-        sub = np.zeros((len(members), m + 1))
-        sub[:, 0] = exact[:, 0]
-        sub[:, meas + 1] = exact[:, 1:]
-        beta[members] = sub
+        beta[members] = 0.0
+        beta[members, 0] = exact[:, 0]
+        beta[np.ix_(members, meas + 1)] = exact[:, 1:]
     n_singletons = n - sum(len(g) for g in groups)
     return Association(beta, n_singletons + len(groups), n_fallback)
 

@@ -101,9 +101,11 @@ def measurements_from_targets(targets: Sequence[Target]) -> tuple[np.ndarray, np
 
 def _positive_definite3(R: np.ndarray) -> np.ndarray:
     """Sylvester's criterion on a stack of symmetric 3x3 matrices (all leading minors > 0)."""
-    m1 = R[:, 0, 0]
-    m2 = R[:, 0, 0] * R[:, 1, 1] - R[:, 0, 1] ** 2
-    return (m1 > 0) & (m2 > 0) & (np.linalg.det(R) > 0)
+    a, b, c = R[:, 0, 0], R[:, 0, 1], R[:, 0, 2]
+    d, e, f = R[:, 1, 1], R[:, 1, 2], R[:, 2, 2]
+    m2 = a * d - b * b
+    det = a * (d * f - e * e) - b * (b * f - c * e) + c * (b * e - c * d)
+    return (a > 0) & (m2 > 0) & (det > 0)
 
 
 class Tracker:

@@ -158,3 +158,16 @@ def test_measurements_from_targets_stacks_and_symmetrises():
     z, R = measurements_from_targets([Target(0, np.zeros(3), np.eye(3), DET, np.array([1.0, 2, 3]), cov)])
     assert z.shape == (1, 3) and R.shape == (1, 3, 3)
     np.testing.assert_allclose(R[0], R[0].T)
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.floats(-1.0, 1.0))
+def test_positive_definite_check_agrees_with_eigenvalues(seed, shift):
+    from companion.tracker import _positive_definite3
+
+    A = np.random.default_rng(seed).normal(0, 1, (8, 3, 3))
+    R = A @ np.swapaxes(A, 1, 2) + shift * np.eye(3)
+    expected = np.linalg.eigvalsh(R)[:, 0] > 1e-12
+    got = _positive_definite3(R)
+    clear = np.abs(np.linalg.eigvalsh(R)[:, 0]) > 1e-9  # leave round-off ties out
+    assert (got[clear] == expected[clear]).all()
