@@ -479,6 +479,7 @@ class MavlinkLink:
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._raw_taps: list[Callable[[str, int, bytes], None]] = []
+        self._statustext_id = 0
 
     def _setup_signing(self, key: bytes | str, link_id: int, allow_unsigned: bool,
                        wall_time_s: Callable[[], float]) -> None:
@@ -856,7 +857,8 @@ class MavlinkLink:
 
     def poll(self, timeout_s: float = 0.0) -> int:
         """Read whatever the transport has (waiting up to `timeout_s` for the first bytes),
-        handle it, and send the heartbeat when due. Returns valid messages handled."""
+        handle it, and send the heartbeat when due. Returns valid messages handled.
+        For use without the reader thread (after `start()` the thread does this)."""
         n = 0
         data = self.transport.read(timeout_s)
         while data:
@@ -975,7 +977,7 @@ class MavlinkLink:
         msg_id = 0
         if len(chunks) > 1:
             with self._lock:
-                self._statustext_id = getattr(self, "_statustext_id", 0) % 65535 + 1
+                self._statustext_id = self._statustext_id % 65535 + 1
                 msg_id = self._statustext_id
         for i, c in enumerate(chunks):
             self._send(self._mav.statustext_encode(int(severity), c, msg_id, i))
