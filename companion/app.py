@@ -19,8 +19,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from avoidance.planner import AvoidanceConfig, Avoider
-from avoidance.sectors import obstacle_sectors
+from avoidance.sectors import obstacle_points_3d, obstacle_sectors
 from companion.detector import Detector, validate_frame
+from companion.gcs_notify import Collision, Notice, ThreatNotifier
 from companion.handover import Handover, SendVelocity, SetMode, StatusText
 from companion.intent import MissionIntent
 from companion.localizer import Localizer
@@ -112,6 +113,8 @@ class Companion:
         self._avoid_rate = RateLimiter(config.avoid_hz, self._stop)
         self._out_rate = RateLimiter(config.out_hz, self._stop)
         self.events: list[str] = []
+        self.notifier = ThreatNotifier(safety_radius_m=config.avoidance.safety_radius_m,
+                                       acting=config.output != "none")
 
     # --- stage steps (each returns True when it did work) -------------------------------
     def _camera_step(self) -> bool:
@@ -189,13 +192,24 @@ class Companion:
         return True
 
     def act(self, t_ns: int, vehicle: VehicleState, decision: Decision | None) -> None:
-        """Turn the newest decision into MAVLink: setpoints / mode changes, and the sector map."""
+        """Turn the newest decision into MAVLink: setpoints / mode changes, the sector map
+        (always streamed: ArduPilot will not arm without proximity data), OBSTACLE_DISTANCE_3D
+        for ArduPilot in obstacle-distance mode, and the ground-station notices."""
+        cmd = decision.command if decision is not None else None
         if self.config.output == "velocity":
-            cmd = decision.command if decision is not None else None
             for action in self.handover.step(t_ns, vehicle, cmd):
                 self._execute(action, decision)
+        for note in self.notifier.step(t_ns, cmd):
+            self._notify(note)
         tracks = decision.tracks if decision is not None else ()
-        sectors = obstacle_sectors([t for t in tracks if t.confirmed], vehicle, t_ns,
+        confirmed = [t for t in tracks if t.confirmed]
+        if (self.config.output == "obstacle-distance" and vehicle.autopilot == "ardupilot"
+                and confirmed):
+            points = obstacle_points_3d(confirmed, vehicle, t_ns, object_radius_m=0.5)
+            self.link.send_obstacle_distance_3d(np.asarray(points), [t.track_id for t in confirmed],
+                                                min_distance_m=0.2,
+                                                max_distance_m=self.config.max_sector_range_m)
+        sectors = obstacle_sectors(confirmed, vehicle, t_ns,
                                    fov_deg_body=self._fov_deg(),
                                    min_distance_cm=20,
                                    max_distance_cm=int(self.config.max_sector_range_m * 100))
@@ -217,6 +231,14 @@ class Companion:
         elif isinstance(action, StatusText):
             self.link.send_statustext(action.text, action.severity)
             self.events.append(action.text)
+
+    def _notify(self, note: Collision | Notice) -> None:
+        if isinstance(note, Notice):
+            self.link.send_statustext(note.text, note.severity)
+            self.events.append(note.text)
+        else:
+            self.link.send_collision(note.id, note.action, note.threat_level, note.time_to_min_s,
+                                     note.alt_min_m, note.horiz_min_m)
 
     def _fov_deg(self) -> tuple[float, float]:
         cam = getattr(self, "camera", None)
