@@ -330,3 +330,20 @@ def test_small_far_spheres_match_a_float64_reference(renderer, z, radius):
     assert (hit != ref_hit).sum() <= 0.03 * ref_hit.sum() + 1
     both = hit & ref_hit
     np.testing.assert_allclose(f.depth_m[both], ref[both], rtol=1e-3)
+
+
+@given(roll=st.floats(-np.pi, np.pi), pitch=st.floats(-1.5, 1.5), yaw=st.floats(-np.pi, np.pi),
+       d=st.floats(-50.0, 5.0).filter(lambda x: abs(x) > 1e-3))
+@settings(max_examples=30, deadline=None)
+def test_ground_everywhere_matches_the_plane_formula(roll, pitch, yaw, d):
+    cam = CAM.scaled(96, 54)
+    pose = Pose(0, np.array([0.0, 0.0, d]), R_from_euler(roll, pitch, yaw))
+    f = _RENDERERS.setdefault("small", DepthRenderer(cam)).render([Ground(0.0)], pose)
+    u, v = np.meshgrid(np.arange(cam.width), np.arange(cam.height))
+    rays = np.stack([(u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy, np.ones(u.shape)], axis=-1)
+    down = rays @ (pose.R_ned_body @ cam.R_body_cam)[2]
+    with np.errstate(divide="ignore"):
+        t = -d / down
+    ref = np.where(t > 1e-3, t, np.inf)
+    grazing = np.abs(down) < 1e-3  # rays along the horizon: float32 may round either way
+    np.testing.assert_allclose(f.depth_m[~grazing], ref[~grazing], rtol=1e-4)
