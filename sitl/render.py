@@ -149,7 +149,8 @@ class DepthRenderer:
     """Renders true depth, drone segmentation and texture masks for one camera.
 
     The camera sits at the host pose with its mount (`camera.R_body_cam`, `t_body_cam_m`).
-    Scenes are compiled once and cached (by value, a few at a time), drone models once each.
+    Scenes are compiled once and cached (by value, a few at a time), drone models once each;
+    the caches make one renderer unsafe to share between threads (use one per thread).
     """
 
     def __init__(self, camera: CameraModel, *, scene_cache_size: int = 8):
@@ -177,7 +178,8 @@ class DepthRenderer:
         R_cn = R_nc.T
         fb = _Framebuffer(cam.height, cam.width)
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            for group in (self._scene_group(scene), _Group(tuple(distractors))):
+            groups = [self._scene_group(scene)] + ([_Group(tuple(distractors))] if distractors else [])
+            for group in groups:
                 for g in group.grounds:
                     self._ground(g, R_cn, o_ned, fb)
                 self._draw_group(group, R_cn, -R_cn @ o_ned, 0, fb)
