@@ -1,0 +1,97 @@
+"""The Companion's stage steps without threads: bad frames are skipped with a reason, a
+decision becomes MAVLink, and the threaded loop survives a stage that throws."""
+
+import time
+
+import numpy as np
+
+from avoidance.planner import Avoider
+from companion.app import Companion, CompanionConfig, TrackSet
+from companion.detector_classical import ClassicalDetector
+from companion.frames import R_from_euler
+from companion.handover import Handover
+from companion.intent import MissionIntent
+from companion.localizer import Localizer
+from companion.tracker import Tracker
+from companion.types import DepthFrame, Pose, Track, VehicleState, camera_preset
+
+CAM = camera_preset("zed-vga")
+
+
+class FakeLink:
+    def __init__(self):
+        self.sent = []
+        self.vehicle = VehicleState(0, np.array([0.0, 0, -6]), np.array([2.0, 0, 0]),
+                                    R_from_euler(0, 0, 0), armed=True, landed=False,
+                                    mode="AUTO.MISSION", autopilot="px4")
+
+    def __getattr__(self, name):
+        if name.startswith("send_") or name == "set_mode_async":
+            return lambda *a, **k: self.sent.append((name, a, k))
+        raise AttributeError(name)
+
+
+def _companion(link, capture=lambda t: None, output="velocity"):
+    return Companion(link=link, capture=capture, detector=ClassicalDetector(), localizer=Localizer(),
+                     tracker=Tracker(), avoider=Avoider(), handover=Handover(autopilot="px4"),
+                     intent=MissionIntent([(60, 0, -6)]), config=CompanionConfig(output=output))
+
+
+def _frame(depth):
+    return DepthFrame(1, depth, CAM, Pose(1, np.zeros(3), np.eye(3)))
+
+
+def test_bad_frames_are_skipped_with_a_reason():
+    c = _companion(FakeLink())
+    bad = [np.zeros((10, 10), np.float32), np.full((376, 672), np.nan, np.float32),
+           np.zeros((376, 672), np.float32), np.zeros((376, 672, 3), np.float32),
+           np.full((376, 672), "x", dtype=object)]
+    for d in bad:
+        assert c.perceive(_frame(d)) is None
+    assert c.counters.frames_skipped == len(bad)
+    assert len(c.counters.skip_reasons) == len(bad)
+    assert c.counters.frames == 0
+
+
+def test_good_frame_with_a_close_blob_is_detected_and_localized():
+    depth = np.full((376, 672), 30.0, np.float32)
+    depth[180:200, 320:350] = 5.0
+    p = _companion(FakeLink()).perceive(_frame(depth))
+    assert p is not None and p.n_detections >= 1
+    z = [t.p_cam_m[2] for t in p.targets]
+    assert min(abs(np.array(z) - 5.0)) < 0.5
+
+
+def test_head_on_track_becomes_setpoints_sectors_and_notices():
+    link = FakeLink()
+    c = _companion(link)
+    track = Track(1, 0, np.array([12.0, 0, -6, -2, 0, 0]), np.eye(6) * 0.05, confirmed=True, hits=10)
+    ts = TrackSet(0, (track,))
+    for k in range(40):  # 2 s at 20 Hz: beyond the PX4 pre-stream
+        t = k * 50_000_000
+        c.act(t, link.vehicle, c.decide(t, link.vehicle, ts))
+    names = [s[0] for s in link.sent]
+    assert "send_obstacle_distance" in names
+    assert "send_velocity_ned" in names
+    assert ("set_mode_async", ("OFFBOARD",), {}) in link.sent
+    assert "send_collision" in names
+    texts = [s[1][0] for s in link.sent if s[0] == "send_statustext"]
+    assert any("threat 1" in t for t in texts)
+    od = next(s for s in link.sent if s[0] == "send_obstacle_distance")
+    assert od[1][0][0] < 1200  # the intruder ahead is in sector 0, closer than 12 m
+
+
+def test_threads_survive_a_capture_that_throws():
+    calls = {"n": 0}
+
+    def capture(t):
+        calls["n"] += 1
+        raise RuntimeError("camera unplugged")
+
+    c = _companion(FakeLink(), capture=capture)
+    c.start()
+    time.sleep(0.5)
+    c.stop()
+    errors = c.summary()["stage_errors"]
+    assert calls["n"] >= 2 and errors["camera"] == calls["n"]
+    assert all(v == 0 for k, v in errors.items() if k != "camera")
