@@ -11,7 +11,7 @@ The model works in disparity, where a stereo matcher makes its errors, then conv
    the window is the foreground's, a share `edge_fatten_prob` of the sky pixels in the band
    take d_fg: the object grows by up to w pixels, as in real stereo depth.
 3. Matching noise: white Gaussian N(0, sigma_d^2) plus optional spatially correlated noise
-   (Gaussian field at 1/`correlated_scale_px` resolution, bicubically upsampled), so
+   (Gaussian field at 1/`correlated_scale_px` resolution, bilinearly upsampled), so
    sigma_Z ~= Z^2 sigma_d / (f B). Normals come from a 16-bit inverse-CDF table (exact
    quantiles, tails cut at 4.3 sigma), which is several times cheaper than float draws.
 4. Sub-pixel quantisation to steps of `quantisation_px` (1/16 for SGBM-style matchers).
@@ -161,9 +161,8 @@ class StereoNoiseModel:
         return disp, surface
 
     def _matching_noise(self, disp: np.ndarray, rng: np.random.Generator) -> None:
-        noise = np.take(_normal_table(), _u16(rng, disp.shape))
-        noise *= np.float32(self.disparity_sigma_px)
-        disp += noise
+        table = _normal_table() * np.float32(self.disparity_sigma_px)  # 64 k entries: cheap
+        disp += np.take(table, _u16(rng, disp.shape))
         if self.correlated_sigma_px > 0:
             field = _unit_field(disp.shape, self.correlated_scale_px, rng)
             field *= np.float32(self.correlated_sigma_px)
@@ -222,11 +221,11 @@ def _normal_table() -> np.ndarray:
 
 def _unit_field(shape: tuple[int, int], scale_px: int, rng: np.random.Generator) -> np.ndarray:
     """Smooth Gaussian noise with unit variance at every pixel: white noise on a grid
-    `scale_px` apart, bicubically upsampled, divided by the interpolation's own spread."""
+    `scale_px` apart, bilinearly upsampled, divided by the interpolation's own spread."""
     h, w = shape
     ny, nx = -(-h // scale_px) + 1, -(-w // scale_px) + 1
     coarse = rng.standard_normal((ny, nx), dtype=np.float32)
-    field = cv2.resize(coarse, (w, h), interpolation=cv2.INTER_CUBIC)
+    field = cv2.resize(coarse, (w, h), interpolation=cv2.INTER_LINEAR)
     field *= _field_gain(h, w, scale_px)
     return field
 
@@ -236,8 +235,8 @@ def _field_gain(h: int, w: int, scale_px: int) -> np.ndarray:
     """1 / std of the upsampled field per pixel (separable: product of per-axis sums of
     squared interpolation weights, found by upsampling unit impulses)."""
     ny, nx = -(-h // scale_px) + 1, -(-w // scale_px) + 1
-    wx = cv2.resize(np.eye(nx, dtype=np.float32), (w, nx), interpolation=cv2.INTER_CUBIC)
-    wy = cv2.resize(np.eye(ny, dtype=np.float32), (h, ny), interpolation=cv2.INTER_CUBIC)
+    wx = cv2.resize(np.eye(nx, dtype=np.float32), (w, nx), interpolation=cv2.INTER_LINEAR)
+    wy = cv2.resize(np.eye(ny, dtype=np.float32), (h, ny), interpolation=cv2.INTER_LINEAR)
     vy = (wy.astype(np.float64) ** 2).sum(axis=0)
     vx = (wx.astype(np.float64) ** 2).sum(axis=0)
     var = vy[:, None] * vx[None, :]
