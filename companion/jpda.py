@@ -10,9 +10,10 @@ One job per function, in the order the tracker calls them:
    of the track-measurement gate graph). Joint events factor over clusters, so marginals
    computed per cluster are exact for the whole scene.
 3. `marginals`: association probabilities ``beta (n, m + 1)``, column 0 = missed detection.
-   Single-track clusters use the closed PDA form (exact there), all at once. Multi-track clusters
-   enumerate every feasible joint event (each measurement used by at most one track) and
-   sum their normalised weights.
+   Single-track clusters use the closed PDA form (exact there), all at once. Multi-track
+   clusters enumerate every feasible joint event (each measurement used by at most one
+   track) and sum their normalised weights: depth-first in plain Python for small clusters
+   (at most 4096 candidate events), breadth-first in numpy log space for larger ones.
 
    Approximation past the bound: when a cluster would have more than ``max_joint_events``
    feasible joint events (or more than 62 gated measurements, the width of the bitmask that
@@ -178,7 +179,8 @@ def _exact_vectorised(log_miss: float, log_det: np.ndarray, max_events: int) -> 
 @dataclass(frozen=True)
 class Association:
     """Marginal association probabilities ``beta (n, m + 1)`` (column 0 = missed
-    detection) and how many multi-track clusters fell back to PDA."""
+    detection), the number of clusters (singletons included) and how many multi-track
+    clusters fell back to per-track PDA."""
 
     beta: np.ndarray
     n_clusters: int

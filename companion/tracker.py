@@ -17,7 +17,10 @@ Assumptions, stated once:
   ``1 - beta_0``, is at least ``hit_probability``; the birth scan counts as a hit;
 - confirmation is M-of-N: a tentative track is confirmed once it has `confirm_m` hits in
   its first `confirm_n` scans, and deleted as soon as it can no longer reach that;
-- a confirmed track coasts (prediction only) through misses and is deleted after
+- association is JPDA with a bound on joint events per cluster (`max_joint_events`; past
+  it that cluster uses per-track PDA and an info line is logged, see `companion.jpda`);
+- a confirmed track coasts through misses (the JPDA update then leans on the prediction:
+  the missed-detection hypothesis dominates) and is deleted after
   `delete_after_misses` consecutive misses or when its position standard deviation
   (sqrt of the largest eigenvalue of the 3x3 position covariance) exceeds
   `max_position_sigma_m`;
@@ -43,7 +46,14 @@ log = logging.getLogger(__name__)
 @dataclass(frozen=True)
 class TrackerConfig:
     """Tracker parameters; units in the names. Defaults suit a stereo camera at 10-30 Hz
-    seeing small drones moving a few m/s."""
+    seeing small drones moving a few m/s.
+
+    q, P_G and M-of-N were picked from a small sweep on `companion eval-tracker` (q in
+    {0.5, 1, 2}, P_G in {0.99, 0.999}, 3-of-5 vs 4-of-6; seeds 100-107): GOSPA moved by a
+    few centimetres across q and P_G; 4-of-6 removed the odd confirmed clutter track but
+    confirmed real ones about 0.1 s later at 10 Hz, so 3-of-5 stays the default. The
+    clutter density should be the sensor's real false-detection rate per m^3 of view.
+    """
 
     q_m2_s3: float = 1.0  # white-noise acceleration spectral density, per axis
     p_detect: float = 0.9
