@@ -480,6 +480,8 @@ class MavlinkLink:
         self._stop = threading.Event()
         self._raw_taps: list[Callable[[str, int, bytes], None]] = []
         self._statustext_id = 0
+        self._was_connected = False
+        self.link_losses = 0
 
     def _setup_signing(self, key: bytes | str, link_id: int, allow_unsigned: bool,
                        wall_time_s: Callable[[], float]) -> None:
@@ -680,6 +682,7 @@ class MavlinkLink:
 
     def _on_heartbeat(self, msg: Any, rx_ns: int) -> None:
         self._last_ap_hb_ns = rx_ns
+        self._was_connected = True
         t = self._tel
         t.armed = bool(msg.base_mode & autopilot_modes.MAV_MODE_FLAG_SAFETY_ARMED)
         t.system_status = int(msg.system_status)
@@ -840,7 +843,8 @@ class MavlinkLink:
                     "target": [self.target_system, self.target_component],
                     "sent": dict(self.sent), "received": dict(self.received),
                     "bad_data": self.bad_data, "unknown": self.unknown,
-                    "rejected_signature": self.rejected_signature, "ignored": self.ignored,
+                    "rejected_signature": self.rejected_signature, "link_losses": self.link_losses,
+                    "ignored": self.ignored,
                     "bytes_sent": self.bytes_sent, "bytes_received": self.bytes_received,
                     "clock_offset_ns": self.clock_map.offset_ns,
                     "autopilot_reboots": self.clock_map.reboots}
@@ -851,6 +855,12 @@ class MavlinkLink:
     def tick(self) -> None:
         """Send the heartbeat when due; the reader thread calls this, lockstep callers too."""
         now = self.clock_ns()
+        with self._lock:
+            up = self._connected_at(now)
+            if self._was_connected and not up:
+                self.link_losses += 1
+                log.warning("autopilot heartbeat lost (%.1f s without one)", self._lost_ns * 1e-9)
+            self._was_connected = up
         if self._last_hb_sent_ns is None or now - self._last_hb_sent_ns >= self._hb_period_ns:
             self._last_hb_sent_ns = now
             self.send_heartbeat()

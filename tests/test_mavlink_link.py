@@ -101,6 +101,8 @@ def test_autopilot_learnt_from_heartbeat_and_lost_after_5s():
     assert link.connected
     clock.advance(0.2)
     assert not link.connected
+    link.tick()
+    assert link.summary()["link_losses"] == 1
 
 
 def test_messages_from_other_systems_are_ignored():
