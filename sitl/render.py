@@ -140,6 +140,12 @@ class _Posed:
         self.radius, self.length, self.capped = g.radius, g.length, g.capped
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross product of (K, 3) arrays (np.cross is slow for small inputs)."""
+    return np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+                     a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=1)
+
+
 def _col(a: np.ndarray) -> np.ndarray:
     """(K,) parameters as (K, 1, 1) for broadcasting over a (K, h, w) batch of rays."""
     return a[:, None, None]
@@ -323,11 +329,12 @@ class DepthRenderer:
         b = self._lin(c, X, Y)
         cc = np.einsum("ki,ki->k", c, c) - r * r
         # b^2 - dd2 cc written as dd2 r^2 - |d x c|^2, free of cancellation for small far
-        # spheres; each component of d x c is linear in the ray
-        zero = np.zeros(len(c), _F32)
-        cross2 = sum(self._lin(n, X, Y) ** 2 for n in (
-            np.stack([zero, c[:, 2], -c[:, 1]], 1), np.stack([-c[:, 2], zero, c[:, 0]], 1),
-            np.stack([c[:, 1], -c[:, 0], zero], 1)))
+        # spheres; d x c = (Y cz - cy, cx - X cz, X cy - Y cx), the first two are 1-D
+        cx, cy, cz = _col(c[:, 0]), _col(c[:, 1]), _col(c[:, 2])
+        Xr, Yc = X[None, None, :], Y[None, :, None]
+        cross2 = (Xr * cy - Yc * cx) ** 2
+        cross2 += (Yc * cz - cy) ** 2
+        cross2 += (cx - Xr * cz) ** 2
         root = np.sqrt(dd2 * _col(r * r) - cross2)
         if (cc < 0).any():  # camera inside a sphere sees its far side
             root *= _col(np.where(cc < 0, _F32(-1.0), _F32(1.0)))
@@ -355,7 +362,7 @@ class DepthRenderer:
         A = dd2 - da * da
         # B^2 - A cc rewritten as A r^2 - (d . (wp x a))^2: no cancellation for thin, far
         # cylinders (a 5 cm wire at 60 m) in float32
-        m = self._lin(np.cross(wp, a), X, Y)
+        m = self._lin(_cross(wp, a), X, Y)
         root = np.sqrt(A * _col(r * r) - m * m)
         hit = (-B - root) / A
         s = _col(wa) + hit * da
