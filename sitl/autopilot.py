@@ -204,6 +204,7 @@ class SimAutopilot:
         self._airborne = False
         self._armed_t_ns: int | None = None
         self._t_sub = self.t_ns
+        self._knots: list[tuple[np.ndarray, np.ndarray]] | None = None
 
     # ================================================================ public interface
     @property
@@ -278,7 +279,25 @@ class SimAutopilot:
         if self.scenario is None:
             return np.zeros((0, 3))
         ts = self.scenario_time_s(t_ns)
-        return self.scenario.intruder_positions(0.0 if ts is None else ts)
+        return self._intruders_at(0.0 if ts is None else ts)
+
+    def _intruders_at(self, t_s: float) -> np.ndarray:
+        """Scenario.intruder_positions with the knots kept as arrays: the truth needs it at
+        the physics rate, and rebuilding the arrays each call cost more than the physics."""
+        if self._knots is None:
+            self._knots = [(np.asarray(i.t_s, dtype=np.float64), np.asarray(i.p_ned_m, dtype=np.float64))
+                           for i in self.scenario.intruders]
+        out = np.empty((len(self._knots), 3))
+        for k, (t, p) in enumerate(self._knots):
+            j = int(np.searchsorted(t, t_s, side="right"))
+            if j <= 0:
+                out[k] = p[0]
+            elif j >= len(t):
+                out[k] = p[-1]
+            else:
+                a = (t_s - t[j - 1]) / (t[j] - t[j - 1])
+                out[k] = p[j - 1] + a * (p[j] - p[j - 1])
+        return out
 
     def truth_summary(self) -> dict:
         tr = self.truth
@@ -1128,12 +1147,14 @@ class SimAutopilot:
     def _record_truth(self, t_ns: int) -> None:
         tr = self.truth
         veh = self.vehicle
-        tr.max_speed_h_m_s = max(tr.max_speed_h_m_s, float(np.hypot(*veh.v_ned_m_s[:2])))
+        tr.max_speed_h_m_s = max(tr.max_speed_h_m_s, math.hypot(float(veh.v_ned_m_s[0]),
+                                                                 float(veh.v_ned_m_s[1])))
         intr = None
         if self.scenario is not None and tr.mission_start_t_ns is not None:
             intr = self.intruder_positions(t_ns)
             if len(intr):
-                d = np.linalg.norm(intr - veh.p_ned_m, axis=1)
+                diff = intr - veh.p_ned_m
+                d = np.sqrt(np.einsum("ij,ij->i", diff, diff))
                 k = int(np.argmin(d))
                 if d[k] < tr.min_separation_m:
                     tr.min_separation_m = float(d[k])

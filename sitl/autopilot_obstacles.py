@@ -32,7 +32,8 @@ STALE_NS = 500_000_000
 N_BINS = 72
 BIN_DEG = 5.0
 _NEVER = -(1 << 62)
-_BIN_ANGLES_RAD = np.radians(np.arange(N_BINS) * BIN_DEG)
+_BIN_DEG_ARRAY = np.arange(N_BINS) * BIN_DEG
+_BIN_ANGLES_RAD = np.radians(_BIN_DEG_ARRAY)
 
 
 def message_increment_deg(msg) -> float:
@@ -82,18 +83,16 @@ class Px4ObstacleMap:
             raise ValueError("OBSTACLE_DISTANCE max_distance must be > 0")
         self.max_range_m = max_cm / 100.0
         self.min_range_m = min_cm / 100.0
-        heading_deg = math.degrees(yaw_rad)
-        offset = float(msg.angle_offset)
-        for j in range(N_BINS):
-            body_deg = (j * BIN_DEG - heading_deg - offset + inc / 2.0) % 360.0
-            i = int(body_deg // inc)
-            if i >= len(dists) or i * inc >= 360.0:
-                continue
-            raw = int(dists[i])
-            if raw == UINT16_MAX:
-                continue
-            self.dist_m[j] = math.inf if raw > max_cm else raw / 100.0
-            self.t_ns[j] = t_ns
+        body_deg = (_BIN_DEG_ARRAY - math.degrees(yaw_rad) - float(msg.angle_offset) + inc / 2.0) % 360.0
+        idx = (body_deg // inc).astype(np.int64)
+        raw = np.asarray(dists, dtype=np.int64)
+        ok = (idx < len(raw)) & (idx * inc < 360.0)
+        j = np.flatnonzero(ok)
+        vals = raw[idx[ok]]
+        seen = vals != UINT16_MAX
+        j, vals = j[seen], vals[seen]
+        self.dist_m[j] = np.where(vals > max_cm, np.inf, vals / 100.0)
+        self.t_ns[j] = t_ns
         self.messages += 1
 
     def current(self, t_ns: int) -> np.ndarray:
@@ -139,14 +138,9 @@ class Px4ObstacleMap:
         angle 0 = north), unknown as UINT16_MAX, free as max_distance + 1."""
         d = self.current(t_ns)
         max_cm = max(int(round(self.max_range_m * 100)), 1)
-        out = []
-        for x in d:
-            if np.isnan(x):
-                out.append(UINT16_MAX)
-            elif np.isinf(x):
-                out.append(min(max_cm + 1, UINT16_MAX - 1))
-            else:
-                out.append(int(min(round(x * 100), max_cm)))
+        cm = np.minimum(np.round(np.nan_to_num(d, nan=0.0, posinf=0.0) * 100), max_cm)
+        cm = np.where(np.isinf(d), min(max_cm + 1, UINT16_MAX - 1), cm)
+        out = [int(x) for x in np.where(np.isnan(d), UINT16_MAX, cm)]
         return {"distances": out, "increment": int(BIN_DEG), "increment_f": BIN_DEG,
                 "angle_offset": 0.0, "min_distance": int(round(self.min_range_m * 100)),
                 "max_distance": max_cm, "frame": 1}

@@ -132,7 +132,7 @@ class Vehicle:
     def hold(self) -> None:
         """Brake and hold the point where a full-deceleration stop would end."""
         v = self.v_ned_m_s
-        speed = float(np.linalg.norm(v))
+        speed = math.sqrt(float(v[0]) ** 2 + float(v[1]) ** 2 + float(v[2]) ** 2)
         stop = v * speed / (2.0 * self.limits.max_accel_h_m_s2) if speed > 0 else np.zeros(3)
         target = self.p_ned_m + stop
         if self.on_ground:
@@ -169,7 +169,8 @@ class Vehicle:
     @property
     def landed(self) -> bool:
         """On the ground and not moving (what a land detector would say)."""
-        return self.on_ground and float(np.linalg.norm(self.v_ned_m_s)) < 0.3
+        v = self.v_ned_m_s
+        return self.on_ground and float(v[0]) ** 2 + float(v[1]) ** 2 + float(v[2]) ** 2 < 0.09
 
     def distance_to(self, p_ned_m: np.ndarray) -> float:
         return float(np.linalg.norm(np.asarray(p_ned_m, dtype=np.float64) - self.p_ned_m))
@@ -191,7 +192,7 @@ class Vehicle:
             err = self._target - self.p_ned_m
             if self._guidance == "land":
                 err[2] = 0.0
-            dist = float(np.linalg.norm(err))
+            dist = math.sqrt(float(err[0]) ** 2 + float(err[1]) ** 2 + float(err[2]) ** 2)
             if dist < 1e-9:
                 v = np.zeros(3)
             else:
@@ -273,7 +274,7 @@ class Vehicle:
             target = self._yaw_target
             if self._yaw_to_travel:
                 v = self.v_desired_ned_m_s
-                if float(np.hypot(v[0], v[1])) > 0.5:
+                if math.hypot(float(v[0]), float(v[1])) > 0.5:
                     target = math.atan2(v[1], v[0])
                     self._yaw_target = target
             rate = 0.0 if target is None else lim.yaw_gain_1_s * wrap_pi(target - self.yaw_rad)
