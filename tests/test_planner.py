@@ -288,3 +288,21 @@ def test_property_commands_respect_limits(intruders, v_host, alt_down):
     assert -alt_down - max(v[2], 0.0) * CFG.horizon_s >= CFG.min_alt_m - 1e-9
     if "no admissible" not in cmd.reason:
         assert acting_miss(cmd, trs, veh).min() >= CFG.safety_radius_m - 1e-9
+
+
+def test_marginal_noisy_track_does_not_flicker_the_override():
+    # Passing 2.3 m to the side (bubble about 2.25 m) with noisy position: the miss straddles the
+    # threat threshold, yet the override starts once and does not toggle.
+    rng = np.random.default_rng(11)
+    v_des = np.array([2.0, 0.0, 0.0])
+    av = Avoider()
+    states = []
+    for k in range(200):
+        t_ns = k * DT_NS
+        p = np.array([40.0 - 2.0 * t_ns * 1e-9, 2.3, -10.0]) + rng.normal(0, 0.1, 3)
+        tr = [track(p, (-2.0, 0.0, 0.0), t_ns)]
+        host = vehicle(p=(2.0 * t_ns * 1e-9, 0.0, -10.0), v=v_des, t_ns=t_ns)
+        states.append(av.decide(t_ns, tr, host, v_des).threat)
+    onsets = sum(1 for a, b in zip(states, states[1:], strict=False) if b and not a) + int(states[0])
+    assert onsets == 1
+    assert states[-1], "still on: the pass is not over"
