@@ -96,41 +96,46 @@ def pda_marginals(log_miss: float, log_det: np.ndarray) -> np.ndarray:
     return w / w.sum(axis=1, keepdims=True)
 
 
-def _exact_cluster(log_miss: float, log_det: np.ndarray, max_events: int,
-                   n_gated: list[int]) -> np.ndarray | None:
-    """Exact JPDA marginals ``(k, m_c + 1)`` for one cluster (k tracks, m_c gated
-    measurements; `n_gated` measurements per track), or None if the number of feasible
-    joint events exceeds `max_events`."""
-    if math.prod(g + 1 for g in n_gated) <= min(_SMALL_PRODUCT, max_events):
-        return _exact_small(log_miss, log_det)
-    return _exact_vectorised(log_miss, log_det, max_events)
-
-
 _SMALL_PRODUCT = 4096  # below this many candidate events a plain depth-first walk is fastest
+
+Options = list[tuple[int, float]]  # (measurement column, log weight) of one track's detections
 
 
 def _exact_small(log_miss: float, log_det: np.ndarray) -> np.ndarray:
-    """Depth-first enumeration of the feasible events of a small cluster.
-
-    Each track's weights are scaled by its own largest one (a common factor of every joint
-    event, so the marginals are unchanged) to keep the products in range without logs.
-    """
+    """Exact marginals ``(k, m_c + 1)`` of one small cluster given as a dense array."""
     k, m_c = log_det.shape
-    opts: list[list[tuple[int, float]]] = []
-    for row in log_det.tolist():
-        top = max(log_miss, max(row))
-        opts.append([(-1, math.exp(log_miss - top))]
-                    + [(j, math.exp(lw - top)) for j, lw in enumerate(row) if lw != -math.inf])
-    beta = [[0.0] * (m_c + 1) for _ in range(k)]
+    opts = [[(j, lw) for j, lw in enumerate(row) if lw != -math.inf] for row in log_det.tolist()]
+    beta = np.zeros((k, m_c + 1))
+    for t, probs in enumerate(_walk_events(log_miss, opts)):
+        for col, pr in probs.items():
+            beta[t, col] = pr
+    return beta
+
+
+def _walk_events(log_miss: float, opts: list[Options]) -> list[dict[int, float]]:
+    """Depth-first enumeration of the feasible joint events of a small cluster.
+
+    `opts[t]` lists track t's gated measurements (any integer ids below 63) with their log
+    weights. Returns, per track, ``{0: P(missed), j + 1: P(track takes j)}``. Each track's
+    weights are scaled by its own largest one (a common factor of every joint event, so the
+    marginals are unchanged) to keep the products in range without logs.
+    """
+    k = len(opts)
+    lin: list[list[tuple[int, float]]] = []
+    for row in opts:
+        top = max([log_miss] + [lw for _, lw in row])
+        lin.append([(-1, math.exp(log_miss - top))] + [(j, math.exp(lw - top)) for j, lw in row])
+    acc: list[dict[int, float]] = [{} for _ in range(k)]
     chosen = [0] * k
 
     def walk(t: int, used: int, w: float) -> float:
         if t == k:
             for tt in range(k):
-                beta[tt][chosen[tt] + 1] += w
+                col = chosen[tt] + 1
+                acc[tt][col] = acc[tt].get(col, 0.0) + w
             return w
         total = 0.0
-        for j, wj in opts[t]:
+        for j, wj in lin[t]:
             if j >= 0 and used >> j & 1:
                 continue
             chosen[t] = j
@@ -138,7 +143,7 @@ def _exact_small(log_miss: float, log_det: np.ndarray) -> np.ndarray:
         return total
 
     total = walk(0, 0, 1.0)
-    return np.asarray(beta) / total
+    return [{col: v / total for col, v in a.items()} for a in acc]
 
 
 def _exact_vectorised(log_miss: float, log_det: np.ndarray, max_events: int) -> np.ndarray | None:
@@ -195,21 +200,54 @@ def marginals(log_miss: float, log_det: np.ndarray, valid: np.ndarray,
     beta = pda_marginals(log_miss, log_det) if n else np.zeros((0, m + 1))
     groups = clusters(valid) if n else []
     n_fallback = 0
-    for members in groups:
-        sub_valid = valid[members]
-        meas = np.flatnonzero(sub_valid.any(axis=0))
-        exact = None
-        if len(meas) <= _MAX_BITMASK_MEAS:
-            exact = _exact_cluster(log_miss, log_det[np.ix_(members, meas)], max_joint_events,
-                                   sub_valid.sum(axis=1).tolist())
-        if exact is None:
-            n_fallback += 1
-            continue
-        beta[members] = 0.0
-        beta[members, 0] = exact[:, 0]
-        beta[np.ix_(members, meas + 1)] = exact[:, 1:]
+    if groups:
+        # plain Python lists: clusters are small, and numpy calls per cluster would dominate
+        ti, mj = np.nonzero(valid)
+        opts: list[Options] = [[] for _ in range(n)]
+        for i, j, lw in zip(ti.tolist(), mj.tolist(), log_det[ti, mj].tolist(), strict=True):
+            opts[i].append((j, lw))
+        rows: list[int] = []
+        cols: list[int] = []
+        vals: list[float] = []
+        for members in groups:
+            mem = members.tolist()
+            cluster = _cluster_marginals(log_miss, [opts[i] for i in mem], max_joint_events)
+            if cluster is None:
+                n_fallback += 1
+                continue
+            for i, probs in zip(mem, cluster, strict=True):
+                rows += [i] * len(probs)
+                cols += list(probs)
+                vals += list(probs.values())
+        touched = sorted(set(rows))
+        beta[touched] = 0.0
+        beta[rows, cols] = vals
     n_singletons = n - sum(len(g) for g in groups)
     return Association(beta, n_singletons + len(groups), n_fallback)
+
+
+def _cluster_marginals(log_miss: float, opts: list[Options],
+                       max_events: int) -> list[dict[int, float]] | None:
+    """Exact marginals of one cluster (``{0: missed, j + 1: measurement j}`` per track), or
+    None past `max_events` feasible joint events or 62 distinct measurements."""
+    meas = sorted({j for row in opts for j, _ in row})
+    if len(meas) > _MAX_BITMASK_MEAS:
+        return None
+    local = {j: c for c, j in enumerate(meas)}  # bitmask positions
+    local_opts = [[(local[j], lw) for j, lw in row] for row in opts]
+    if math.prod(len(row) + 1 for row in opts) <= min(_SMALL_PRODUCT, max_events):
+        probs = _walk_events(log_miss, local_opts)
+    else:
+        dense = np.full((len(opts), len(meas)), -np.inf)
+        for t, row in enumerate(local_opts):
+            for c, lw in row:
+                dense[t, c] = lw
+        exact = _exact_vectorised(log_miss, dense, max_events)
+        if exact is None:
+            return None
+        probs = [{c: float(pr) for c, pr in enumerate(row) if pr > 0.0} for row in exact]
+    # local column c + 1 back to global measurement column meas[c] + 1
+    return [{(0 if c == 0 else meas[c - 1] + 1): pr for c, pr in p.items()} for p in probs]
 
 
 def mixture_update(x: np.ndarray, P: np.ndarray, gating: Gating,

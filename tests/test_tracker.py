@@ -171,3 +171,23 @@ def test_positive_definite_check_agrees_with_eigenvalues(seed, shift):
     got = _positive_definite3(R)
     clear = np.abs(np.linalg.eigvalsh(R)[:, 0]) > 1e-9  # leave round-off ties out
     assert (got[clear] == expected[clear]).all()
+
+
+def test_cluster_past_the_event_bound_falls_back_and_logs(caplog):
+    rng = np.random.default_rng(5)
+    tr = Tracker(TrackerConfig(max_joint_events=1))
+    with caplog.at_level(logging.INFO, logger="companion.tracker"):
+        for k in range(12):  # two drones 0.3 m apart share every measurement
+            t = k * DT_NS
+            tr.update(t, [target(t, np.array([10.0, 0.0, -3.0]) + rng.normal(0, 0.05, 3)),
+                          target(t, np.array([10.0, 0.3, -3.0]) + rng.normal(0, 0.05, 3))])
+    assert tr.last_association is not None and tr.last_association.n_fallback >= 1
+    assert "used per-track PDA" in caplog.text
+    assert all(np.isfinite(t.x_ned).all() for t in tr.tracks())
+
+
+def test_repeated_timestamp_updates_without_prediction():
+    tr = Tracker()
+    tr.update(0, [target(0, np.array([5.0, 1.0, -2.0]))])
+    tracks = tr.update(0, [target(0, np.array([5.0, 1.0, -2.0]))])
+    assert len(tracks) == 1 and tracks[0].hits == 2 and tracks[0].t_ns == 0
