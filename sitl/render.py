@@ -64,6 +64,8 @@ _BOX, _CYL, _SPHERE, _DISC = range(4)
 _KINDS = (_BOX, _CYL, _SPHERE, _DISC)
 # Per-call numpy overhead expressed in pixels of kernel work: small shapes of one kind are
 # intersected together over their union rectangle when that costs less than one call each.
+# Measured on bench/render.py's zed-vga cases (median CPU ms per frame): never batching 16.5,
+# 500 px 10.7, 2500 px 10.6, 10000 px 10.4, 50000 px 18.8: a broad optimum.
 _BATCH_OVERHEAD_PX = 2500
 
 
