@@ -42,7 +42,13 @@ from sitl.render import RenderedFrame
 
 @dataclass(frozen=True)
 class StereoNoiseModel:
-    """Parameters of the stereo error model (see the module docstring for the steps)."""
+    """Parameters of the stereo error model (see the module docstring for the steps).
+
+    Defaults are a plausible clean matcher, not a fit to one camera: sigma_d 0.08 px as the
+    camera presets assume, 1/16 px SGBM steps, a 1 px edge band. `edge_jump_px` = 0.75 sits
+    well above the ground's smooth disparity gradient (about 0.02 px per row seen from 6 m
+    with the ZED) and below the jump of a drone against the sky (2.1 px at 20 m).
+    """
 
     disparity_sigma_px: float = 0.08
     quantisation_px: float = 1.0 / 16.0
