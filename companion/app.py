@@ -141,7 +141,10 @@ class Companion:
             self._skip(reason)
             return None
         detections = self.detector.detect(frame)
-        targets = self.localizer.localize(frame, detections)
+        # the host pose at capture time, interpolated from the telemetry stream (a camera that
+        # did not stamp one gets it from the link), never the latest pose
+        pose = frame.pose if frame.pose is not None else self.link.pose_at(frame.t_ns)
+        targets = self.localizer.localize(frame, detections, pose)
         self.counters.frames += 1
         self.counters.detections += len(detections)
         self.counters.targets += len(targets)

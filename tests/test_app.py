@@ -95,3 +95,21 @@ def test_threads_survive_a_capture_that_throws():
     errors = c.summary()["stage_errors"]
     assert calls["n"] >= 2 and errors["camera"] == calls["n"]
     assert all(v == 0 for k, v in errors.items() if k != "camera")
+
+
+def test_frame_without_pose_is_localized_with_the_pose_at_capture_time():
+    link = FakeLink()
+    asked = []
+
+    def pose_at(t_ns):
+        asked.append(t_ns)
+        return Pose(t_ns, np.array([100.0, 0, -6]), np.eye(3))
+
+    link.pose_at = pose_at
+    depth = np.full((376, 672), 30.0, np.float32)
+    depth[180:200, 320:350] = 5.0
+    frame = DepthFrame(123_000_000, depth, CAM, None)
+    p = _companion(link).perceive(frame)
+    assert asked == [123_000_000]
+    # camera looks along body x = north with identity attitude: 5 m ahead of N = 100
+    assert any(abs(t.p_ned_m[0] - 105.0) < 0.6 for t in p.targets)
