@@ -686,7 +686,7 @@ class SimAutopilot:
         if self._executor is not None:
             self._executor.cruise_speed_m_s = self.cruise_speed_m_s
             if self.mode == self.modes.mission and self.armed:
-                self._executor.activate(self.vehicle, t_ns)
+                self._handle_mission_events(self._executor.activate(self.vehicle, t_ns), t_ns)
         return MAV_RESULT_ACCEPTED
 
     def _cmd_set_message_interval(self, p: list[float], t_ns: int) -> int:

@@ -7,7 +7,8 @@ control design):
   `tau_v_s`), with horizontal and vertical acceleration and speed limits like a tuned PX4 or
   ArduCopter multicopter;
 - roll and pitch follow from the acceleration it is producing (thrust along -body z balances
-  gravity plus that acceleration), capped at `max_tilt_rad`; there is no wind and no drag;
+  gravity plus that acceleration), capped at `max_tilt_rad` and lagged by `tau_att_s` so the
+  reported body rates stay plausible; there is no wind and no drag;
 - yaw is a rate-limited first-order tracker of a target heading;
 - the ground is the plane D = 0 (home altitude); on it the vehicle sits still until a
   climb is commanded, and with motors off (disarmed) it falls to it.
@@ -34,7 +35,9 @@ GRAVITY_M_S2 = 9.80665
 class VehicleLimits:
     """Speed, acceleration and response limits (defaults near PX4/ArduCopter defaults:
     MPC_XY_VEL_MAX 12, MPC_Z_VEL_MAX_UP 3, MPC_Z_VEL_MAX_DN 1.5, MPC_ACC_HOR 3,
-    MPC_TKO_SPEED 1.5, MPC_LAND_SPEED 0.7, MPC_YAWRAUTO_MAX 45 deg/s)."""
+    MPC_TKO_SPEED 1.5, MPC_LAND_SPEED 0.7, MPC_YAWRAUTO_MAX 45 deg/s). `tau_att_s` and
+    `max_tilt_rate_rad_s` only smooth the reported roll/pitch; the translational response
+    stays first order."""
 
     max_speed_h_m_s: float = 12.0
     max_climb_m_s: float = 3.0
@@ -45,6 +48,8 @@ class VehicleLimits:
     max_yaw_rate_rad_s: float = math.radians(45.0)
     yaw_gain_1_s: float = 2.0
     max_tilt_rad: float = math.radians(35.0)
+    tau_att_s: float = 0.08
+    max_tilt_rate_rad_s: float = math.radians(220.0)  # MC_ROLLRATE_MAX / MC_PITCHRATE_MAX
     pos_gain_1_s: float = 0.95
     takeoff_speed_m_s: float = 1.5
     land_speed_m_s: float = 0.7
@@ -285,10 +290,20 @@ class Vehicle:
         self.yaw_rad = wrap_pi(self.yaw_rad + rate * dt_s)
 
     def _step_attitude(self, dt_s: float, level: bool = False) -> None:
+        """Reported tilt follows the acceleration-derived tilt through a first-order lag
+        (`tau_att_s`): without it a step in acceleration would show as a tilt jump and absurd
+        body rates in ATTITUDE."""
         roll, pitch = (0.0, 0.0) if level or self.on_ground else self._tilt_from_accel()
-        self.roll_rate_rad_s = (roll - self.roll_rad) / dt_s
-        self.pitch_rate_rad_s = (pitch - self.pitch_rad) / dt_s
-        self.roll_rad, self.pitch_rad = roll, pitch
+        k = min(1.0, dt_s / self.limits.tau_att_s) if self.limits.tau_att_s > 0 else 1.0
+        d_roll, d_pitch = k * (roll - self.roll_rad), k * (pitch - self.pitch_rad)
+        step = math.hypot(d_roll, d_pitch)
+        max_step = self.limits.max_tilt_rate_rad_s * dt_s
+        if step > max_step:
+            d_roll, d_pitch = d_roll * max_step / step, d_pitch * max_step / step
+        new_roll, new_pitch = self.roll_rad + d_roll, self.pitch_rad + d_pitch
+        self.roll_rate_rad_s = (new_roll - self.roll_rad) / dt_s
+        self.pitch_rate_rad_s = (new_pitch - self.pitch_rad) / dt_s
+        self.roll_rad, self.pitch_rad = new_roll, new_pitch
 
     def _tilt_from_accel(self) -> tuple[float, float]:
         """Roll and pitch (ZYX, yaw kept) that point the thrust (-body z) along a - g: in the

@@ -77,19 +77,30 @@ def test_limits_hold_for_any_command_sequence(cmds):
 def test_tilt_follows_acceleration():
     v = airborne()
     v.set_velocity(np.array([5.0, 0.0, 0.0]))
-    v.step(DT)
+    fly(v, 0.6)  # acceleration-limited for > 1 s: the attitude lag has settled
     assert v.pitch_rad < -0.2 and abs(v.roll_rad) < 1e-9  # speeding up north: nose down
     # the thrust axis matches a - g
     a = v.a_ned_m_s2
     z_body = R_from_quat(v.q_ned_body)[:, 2]
     expect = (np.array([0, 0, 9.80665]) - a) / np.linalg.norm(np.array([0, 0, 9.80665]) - a)
-    assert np.allclose(z_body, expect, atol=1e-6)
+    assert np.allclose(z_body, expect, atol=2e-3)
     v2 = airborne(yaw_rad=math.pi / 2)
     v2.set_velocity(np.array([0.0, -5.0, 0.0]), yaw_rad=math.pi / 2)  # facing east, move west
-    v2.step(DT)
+    fly(v2, 0.6)
     assert v2.pitch_rad > 0.2  # braking backwards: nose up
     roll, pitch, yaw = euler_from_R(v2.R_ned_body)
     assert abs(yaw - math.pi / 2) < 1e-6 and abs(pitch - v2.pitch_rad) < 1e-9
+
+
+def test_body_rates_stay_plausible_for_a_step_command():
+    v = airborne()
+    rates = []
+    for cmd in ([8.0, 0.0, 0.0], [-8.0, 3.0, 0.0], [0.0, 0.0, 0.0]):
+        v.set_velocity(np.array(cmd))
+        for _ in range(300):
+            v.step(DT)
+            rates.append(math.hypot(v.roll_rate_rad_s, v.pitch_rate_rad_s))
+    assert max(rates) <= v.limits.max_tilt_rate_rad_s + 1e-9  # MC_ROLLRATE_MAX 220 deg/s
 
 
 def test_steady_flight_is_level():
