@@ -81,6 +81,11 @@ class _Placer:
     def disc(self, c_body, n_body, radius_m) -> None:
         self.parts.append(Disc(self._pt(c_body), self._dir(n_body), float(radius_m), self.textured))
 
+    def rotor(self, c_body, n_body, radius_m) -> None:
+        """A spinning rotor: its disc is a blur with no texture for a stereo matcher to lock
+        on, so it is textureless and the noise model mostly drops it, as real depth does."""
+        self.parts.append(Disc(self._pt(c_body), self._dir(n_body), float(radius_m), False))
+
     def sphere(self, c_body, radius_m) -> None:
         self.parts.append(Sphere(self._pt(c_body), float(radius_m), self.textured))
 
@@ -95,7 +100,7 @@ def _rotors(pl: _Placer, n: int, r_m: float, z_m: float, arm_r_m: float, motor_r
         c = u * r_m + np.array([0.0, 0.0, z_m])
         pl.cyl((0.0, 0.0, z_m), u, arm_r_m, r_m)
         pl.cyl(c, _UP, motor_r_m, motor_h_m)
-        pl.disc(c + np.array([0.0, 0.0, -motor_h_m - 0.005]), _UP, prop_r_m)
+        pl.rotor(c + np.array([0.0, 0.0, -motor_h_m - 0.005]), _UP, prop_r_m)
         centres.append(c)
     return centres
 
@@ -157,7 +162,7 @@ def _fpv(pl: _Placer) -> None:
         pl.box((0.0625 * np.cos(a), 0.0625 * np.sin(a), 0.0), (0.125, 0.014, 0.005), yaw=a)
         c = np.array([0.125 * np.cos(a), 0.125 * np.sin(a), 0.0])
         pl.cyl(c, _UP, 0.014, 0.018)
-        pl.disc(c + np.array([0.0, 0.0, -0.022]), _UP, 0.064)
+        pl.rotor(c + np.array([0.0, 0.0, -0.022]), _UP, 0.064)
     pl.box((0.05, 0.0, -0.02), (0.03, 0.03, 0.03), pitch=0.5)   # tilted FPV camera
     pl.box((-0.01, 0.0, -0.03), (0.075, 0.035, 0.03))          # battery strapped on top
 
@@ -172,8 +177,8 @@ def _vtol(pl: _Placer) -> None:
         pl.cyl((-0.40, y, -0.03), (1.0, 0.0, 0.0), 0.015, 0.85)
         for x in (-0.38, 0.43):
             pl.cyl((x, y, -0.03), _UP, 0.02, 0.03)
-            pl.disc((x, y, -0.065), _UP, 0.15)
-    pl.disc((-0.57, 0.0, 0.0), (1.0, 0.0, 0.0), 0.12)
+            pl.rotor((x, y, -0.065), _UP, 0.15)
+    pl.rotor((-0.57, 0.0, 0.0), (1.0, 0.0, 0.0), 0.12)
 
 
 _BUILDERS: dict[str, Callable[[_Placer], None]] = {

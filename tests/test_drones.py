@@ -70,6 +70,9 @@ def test_model_size_matches_airframe(model):
 def test_quad_has_four_rotor_discs_and_open_guard_rings():
     prims = drone_primitives("quad", np.zeros(3), np.eye(3))
     assert sum(isinstance(p, Disc) for p in prims) == 4
+    # spinning rotors are textureless blurs to a matcher; the airframe itself is textured
+    assert all(not p.textured for p in prims if isinstance(p, Disc))
+    assert all(p.textured for p in prims if not isinstance(p, Disc))
     assert sum(isinstance(p, Cylinder) and not p.capped for p in prims) == 4
 
 

@@ -347,3 +347,15 @@ def test_ground_everywhere_matches_the_plane_formula(roll, pitch, yaw, d):
     ref = np.where(t > 1e-3, t, np.inf)
     grazing = np.abs(down) < 1e-3  # rays along the horizon: float32 may round either way
     np.testing.assert_allclose(f.depth_m[~grazing], ref[~grazing], rtol=1e-4)
+
+
+def test_rotor_discs_are_textureless_drone_pixels(renderer):
+    down = Pose(0, np.array([0.0, 0.0, -12.0]), R_from_euler(0.0, -np.pi / 2, 0.0))
+    f = renderer.render([], down, [DroneInstance("quad", [0.0, 0.0, -10.0], np.eye(3))])
+    # looking straight down with body x forward: the image x axis is east, image y is south
+    r = 0.19 / np.sqrt(2)  # rotor centre (N, E) = (r, r)
+    z = 2.0 - 0.01 - 0.03 - 0.005
+    u, v = CAM.cx + CAM.fx * r / z, CAM.cy - CAM.fy * r / z
+    assert f.seg[int(round(v)), int(round(u))] == 1 and f.textureless[int(round(v)), int(round(u))]
+    assert f.seg[188, 336] == 1 and not f.textureless[188, 336]  # the body shell
+    assert f.textureless[f.seg == 0].sum() == 0
