@@ -8,7 +8,6 @@ import os
 import socket
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
@@ -38,6 +37,7 @@ class Lockstep:
     """Drives a SimAutopilot like a companion would, collecting the decoded replies."""
 
     def __init__(self, **kw) -> None:
+        kw.setdefault("physics_rate_hz", 100.0)  # the campaign's step; halves the test time
         self.ap = SimAutopilot(**kw)
         self.gcs = m2.MAVLink(None, srcSystem=kw.pop("gcs_sysid", 255), srcComponent=190)
         self.rx = m2.MAVLink(None)
@@ -587,17 +587,11 @@ def test_server_process_sends_heartbeats_and_stops_cleanly(flavour, tmp_path):
                              "--url", url, "--truth-log", str(truth), "--rate-hz", "100"],
                             stderr=subprocess.PIPE, text=True)
     try:
+        up = proc.stderr.readline()  # "... up on URL": the socket is open (EOF if it failed)
+        assert "up on" in up, up
         if conn is None:
-            deadline = time.monotonic() + 10
-            while True:
-                try:
-                    conn = mavutil.mavlink_connection(client, source_system=255, source_component=190,
-                                                      autoreconnect=False)
-                    break
-                except OSError:
-                    if time.monotonic() > deadline:
-                        raise
-                    time.sleep(0.1)
+            conn = mavutil.mavlink_connection(client, source_system=255, source_component=190,
+                                              autoreconnect=False)
         hb = conn.recv_match(type="HEARTBEAT", blocking=True, timeout=10)
         assert hb is not None and autopilot_name(hb.autopilot) == flavour
         # garbage, then zeros to flush a half header it may leave (parsers keep state across
