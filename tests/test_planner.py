@@ -306,3 +306,13 @@ def test_marginal_noisy_track_does_not_flicker_the_override():
     onsets = sum(1 for a, b in zip(states, states[1:], strict=False) if b and not a) + int(states[0])
     assert onsets == 1
     assert states[-1], "still on: the pass is not over"
+
+
+def test_climbs_when_a_wall_of_intruders_blocks_every_lateral_escape():
+    v_des = np.array([3.0, 0.0, 0.0])
+    kws = [dict(start=(14.0, 2.0 * k, -10.0), v=(-3.0, 0.0, 0.0), tid=k + 10) for k in range(-4, 5)]
+    log = fly(Avoider(), lambda t: [head_on(t, **k) for k in kws], v_des, steps=160, v0=v_des)
+    assert any(c.v_ned_m_s is not None and c.v_ned_m_s[2] < -0.3 for *_, c in log)
+    for t, p, _, _ in log:
+        for kw in kws:
+            assert np.linalg.norm(head_on(t, **kw).p_ned_m - p) >= CFG.safety_radius_m
