@@ -46,6 +46,12 @@ class ClassicalDetectorConfig:
     min_area_px: minimum component area at full resolution.
     max_elongation: components longer than this ratio (principal axes) are rejected.
     max_vertical_elongation: vertical components longer than this ratio are rejected (poles).
+    group_gap_px: candidate components this close (reduced-resolution pixels) form a chain;
+        a chain more elongated than `max_elongation` (the dashes of a wire a fraction of a
+        pixel thick) is rejected as a whole.
+    sky_fattening_px: against the sky, stereo matchers fatten the foreground by about half
+        their matching window (the simulator's StereoNoiseModel by its edge_band_px, 1 px):
+        boxes of objects with no background behind them are shrunk by this much per side.
     range_limit_sigmas: components whose depth Z has Z + this many sigma_Z beyond the
         camera's max_depth_m are dropped: there the far surface's noisy pixels straddle the
         range limit and survive as valid islands among holes, which look like drones
@@ -68,6 +74,8 @@ class ClassicalDetectorConfig:
     max_elongation: float = 12.0
     max_vertical_elongation: float = 2.5
     range_limit_sigmas: float = 2.5
+    group_gap_px: int = 2
+    sky_fattening_px: int = 1
     ring_px: int = 2
     max_attached_fraction: float = 0.35
     min_confidence: float = 0.25
@@ -180,18 +188,19 @@ class ClassicalDetector:
         thr = self._threshold_inv(cam)
         mask = (small > 0) & (contrast > thr) & (small > bg * (1.0 + c.min_relative_contrast))
         n, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
-        keep = stats[:, cv2.CC_STAT_AREA] * s * s >= c.min_area_px
+        lab = labels.ravel()
+        area = stats[:, cv2.CC_STAT_AREA].astype(np.float64)
+        keep = area * s * s >= c.min_area_px
         keep[0] = False
         if not keep.any():
             return []
         # Per-component figures for all components at once (a frame has tens of noise
         # specks; a Python loop over them costs more than the image work).
-        area = np.maximum(stats[:, cv2.CC_STAT_AREA], 1).astype(np.float64)
-        lab = labels.ravel()
-        inv_mean = np.bincount(lab, small.ravel(), n) / area
+        inv_mean = np.bincount(lab, small.ravel(), n) / np.maximum(area, 1.0)
         attached = _attached_fractions(small, labels, n, inv_mean, c.ring_px, c.min_relative_contrast)
         keep &= attached <= c.max_attached_fraction
         keep &= inv_mean * self._depth_limit_m(cam) >= 1.0
+        keep &= ~self._in_long_chain(labels, keep, n)
         blobs = []
         for i in np.flatnonzero(keep):
             x, y, w, h = (int(v) for v in stats[i, :4])
@@ -201,6 +210,29 @@ class ClassicalDetector:
                                          (x, y, w, h), s, thr, float(attached[i]), cam))
         return blobs
 
+    def _in_long_chain(self, labels: np.ndarray, keep: np.ndarray, n: int) -> np.ndarray:
+        """Per label: True for members of a chain of surviving components, each within
+        `group_gap_px` of the next, that together are more elongated than `max_elongation`.
+
+        A wire a fraction of a pixel thick is drawn (and matched by stereo) as a dashed
+        staircase of short runs; each run alone looks like a small drone, the chain does not.
+        """
+        out = np.zeros(n, bool)
+        g = self.config.group_gap_px
+        if g <= 0 or np.count_nonzero(keep) < 2:
+            return out
+        members = keep[labels]
+        grown = cv2.dilate(members.astype(np.uint8), np.ones((2 * g + 1, 2 * g + 1), np.uint8))
+        m, groups = cv2.connectedComponents(grown, connectivity=8)
+        group_of = np.zeros(n, np.int64)
+        group_of[labels[members]] = groups[members]
+        sizes = np.bincount(group_of[keep], minlength=m)
+        for grp in np.flatnonzero(sizes >= 2):
+            ys, xs = np.nonzero(members & (groups == grp))
+            if _elongation(xs.astype(np.float64), ys.astype(np.float64))[0] > self.config.max_elongation:
+                out[keep & (group_of == grp)] = True
+        return out
+
     def _make_blob(self, inv: np.ndarray, inv_obj: float, bg_comp: np.ndarray, comp: np.ndarray,
                    xywh: tuple[int, int, int, int], s: int, thr: float, attached: float,
                    cam: CameraModel) -> _Blob:
@@ -209,6 +241,8 @@ class ClassicalDetector:
         z_obj = 1.0 / inv_obj
         z_far = z_obj + self.config.object_size_m[1] + 3.0 * float(cam.depth_sigma_m(z_obj))
         bbox = _refine_box(inv, (x * s, y * s, (x + w) * s, (y + h) * s), s, inv_bg, thr, 1.0 / z_far)
+        if inv_bg <= 0.0:
+            bbox = _shrink(bbox, self.config.sky_fattening_px)
         ys, xs = np.nonzero(comp)
         elong, vertical = _elongation(xs.astype(np.float64), ys.astype(np.float64))
         return _Blob(bbox=bbox, depth_m=1.0 / inv_obj,
@@ -293,6 +327,16 @@ def _refine_box(inv: np.ndarray, box: tuple[int, int, int, int], s: int, inv_bg:
     rows = np.flatnonzero(fg.any(axis=1))
     cols = np.flatnonzero(fg.any(axis=0))
     return (x0 + int(cols[0]), y0 + int(rows[0]), x0 + int(cols[-1]) + 1, y0 + int(rows[-1]) + 1)
+
+
+def _shrink(box: tuple[int, int, int, int], px: int) -> tuple[int, int, int, int]:
+    """`box` shrunk by `px` on each side along each axis it spans more than 2 px + 1."""
+    x0, y0, x1, y1 = box
+    if px > 0 and x1 - x0 > 2 * px + 1:
+        x0, x1 = x0 + px, x1 - px
+    if px > 0 and y1 - y0 > 2 * px + 1:
+        y0, y1 = y0 + px, y1 - px
+    return x0, y0, x1, y1
 
 
 def _suppress_contained(dets: list[Detection], overlap: float = 0.5) -> list[Detection]:

@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 from companion.detector import Detector, iou, non_max_suppression, validate_frame
 from companion.detector_classical import ClassicalDetector, ClassicalDetectorConfig, max_pool
 from companion.types import DepthFrame, Detection, camera_preset
+from sitl.stereo import StereoNoiseModel
 
 CAM = camera_preset("zed-vga")
 H, W = CAM.height, CAM.width
@@ -39,12 +40,9 @@ def add_blob(depth: np.ndarray, z_m: float, uc: float, vc: float, size_m: float 
 
 
 def noisy(depth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Gaussian disparity noise of the camera's model; 0 stays 0 (no depth)."""
-    fb = CAM.fx * CAM.baseline_m
-    ok = depth > 0
-    disp = np.where(ok, fb / np.where(ok, depth, 1.0), 0.0) + rng.normal(0, CAM.disparity_noise_px,
-                                                                        depth.shape)
-    return np.where(ok & (disp > 0), fb / np.where(disp > 0, disp, 1.0), 0.0).astype(np.float32)
+    """The simulator's stereo model (flying pixels, fattening into the sky, noise, holes);
+    0 in `depth` is sky."""
+    return StereoNoiseModel().apply(np.where(depth > 0, depth, np.inf), CAM, rng)
 
 
 def frame(depth: np.ndarray) -> DepthFrame:
@@ -95,6 +93,49 @@ def test_rejects_a_pole_and_a_wire():
     depth[60:376, 200:206] = 7.0  # a pole 6 px wide (12 cm at 7 m) from the ground up
     depth[80:83, 50:600] = 9.0    # a wire across the view
     assert ClassicalDetector().detect(frame(noisy(depth, np.random.default_rng(6)))) == []
+
+
+def test_rejects_a_dashed_wire():
+    # A wire thinner than a pixel is drawn as a staircase of short runs with gaps: each run
+    # alone looks like a small far object, the chain is a line.
+    depth = np.zeros((H, W))
+    for k in range(12):
+        u0 = 150 + 17 * k  # 9 px runs, 8 px gaps (too far apart to touch rings), one row down
+        depth[100 + k, u0: u0 + 9] = 12.0
+    f = frame(noisy(depth, np.random.default_rng(7)))
+    unchained = ClassicalDetector(config=ClassicalDetectorConfig(group_gap_px=0)).detect(f)
+    assert len(unchained) == 12
+    assert ClassicalDetector().detect(f) == []
+    single = np.zeros((H, W))
+    single[100, 150:159] = 12.0  # one run alone is not rejected by the chain test
+    cfg = ClassicalDetectorConfig(min_confidence=0.0)
+    assert len(ClassicalDetector(config=cfg).detect(frame(single))) == 1
+
+
+def test_ignores_speckle_at_the_range_limit():
+    # Beyond max_depth a surface's noisy pixels straddle the limit: valid islands in holes.
+    rng = np.random.default_rng(8)
+    depth = np.zeros((H, W))
+    depth[150:260] = np.where(rng.random((110, W)) < 0.3, CAM.max_depth_m - 0.1, 0.0)
+    assert ClassicalDetector().detect(frame(depth)) == []
+
+
+def test_finds_a_wing_shaped_drone():
+    # A 1.6 m quadplane seen from the front is mostly wing: 8:1 but drone-sized.
+    depth = np.zeros((H, W))
+    depth[200:205, 300:340] = 12.0
+    depth[196:209, 318:322] = 12.0  # fuselage / tail
+    dets = ClassicalDetector().detect(frame(noisy(depth, np.random.default_rng(9))))
+    assert len(dets) == 1 and iou(dets[0].bbox, (300, 196, 340, 209)) >= 0.5
+
+
+def test_sky_fattening_is_undone():
+    depth = np.zeros((H, W))
+    depth[99:106, 199:216] = 10.0  # a 17 x 7 px object fattened by 1 px into the sky
+    [d] = ClassicalDetector().detect(frame(depth))
+    assert d.bbox == (200, 100, 215, 105)
+    [d] = ClassicalDetector(config=ClassicalDetectorConfig(sky_fattening_px=0)).detect(frame(depth))
+    assert d.bbox == (199, 99, 216, 106)
 
 
 def test_a_shape_far_too_large_for_a_drone_scores_low():
