@@ -14,8 +14,9 @@ from __future__ import annotations
 
 import numpy as np
 
-# Below this squared relative speed the direction of motion is meaningless: treat as no motion.
-_V2_EPS = 1e-12
+# Only an exactly zero relative velocity (or one whose square underflows) counts as no motion: any
+# other speed, however small, still has a well-defined (possibly distant) CPA.
+_V2_EPS = 0.0
 
 
 def closest_approach(p_rel_ned: np.ndarray, v_rel_ned: np.ndarray,
