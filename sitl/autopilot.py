@@ -19,8 +19,10 @@ the scenario's when a scenario is given (as if MPC_XY_CRUISE / WPNAV_SPEED were 
 from __future__ import annotations
 
 import math
+import struct
 from collections import deque
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
@@ -93,7 +95,6 @@ STREAMS: dict[str, tuple[int, float]] = {
 }
 _PX4_ONLY_STREAMS = {"ODOMETRY", "OBSTACLE_DISTANCE"}
 
-_PX4_OFFBOARD_LOSS_NS = int(1.0 * NS)   # COM_OF_LOSS_T
 _PX4_STREAM_MIN_NS = int(1.0 * NS)      # how long a setpoint stream must have run
 _PX4_STREAM_MAX_GAP_NS = int(0.55 * NS)  # >= 2 Hz, with a little jitter
 _AP_GUIDED_TIMEOUT_NS = int(3.0 * NS)
@@ -154,6 +155,9 @@ class SimAutopilot:
         self.cp_in_all_modes = bool(cp_in_all_modes)
         self.px4_cp = Px4CpParams(cp_dist_m=self.cp_dist_m, go_no_data=cp_go_no_data)
         self.ap_avoid = ArduAvoidParams(margin_m=self.cp_dist_m if self.cp_dist_m > 0 else 2.0)
+        self.offboard_loss_s = 1.0  # COM_OF_LOSS_T
+        self.accept_radius_m = 2.0  # NAV_ACC_RAD / WPNAV_RADIUS
+        self.gcs_sysid = 255  # MAV_GCS_SYSID
         self.obstacle_map = Px4ObstacleMap()
         self.proximity = ArduProximity()
         self.vehicle = Vehicle(limits=limits)
@@ -820,7 +824,7 @@ class SimAutopilot:
     def _on_manual_control(self, msg, t_ns: int) -> None:
         if int(msg.target) not in (0, self.sysid):
             return
-        if not self.px4 and self._src(msg)[0] != 255:
+        if not self.px4 and self._src(msg)[0] != self.gcs_sysid:
             return  # ArduPilot takes pilot input only from MAV_GCS_SYSID
         sticks = np.array([msg.x, msg.y, msg.z], dtype=np.float64)
         self._manual = (t_ns, sticks, float(msg.r))
@@ -952,6 +956,70 @@ class SimAutopilot:
         if not self.px4:  # PX4 does not consume OBSTACLE_DISTANCE_3D
             self.proximity.add_obstacle_distance_3d(msg, t_ns)
 
+    # ---------------------------------------------------------------- parameters
+    def _params(self) -> list[Param]:
+        return PX4_PARAMS if self.px4 else ARDUPILOT_PARAMS
+
+    def _param_value_msg(self, index: int):
+        par = self._params()[index]
+        value = float(par.get(self))
+        if par.ptype != MAV_PARAM_TYPE_REAL32 and self.px4:
+            # PX4 sends integers byte-wise: the int32's bytes read as a float
+            value = struct.unpack("<f", struct.pack("<i", int(round(value))))[0]
+        return self._mav.param_value_encode(par.name.encode("ascii"), value, par.ptype,
+                                            len(self._params()), index)
+
+    def _on_param_request_list(self, msg, t_ns: int) -> None:
+        if self._for_me(msg):
+            for i in range(len(self._params())):
+                self._emit(self._param_value_msg(i))
+
+    def _param_index(self, name) -> int | None:
+        name = name.decode("ascii", "replace") if isinstance(name, bytes) else str(name)
+        name = name.rstrip("\x00")
+        return next((i for i, p in enumerate(self._params()) if p.name == name), None)
+
+    def _on_param_request_read(self, msg, t_ns: int) -> None:
+        if not self._for_me(msg):
+            return
+        idx = int(msg.param_index)
+        if idx < 0:
+            idx = self._param_index(msg.param_id)
+        if idx is not None and 0 <= idx < len(self._params()):
+            self._emit(self._param_value_msg(idx))
+
+    def _on_param_set(self, msg, t_ns: int) -> None:
+        if not self._for_me(msg):
+            return
+        idx = self._param_index(msg.param_id)
+        if idx is None:
+            self._event(f"PARAM_SET of unknown parameter {msg.param_id!r} ignored")
+            return
+        par = self._params()[idx]
+        value = float(msg.param_value)
+        if par.ptype != MAV_PARAM_TYPE_REAL32 and self.px4:
+            value = float(struct.unpack("<i", struct.pack("<f", value))[0])
+        if par.set is not None and math.isfinite(value):
+            par.set(self, value)
+            self._event(f"param {par.name} = {par.get(self):g}")
+            ex = self._executor
+            if ex is not None:
+                ex.accept_radius_m, ex.takeoff_alt_m, ex.rtl_alt_m = (
+                    self.accept_radius_m, self.takeoff_alt_m, self.rtl_alt_m)
+        self._emit(self._param_value_msg(idx))  # the (new) value, as both autopilots reply
+
+    def _set_cp_dist(self, dist_m: float) -> None:
+        self.cp_dist_m = max(0.0, dist_m)
+        self.px4_cp = replace(self.px4_cp, cp_dist_m=self.cp_dist_m)
+        if self.cp_dist_m > 0:
+            self.ap_avoid = replace(self.ap_avoid, margin_m=self.cp_dist_m)
+
+    def _set_cruise(self, speed_m_s: float) -> None:
+        if speed_m_s > 0:
+            self.cruise_speed_m_s = min(speed_m_s, self.vehicle.limits.max_speed_h_m_s)
+            if self._executor is not None:
+                self._executor.cruise_speed_m_s = self.cruise_speed_m_s
+
     _HANDLERS = {
         "COMMAND_LONG": _on_command_long, "COMMAND_INT": _on_command_int, "SET_MODE": _on_set_mode,
         "SET_POSITION_TARGET_LOCAL_NED": _on_position_target, "MANUAL_CONTROL": _on_manual_control,
@@ -961,6 +1029,8 @@ class SimAutopilot:
         "MISSION_CLEAR_ALL": _on_mission_clear_all, "MISSION_SET_CURRENT": _on_mission_set_current,
         "TIMESYNC": _on_timesync, "OBSTACLE_DISTANCE": _on_obstacle_distance,
         "OBSTACLE_DISTANCE_3D": _on_obstacle_distance_3d,
+        "PARAM_REQUEST_LIST": _on_param_request_list, "PARAM_REQUEST_READ": _on_param_request_read,
+        "PARAM_SET": _on_param_set,
     }
 
     # ================================================================ modes and guidance
@@ -974,8 +1044,8 @@ class SimAutopilot:
         if self._executor is None:
             self._executor = MissionExecutor(
                 self._mission, first_seq=self._first_seq(), cruise_speed_m_s=self.cruise_speed_m_s,
-                accept_radius_m=2.0, takeoff_alt_m=self.takeoff_alt_m, implicit_takeoff=self.px4,
-                rtl_alt_m=self.rtl_alt_m)
+                accept_radius_m=self.accept_radius_m, takeoff_alt_m=self.takeoff_alt_m,
+                implicit_takeoff=self.px4, rtl_alt_m=self.rtl_alt_m)
         return self._executor
 
     def _start_mission(self, t_ns: int) -> None:
@@ -1054,7 +1124,7 @@ class SimAutopilot:
     def _setpoint_timeouts(self, t_ns: int) -> None:
         sp = self._sp
         age = math.inf if sp is None else t_ns - sp.t_ns
-        if self.px4 and self.mode == "OFFBOARD" and age > _PX4_OFFBOARD_LOSS_NS:
+        if self.px4 and self.mode == "OFFBOARD" and age > self.offboard_loss_s * NS:
             self.truth.setpoint_timeouts += 1
             self._statustext("Failsafe activated: offboard signal lost", MAV_SEVERITY_CRITICAL)
             self._event("offboard setpoint timeout -> AUTO.LOITER")
@@ -1168,3 +1238,71 @@ class SimAutopilot:
             if self.scenario is not None:
                 intr = self.intruder_positions(t_ns) if intr is None else intr
                 tr.intruders.append((t_ns, [[float(x) for x in row] for row in intr]))
+
+
+
+MAV_PARAM_TYPE_INT8 = 2
+MAV_PARAM_TYPE_INT32 = 6
+MAV_PARAM_TYPE_REAL32 = 9
+_REAL, _INT32, _INT8 = MAV_PARAM_TYPE_REAL32, MAV_PARAM_TYPE_INT32, MAV_PARAM_TYPE_INT8
+
+
+@dataclass(frozen=True)
+class Param:
+    """One parameter the simulator honours, under the real autopilot's name and unit;
+    `set` None = read-only."""
+
+    name: str
+    ptype: int
+    get: Callable[[SimAutopilot], float]
+    set: Callable[[SimAutopilot, float], None] | None = None
+
+
+def _attr(name: str, lo: float = 0.0, scale: float = 1.0):
+    """Getter and setter of a plain attribute, shown in the parameter's unit (value * scale)."""
+    return (lambda a: getattr(a, name) * scale,
+            lambda a, v: setattr(a, name, max(lo, v / scale)))
+
+
+def _px4_cp(field_name: str, convert: Callable[[float], object]):
+    return (lambda a: float(getattr(a.px4_cp, field_name)),
+            lambda a, v: setattr(a, "px4_cp", replace(a.px4_cp, **{field_name: convert(v)})))
+
+
+def _ap_avoid(field_name: str, convert: Callable[[float], object]):
+    return (lambda a: float(getattr(a.ap_avoid, field_name)),
+            lambda a, v: setattr(a, "ap_avoid", replace(a.ap_avoid, **{field_name: convert(v)})))
+
+
+def _set_avoid_margin(a: SimAutopilot, v: float) -> None:
+    a.ap_avoid = replace(a.ap_avoid, margin_m=max(0.0, v))
+    if a.cp_dist_m > 0:
+        a._set_cp_dist(a.ap_avoid.margin_m)
+
+
+PX4_PARAMS = [
+    Param("CP_DIST", _REAL, lambda a: a.cp_dist_m, lambda a, v: a._set_cp_dist(v)),
+    Param("CP_DELAY", _REAL, *_px4_cp("cp_delay_s", lambda v: max(0.0, v))),
+    Param("CP_GO_NO_DATA", _INT32, *_px4_cp("go_no_data", lambda v: v >= 0.5)),
+    Param("COM_OF_LOSS_T", _REAL, *_attr("offboard_loss_s", 0.1)),
+    Param("MPC_XY_CRUISE", _REAL, lambda a: a.cruise_speed_m_s, lambda a, v: a._set_cruise(v)),
+    Param("NAV_ACC_RAD", _REAL, *_attr("accept_radius_m", 0.05)),
+    Param("MIS_TAKEOFF_ALT", _REAL, *_attr("takeoff_alt_m", 0.5)),
+    Param("RTL_RETURN_ALT", _REAL, *_attr("rtl_alt_m")),
+    Param("MAV_SYS_ID", _INT32, lambda a: float(a.sysid)),
+]
+
+ARDUPILOT_PARAMS = [
+    Param("AVOID_MARGIN", _REAL, lambda a: a.ap_avoid.margin_m, _set_avoid_margin),
+    Param("AVOID_BEHAVE", _INT8, lambda a: 0.0 if a.ap_avoid.slide else 1.0,
+          lambda a, v: setattr(a, "ap_avoid", replace(a.ap_avoid, slide=v < 0.5))),
+    Param("AVOID_BACKUP_SPD", _REAL, *_ap_avoid("backup_speed_m_s", lambda v: max(0.0, v))),
+    Param("PRX1_TYPE", _INT8, lambda a: 2.0 if a.cp_dist_m > 0 else 0.0,
+          lambda a, v: a._set_cp_dist(a.ap_avoid.margin_m if v >= 0.5 else 0.0)),
+    Param("WPNAV_SPEED", _REAL, lambda a: a.cruise_speed_m_s * 100.0, lambda a, v: a._set_cruise(v / 100.0)),
+    Param("WPNAV_RADIUS", _REAL, *_attr("accept_radius_m", 0.05, 100.0)),
+    Param("RTL_ALT", _INT32, *_attr("rtl_alt_m", 0.0, 100.0)),
+    Param("MAV_GCS_SYSID", _INT32, lambda a: float(a.gcs_sysid),
+          lambda a, v: setattr(a, "gcs_sysid", int(v) & 0xFF)),
+    Param("SYSID_THISMAV", _INT32, lambda a: float(a.sysid)),
+]

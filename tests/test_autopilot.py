@@ -20,6 +20,7 @@ from companion.autopilot_modes import (
     MAV_AUTOPILOT_PX4,
     MAV_MODE_FLAG_SAFETY_ARMED,
     autopilot_name,
+    custom_mode,
     do_set_mode_params,
     mode_name,
 )
@@ -714,3 +715,60 @@ def test_events_are_logged_for_the_server():
     assert any("OFFBOARD rejected" in e for e in ev) and any("armed" in e for e in ev)
     assert any("takeoff complete" in e for e in ev) and h.ap.drain_events() == []
     assert any("OFFBOARD rejected" in text for _, text in h.ap.truth.events)
+
+
+@pytest.mark.parametrize("flavour,modes", [
+    ("px4", ["AUTO.TAKEOFF", "AUTO.LOITER", "AUTO.LAND", "AUTO.RTL", "POSCTL"]),
+    ("ardupilot", ["GUIDED", "LOITER", "LAND", "RTL", "BRAKE", "STABILIZE"]),
+])
+def test_every_supported_mode_round_trips_through_heartbeat(flavour, modes):
+    h = Lockstep(flavour=flavour)
+    for name in modes:
+        assert h.set_mode(name) == 0, name
+        assert mode_name(flavour, h.heartbeats()[-1].custom_mode) == name
+    # SET_MODE (the message) with custom_mode numbers too
+    target = modes[1]
+    h.send(h.gcs.set_mode_encode(1, 1, custom_mode(flavour, target)))
+    h.run(0.05)
+    assert h.ap.mode == target == mode_name(flavour, h.heartbeats()[-1].custom_mode)
+
+
+def test_px4_manual_modes_are_refused_without_rc():
+    h = Lockstep(flavour="px4")
+    assert h.set_mode("MANUAL") == 1 and h.ap.mode == "AUTO.LOITER"
+
+
+def _param_values(got) -> dict:
+    return {m.param_id: m for m in got if m.get_type() == "PARAM_VALUE"}
+
+
+def test_px4_parameters_list_and_set_including_bytewise_integers():
+    import struct
+
+    h = Lockstep(flavour="px4")
+    h.send(h.gcs.param_request_list_encode(1, 1))
+    vals = _param_values(h.run(0.02))
+    assert {"CP_DIST", "COM_OF_LOSS_T", "CP_GO_NO_DATA"} <= set(vals)
+    assert all(m.param_count == len(vals) for m in vals.values())
+    h.send(h.gcs.param_set_encode(1, 1, b"CP_DIST", 2.5, 9))
+    assert _param_values(h.run(0.02))["CP_DIST"].param_value == 2.5 and h.ap.cp_dist_m == 2.5
+    one = struct.unpack("<f", struct.pack("<i", 1))[0]  # PX4 sends integers byte-wise
+    h.send(h.gcs.param_set_encode(1, 1, b"CP_GO_NO_DATA", one, 6))
+    echo = _param_values(h.run(0.02))["CP_GO_NO_DATA"]
+    assert struct.unpack("<i", struct.pack("<f", echo.param_value))[0] == 1
+    assert h.ap.px4_cp.go_no_data
+    h.send(h.gcs.param_set_encode(1, 1, b"COM_OF_LOSS_T", 3.0, 9))
+    h.run(0.02)
+    assert h.ap.offboard_loss_s == 3.0
+
+
+def test_ardupilot_parameters_use_its_units():
+    h = Lockstep(flavour="ardupilot")
+    h.send(h.gcs.param_request_read_encode(1, 1, b"WPNAV_SPEED", -1))
+    assert _param_values(h.run(0.02))["WPNAV_SPEED"].param_value == 1000.0  # cm/s
+    h.send(h.gcs.param_set_encode(1, 1, b"WPNAV_SPEED", 300.0, 9))
+    h.send(h.gcs.param_set_encode(1, 1, b"PRX1_TYPE", 2.0, 2))
+    h.run(0.02)
+    assert h.ap.cruise_speed_m_s == 3.0 and h.ap.cp_dist_m == 2.0  # AVOID_MARGIN default 2 m
+    h.set_mode("GUIDED")
+    assert h.arm() == 4  # PRX1: No Data, now that a proximity sensor is configured
