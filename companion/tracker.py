@@ -42,6 +42,10 @@ from companion.types import Target, Track
 
 log = logging.getLogger(__name__)
 
+# columns of Tracker._book: id, total hits, consecutive misses, scans since birth, confirmed
+_ID, _HITS, _MISSES, _AGE, _CONFIRMED = range(5)
+_N_BOOK = 5
+
 
 @dataclass(frozen=True)
 class TrackerConfig:
@@ -90,9 +94,10 @@ def measurements_from_targets(targets: Sequence[Target]) -> tuple[np.ndarray, np
         if p is None or R is None:
             log.debug("target %d has no NED position/covariance (no pose at capture); skipped", k)
             continue
-        if np.shape(p) != (3,) or np.shape(R) != (3, 3):
+        p_shape, R_shape = _shape(p), _shape(R)
+        if p_shape != (3,) or R_shape != (3, 3):
             log.warning("target %d has a malformed NED position %s or covariance %s; skipped",
-                        k, np.shape(p), np.shape(R))
+                        k, p_shape, R_shape)
             continue
         zs.append(p)
         Rs.append(R)
@@ -107,6 +112,10 @@ def measurements_from_targets(targets: Sequence[Target]) -> tuple[np.ndarray, np
                     "definite; skipped", int((~good).sum()))
         z, R = z[good], R[good]
     return z, R
+
+
+def _shape(a: object) -> tuple[int, ...]:
+    return a.shape if isinstance(a, np.ndarray) else np.shape(a)  # the attribute is much cheaper
 
 
 def _positive_definite3(R: np.ndarray) -> np.ndarray:
@@ -128,11 +137,8 @@ class Tracker:
         self._next_id = 1
         self._x = np.zeros((0, STATE_DIM))
         self._P = np.zeros((0, STATE_DIM, STATE_DIM))
-        self._ids = np.zeros(0, dtype=np.int64)
-        self._hits = np.zeros(0, dtype=np.int64)  # total hits
-        self._misses = np.zeros(0, dtype=np.int64)  # consecutive misses
-        self._age = np.zeros(0, dtype=np.int64)  # scans since birth, birth scan = 1
-        self._confirmed = np.zeros(0, dtype=bool)
+        # per-track bookkeeping in one int array (one concatenate/select per update, not five)
+        self._book = np.zeros((0, _N_BOOK), dtype=np.int64)
         self.last_association: jpda.Association | None = None
 
     # --- public -------------------------------------------------------------------------
@@ -157,11 +163,8 @@ class Tracker:
         x, P = self._x.copy(), self._P.copy()
         x.setflags(write=False)
         P.setflags(write=False)
-        return [Track(track_id=int(i), t_ns=t, x_ned=x[k], P_ned=P[k], confirmed=bool(c), hits=int(h),
-                      misses=int(ms))
-                for k, (i, c, h, ms) in enumerate(zip(
-                    self._ids.tolist(), self._confirmed.tolist(),
-                    self._hits.tolist(), self._misses.tolist(), strict=True))]
+        return [Track(track_id=i, t_ns=t, x_ned=x[k], P_ned=P[k], confirmed=bool(c), hits=h, misses=ms)
+                for k, (i, h, ms, _, c) in enumerate(self._book.tolist())]
 
     @property
     def confirmed_tracks(self) -> list[Track]:
@@ -188,28 +191,32 @@ class Tracker:
         self.last_association = assoc
         self._x, self._P = res.x, res.P
         hit = (1.0 - assoc.beta[:, 0]) >= cfg.hit_probability
-        self._hits += hit
-        self._misses = np.where(hit, 0, self._misses + 1)
-        self._age += 1
+        b = self._book
+        b[:, _HITS] += hit
+        b[:, _MISSES] = np.where(hit, 0, b[:, _MISSES] + 1)
+        b[:, _AGE] += 1
         return ~res.valid.any(axis=0)
 
     def _delete(self) -> None:
         cfg = self.config
-        newly = ~self._confirmed & (self._hits >= cfg.confirm_m) & (self._age <= cfg.confirm_n)
-        self._confirmed |= newly
-        hopeless = ~self._confirmed & (self._hits + (cfg.confirm_n - self._age) < cfg.confirm_m)
-        lost = self._confirmed & (self._misses >= cfg.delete_after_misses)
+        b = self._book
+        hits, age = b[:, _HITS], b[:, _AGE]
+        b[:, _CONFIRMED] |= (hits >= cfg.confirm_m) & (age <= cfg.confirm_n)
+        confirmed = b[:, _CONFIRMED].astype(bool)
+        hopeless = ~confirmed & (hits + (cfg.confirm_n - age) < cfg.confirm_m)
+        lost = confirmed & (b[:, _MISSES] >= cfg.delete_after_misses)
         # largest eigenvalue <= trace, so only tracks whose trace is large need eigvalsh
         vague = np.trace(self._P[:, :3, :3], axis1=1, axis2=2) > cfg.max_position_sigma_m ** 2
         if vague.any():
             lam_max = np.linalg.eigvalsh(self._P[vague][:, :3, :3])[:, -1]
             vague[vague] = lam_max > cfg.max_position_sigma_m ** 2
-        keep = ~(hopeless | lost | vague)
-        if not keep.all():
-            for i in np.flatnonzero(~keep):
+        drop = hopeless | lost | vague
+        if drop.any():
+            for i in np.flatnonzero(drop):
                 log.debug("track %d deleted (hopeless=%s lost=%s vague=%s)",
-                          self._ids[i], hopeless[i], lost[i], vague[i])
-            self._select(keep)
+                          b[i, _ID], hopeless[i], lost[i], vague[i])
+            keep = ~drop
+            self._x, self._P, self._book = self._x[keep], self._P[keep], self._book[keep]
 
     def _initiate(self, z: np.ndarray, R: np.ndarray) -> None:
         k = len(z)
@@ -220,17 +227,11 @@ class Tracker:
         P = np.zeros((k, STATE_DIM, STATE_DIM))
         P[:, :3, :3] = R
         P[:, 3:, 3:] = np.eye(3) * self.config.init_speed_sigma_m_s ** 2
-        ids = np.arange(self._next_id, self._next_id + k, dtype=np.int64)
+        book = np.zeros((k, _N_BOOK), dtype=np.int64)
+        book[:, _ID] = np.arange(self._next_id, self._next_id + k)
+        book[:, _HITS] = book[:, _AGE] = 1  # the birth scan is a hit
+        book[:, _CONFIRMED] = self.config.confirm_m <= 1
         self._next_id += k
         self._x = np.concatenate([self._x, x])
         self._P = np.concatenate([self._P, P])
-        self._ids = np.concatenate([self._ids, ids])
-        self._hits = np.concatenate([self._hits, np.ones(k, dtype=np.int64)])
-        self._misses = np.concatenate([self._misses, np.zeros(k, dtype=np.int64)])
-        self._age = np.concatenate([self._age, np.ones(k, dtype=np.int64)])
-        self._confirmed = np.concatenate([self._confirmed, np.full(k, self.config.confirm_m <= 1)])
-
-    def _select(self, keep: np.ndarray) -> None:
-        self._x, self._P, self._ids = self._x[keep], self._P[keep], self._ids[keep]
-        self._hits, self._misses = self._hits[keep], self._misses[keep]
-        self._age, self._confirmed = self._age[keep], self._confirmed[keep]
+        self._book = np.concatenate([self._book, book])
