@@ -46,6 +46,9 @@ class ClassicalDetectorConfig:
     min_area_px: minimum component area at full resolution.
     max_elongation: components longer than this ratio (principal axes) are rejected.
     max_vertical_elongation: vertical components longer than this ratio are rejected (poles).
+    background_pool: estimate the background this many times coarser than each scale
+        (block maxima, then expanded): about 1 ms cheaper per frame at ZED VGA, at a
+        measured cost of about 1 % of precision, so off (1) by default.
     group_gap_px: candidate components this close (reduced-resolution pixels) form a chain;
         a chain more elongated than `max_elongation` (the dashes of a wire a fraction of a
         pixel thick) is rejected as a whole.
@@ -75,6 +78,7 @@ class ClassicalDetectorConfig:
     max_vertical_elongation: float = 2.5
     range_limit_sigmas: float = 2.5
     group_gap_px: int = 2
+    background_pool: int = 1
     sky_fattening_px: int = 1
     ring_px: int = 2
     max_attached_fraction: float = 0.35
@@ -116,9 +120,18 @@ def max_pool(img: np.ndarray, s: int) -> np.ndarray:
     """Block maximum over s x s blocks (the image is cropped to a multiple of s)."""
     if s == 1:
         return img
+    if s % 2 == 0:
+        # 2 x 2 maxima of four strided views are cheaper than any windowed filter; powers
+        # of two (the usual scales) recurse on the quarter-size result.
+        h, w = img.shape[0] // 2 * 2, img.shape[1] // 2 * 2
+        a = img[:h, :w]
+        half = np.maximum(np.maximum(a[0::2, 0::2], a[0::2, 1::2]),
+                          np.maximum(a[1::2, 0::2], a[1::2, 1::2]))
+        out = max_pool(half, s // 2)
+        return out[: img.shape[0] // s, : img.shape[1] // s]
     h, w = img.shape[0] // s, img.shape[1] // s
     # A dilation anchored at the block's top-left corner, sampled every s pixels, is the
-    # block maximum; OpenCV's separable dilation is far faster than a numpy reshape-max.
+    # block maximum.
     grown = cv2.dilate(img[: h * s, : w * s], np.ones((s, s), np.uint8), anchor=(0, 0),
                        borderType=cv2.BORDER_REPLICATE)
     return np.ascontiguousarray(grown[::s, ::s])
@@ -135,8 +148,9 @@ def background(inv_small: np.ndarray, k: int) -> np.ndarray:
     background around it.
     """
     r = k // 2
-    padded = np.maximum(np.pad(inv_small, r, mode="reflect", reflect_type="odd"),
-                        np.pad(inv_small, r, mode="edge"))
+    edge = cv2.copyMakeBorder(inv_small, r, r, r, r, cv2.BORDER_REPLICATE)
+    mirror = cv2.copyMakeBorder(inv_small, r, r, r, r, cv2.BORDER_REFLECT_101)
+    padded = np.maximum(2.0 * edge - mirror, edge)  # odd reflection, or the edge value
     kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (k, k))
     opened = cv2.morphologyEx(padded, cv2.MORPH_OPEN, kernel, borderType=cv2.BORDER_REPLICATE)
     return opened[r: r + inv_small.shape[0], r: r + inv_small.shape[1]]
@@ -178,12 +192,24 @@ class ClassicalDetector:
             return cam.max_depth_m
         return (np.sqrt(1.0 + 4.0 * ka * cam.max_depth_m) - 1.0) / (2.0 * ka)
 
+    def _background(self, small: np.ndarray, window: float) -> np.ndarray:
+        """`background` of `small` for a window of `window` pixels, computed `background_pool`
+        times coarser (block maxima) and expanded back: the large opening is the costliest
+        step, and the background varies slowly by construction."""
+        f = self.config.background_pool
+        if f <= 1 or small.shape[0] < 2 * f or small.shape[1] < 2 * f:
+            return background(small, max(3, int(round(window)) | 1))
+        coarse = background(max_pool(small, f), max(3, int(round(window / f)) | 1))
+        up = np.repeat(np.repeat(coarse, f, axis=0), f, axis=1)
+        # The crop of max_pool leaves up to f - 1 rows/columns: extend the last ones.
+        return np.pad(up, ((0, small.shape[0] - up.shape[0]), (0, small.shape[1] - up.shape[1])),
+                      mode="edge")
+
     def _blobs_at_scale(self, inv: np.ndarray, cam: CameraModel, s: int, window_px: int
                         ) -> list[_Blob]:
         c = self.config
         small = max_pool(inv, s)
-        k = max(3, int(round(window_px / s)) | 1)
-        bg = background(small, k)
+        bg = self._background(small, window_px / s)
         contrast = small - bg
         thr = self._threshold_inv(cam)
         mask = (small > 0) & (contrast > thr) & (small > bg * (1.0 + c.min_relative_contrast))

@@ -208,3 +208,10 @@ def test_bad_config_is_rejected():
         ClassicalDetectorConfig(scales=(2,), background_window_px=(96, 320))
     with pytest.raises(ValueError):
         ClassicalDetectorConfig(object_size_m=(1.0, 0.3))
+
+
+def test_coarse_background_still_finds_the_blob():
+    depth, box = add_blob(ground(), 6.0, 250, 120)
+    det = ClassicalDetector(config=ClassicalDetectorConfig(background_pool=2))
+    dets = det.detect(frame(noisy(depth, np.random.default_rng(11))))
+    assert len(dets) == 1 and iou(dets[0].bbox, box) >= 0.5
