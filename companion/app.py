@@ -14,7 +14,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -89,7 +89,8 @@ class Companion:
                  localizer: Localizer, tracker: Tracker, avoider: Avoider, handover: Handover,
                  intent: MissionIntent, config: CompanionConfig,
                  clock_ns: Callable[[], int] = time.monotonic_ns,
-                 on_tick: Callable[[int, VehicleState | None], None] | None = None) -> None:
+                 on_tick: Callable[[int, VehicleState | None], None] | None = None,
+                 recorder=None) -> None:
         self.link = link
         self.capture = capture
         self.detector = detector
@@ -101,6 +102,9 @@ class Companion:
         self.config = config
         self.clock_ns = clock_ns
         self.on_tick = on_tick
+        # a companion.flightlog.FlightLogWriter (or anything with its write_* methods): it
+        # only queues what it is given, so recording adds no work to the stages
+        self.recorder = recorder
         self.stats = LatencyStats()
         self.counters = Counters()
         self._stop = threading.Event()
@@ -138,6 +142,8 @@ class Companion:
         """Detect + localize one frame; None (logged) for a frame that must be skipped."""
         reason = validate_frame(frame)
         if reason is not None:
+            if self.recorder is not None:  # a replay must skip it again
+                self.recorder.write_frame(frame)
             self._skip(reason)
             return None
         detections = self.detector.detect(frame)
@@ -145,6 +151,10 @@ class Companion:
         # did not stamp one gets it from the link), never the latest pose
         pose = frame.pose if frame.pose is not None else self.link.pose_at(frame.t_ns)
         targets = self.localizer.localize(frame, detections, pose)
+        if self.recorder is not None:  # with the pose it was localized with, for replay
+            self.recorder.write_frame(frame if frame.pose is pose else replace(frame, pose=pose))
+            self.recorder.write_detections(frame.t_ns, frame.seq, detections)
+            self.recorder.write_targets(frame.t_ns, frame.seq, targets)
         self.counters.frames += 1
         self.counters.detections += len(detections)
         self.counters.targets += len(targets)
@@ -166,11 +176,18 @@ class Companion:
         if p is None:
             return False
         with self.stats.timed("tracker"):
-            tracks = self.tracker.update(p.t_capture_ns, p.targets)
+            trackset = self.track(p)
+        self.tracksets.put(trackset)
+        return True
+
+    def track(self, p: Perceived) -> TrackSet:
+        """One tracker update with the targets of one frame."""
+        tracks = self.tracker.update(p.t_capture_ns, p.targets)
         confirmed = sum(1 for t in tracks if t.confirmed)
         self.counters.max_confirmed_tracks = max(self.counters.max_confirmed_tracks, confirmed)
-        self.tracksets.put(TrackSet(p.t_capture_ns, tuple(tracks)))
-        return True
+        if self.recorder is not None:
+            self.recorder.write_tracks(p.t_capture_ns, tracks)
+        return TrackSet(p.t_capture_ns, tuple(tracks))
 
     def decide(self, t_ns: int, vehicle: VehicleState, trackset: TrackSet | None) -> Decision:
         tracks = trackset.tracks if trackset is not None else ()
@@ -181,6 +198,10 @@ class Companion:
         if cmd.threat:
             self.counters.threat_decisions += 1
         t_cap = trackset.t_capture_ns if trackset is not None else t_ns
+        if self.recorder is not None:
+            self.recorder.write_decision(
+                t_ns, cmd, t_capture_ns=trackset.t_capture_ns if trackset is not None else None,
+                vehicle=vehicle)
         return Decision(t_cap, cmd, tracks)
 
     def _avoid_step(self) -> bool:
@@ -199,9 +220,11 @@ class Companion:
         (always streamed: ArduPilot will not arm without proximity data), OBSTACLE_DISTANCE_3D
         for ArduPilot in obstacle-distance mode, and the ground-station notices."""
         cmd = decision.command if decision is not None else None
-        if self.config.output == "velocity":
-            for action in self.handover.step(t_ns, vehicle, cmd):
-                self._execute(action, decision)
+        actions = self.handover.step(t_ns, vehicle, cmd) if self.config.output == "velocity" else []
+        if self.recorder is not None:
+            self.recorder.write_act(t_ns, vehicle, actions)
+        for action in actions:
+            self._execute(action, decision)
         for note in self.notifier.step(t_ns, cmd):
             self._notify(note)
         tracks = decision.tracks if decision is not None else ()
@@ -278,6 +301,15 @@ class Companion:
             slot.close()
         for t in self._threads:
             t.join(timeout=2.0)
+        if self.recorder is not None:
+            self.recorder.close()
+
+    def _latency_summary(self) -> dict:
+        """Capture-to-send latency at the top (p50, p99), every stage's own work below."""
+        stages = self.stats.summary()
+        e2e = stages.pop("capture_to_send", {"p50": None, "p99": None, "n": 0})
+        return {"p50": e2e["p50"], "p99": e2e["p99"], "n": e2e["n"],
+                "measured": "capture to MAVLink send", "stages": stages}
 
     def summary(self) -> dict:
         c = self.counters
@@ -290,6 +322,6 @@ class Companion:
             # tracks and decisions are read as latest values (peek) at the consumer's rate
             "dropped": {s.name: s.dropped for s in (self.frames, self.perceived)},
             "stage_errors": {t.name: t.errors for t in self._threads},
-            "latency_ms": self.stats.summary(),
+            "latency_ms": self._latency_summary(),
             "events": self.events[-50:],
         }

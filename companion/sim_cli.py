@@ -105,8 +105,6 @@ def main(argv: list[str]) -> int:
                    **separation_summary(monitor, scenario.safety_radius_m),
                    **comp.summary(), "link": link.stats(),
                    "wall_s": round(time.monotonic() - t_wall, 1)}
-        summary["latency_ms"] = {"capture_to_send": summary["latency_ms"].get("capture_to_send"),
-                                 **summary["latency_ms"]}
     finally:
         if comp is not None:
             comp.stop()
@@ -141,7 +139,7 @@ def _print_summary(summary: dict, as_json: bool) -> None:
     if as_json:
         print(json.dumps(summary, default=float))
         return
-    lat = summary.get("latency_ms", {}).get("capture_to_send") or {}
+    lat = summary.get("latency_ms", {})
     print(f"{summary['scenario']} (seed {summary['seed']}, {summary['autopilot']}, {summary['mode']}): "
           f"min separation {summary['min_separation_m']} m, collided={summary['collided']}, "
           f"frames {summary['frames']}, detections {summary['detections']}, "

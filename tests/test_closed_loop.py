@@ -23,8 +23,9 @@ def test_sim_head_on_avoids_in_closed_loop(tmp_path, capsys):
     assert not s["collided"]
     assert s["min_separation_m"] > s["safety_radius_m"]
     assert s["frames"] > 100 and s["detections"] > 0
-    assert s["latency_ms"]["capture_to_send"]["p50"] > 0
-    assert s["latency_ms"]["capture_to_send"]["p99"] >= s["latency_ms"]["capture_to_send"]["p50"]
+    lat = s["latency_ms"]  # capture to MAVLink send, and each stage's own work
+    assert 0 < lat["p50"] <= lat["p99"]
+    assert {"camera", "perception", "tracker", "avoidance", "mavlink_out"} <= set(lat["stages"])
     # the companion took over and gave control back to the mission
     assert any("OFFBOARD" in e for e in s["events"])
     assert s["autopilot_truth"]["mission_finished"]
