@@ -90,6 +90,9 @@ def measurements_from_targets(targets: Sequence[Target]) -> tuple[np.ndarray, np
     targets without a NED position or with a bad covariance."""
     zs, Rs = [], []
     for k, tgt in enumerate(targets):
+        if not isinstance(tgt, Target):
+            log.warning("input %d is a %s, not a Target; skipped", k, type(tgt).__name__)
+            continue
         p, R = tgt.p_ned_m, tgt.cov_ned_m2
         if p is None or R is None:
             log.debug("target %d has no NED position/covariance (no pose at capture); skipped", k)

@@ -110,8 +110,9 @@ def test_bad_targets_are_skipped_with_a_log(caplog):
     nan_p = Target(0, np.zeros(3), np.eye(3), DET, np.array([np.nan, 2, 3]), np.eye(3))
     wrong_shape = Target(0, np.zeros(3), np.eye(3), DET, np.array([1.0, 2]), np.eye(3))
     with caplog.at_level(logging.DEBUG, logger="companion.tracker"):
-        tracks = Tracker().update(0, [bad_cov, nan_p, wrong_shape, target(0, None)])
+        tracks = Tracker().update(0, [bad_cov, nan_p, wrong_shape, target(0, None), "not a target"])
     assert tracks == []
+    assert "input 4 is a str, not a Target" in caplog.text
     assert "target 2 has a malformed" in caplog.text and "target 3 has no NED" in caplog.text
     assert "2 target(s) with a non-finite position or a covariance" in caplog.text
 
