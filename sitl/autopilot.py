@@ -18,6 +18,7 @@ the scenario's when a scenario is given (as if MPC_XY_CRUISE / WPNAV_SPEED were 
 
 from __future__ import annotations
 
+import hashlib
 import math
 import struct
 from collections import deque
@@ -102,6 +103,7 @@ _MANUAL_TIMEOUT_NS = int(0.5 * NS)
 _MISSION_RETRY_NS = int(0.5 * NS)
 _MISSION_RETRIES = 5
 _MAX_TRUTH_EVENTS = 10_000
+_SIGNING_EPOCH_S = 1420070400  # 2015-01-01 00:00:00 UTC
 
 
 @dataclass
@@ -140,7 +142,9 @@ class SimAutopilot:
                  cp_go_no_data: bool = False, physics_rate_hz: float = 200.0,
                  limits: VehicleLimits | None = None, origin: GeoOrigin | None = None,
                  boot_t_ns: int = 0, cruise_speed_m_s: float | None = None, rtl_alt_m: float = 15.0,
-                 trajectory_rate_hz: float = 10.0) -> None:
+                 trajectory_rate_hz: float = 10.0, signing_key: bytes | str | None = None,
+                 signing_link_id: int = 0, signing_wall_t0_s: float | None = None,
+                 allow_unsigned: bool = False) -> None:
         if flavour not in ("px4", "ardupilot"):
             raise ValueError(f"flavour must be 'px4' or 'ardupilot', not {flavour!r}")
         if not physics_rate_hz > 0 or not trajectory_rate_hz > 0 or cp_dist_m < 0:
@@ -185,6 +189,9 @@ class SimAutopilot:
         self._mav = mavlink2.MAVLink(None, srcSystem=self.sysid, srcComponent=self.compid)
         self._parser = mavlink2.MAVLink(None)
         self._parser.robust_parsing = True
+        self._sign_base: int | None = None
+        if signing_key is not None:
+            self._setup_signing(signing_key, signing_link_id, signing_wall_t0_s, allow_unsigned)
         self._out: list[bytes] = []
         self._intervals_ns: dict[int, int] = {}
         self._next_due: dict[int, int] = {}
@@ -223,6 +230,7 @@ class SimAutopilot:
         """Parse raw bytes from the link; garbage is counted in rx_bad_packets and skipped.
         Returns the number of good messages handled."""
         try:
+            self._signing_now()  # a new stream may lag us by at most a minute
             msgs = self._parser.parse_buffer(bytes(data)) or []
         except mavlink2.MAVError:
             self.rx_bad_packets += 1
@@ -341,7 +349,34 @@ class SimAutopilot:
             self._start_mission(self.t_ns)
 
     # ================================================================ output helpers
+    def _setup_signing(self, key: bytes | str, link_id: int, wall_t0_s: float | None,
+                       allow_unsigned: bool) -> None:
+        """MAVLink 2 signing both ways. The signing timestamp counts 10 us since 2015-01-01 by
+        definition, so the wall time at boot must be injected (the server passes its start
+        time); after that it advances with the injected clock."""
+        if isinstance(key, str):
+            key = hashlib.sha256(key.encode()).digest()  # a passphrase, as MAVProxy/QGC do
+        if len(key) != 32:
+            raise ValueError(f"MAVLink signing key must be 32 bytes, got {len(key)}")
+        if wall_t0_s is None:
+            raise ValueError("signing needs signing_wall_t0_s (wall time at boot, s since 1970)")
+        self._sign_base = max(0, int(round((wall_t0_s - _SIGNING_EPOCH_S) * 100_000)))
+        for mav in (self._mav, self._parser):
+            mav.signing.secret_key = bytes(key)
+            mav.signing.link_id = int(link_id) & 0xFF
+            mav.signing.timestamp = self._sign_base
+        self._mav.signing.sign_outgoing = True
+        if allow_unsigned:
+            self._parser.signing.allow_unsigned_callback = lambda _mav, _msg_id: True
+
+    def _signing_now(self) -> None:
+        if self._sign_base is not None:
+            now = self._sign_base + (max(self.t_ns, self._t_sub) - self.boot_t_ns) // 10_000
+            for mav in (self._mav, self._parser):
+                mav.signing.timestamp = max(mav.signing.timestamp, now)
+
     def _emit(self, msg) -> None:
+        self._signing_now()
         self._out.append(msg.pack(self._mav))
         self._mav.seq = (self._mav.seq + 1) % 256
 

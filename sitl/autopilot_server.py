@@ -166,7 +166,21 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--compid", type=int, default=1)
     ap.add_argument("--truth-log", type=Path, help="write the truth JSON here at exit")
     ap.add_argument("--duration", type=float, help="stop after this many seconds")
+    ap.add_argument("--signing-key", help="MAVLink 2 signing: 64 hex digits, or a passphrase (SHA-256)")
+    ap.add_argument("--signing-link-id", type=int, default=0)
+    ap.add_argument("--allow-unsigned", action="store_true", help="with signing, accept unsigned too")
     return ap
+
+
+def _signing(args) -> dict:
+    """SimAutopilot signing keywords; the wall clock is read here, at the process boundary."""
+    if not args.signing_key:
+        return {}
+    key: bytes | str = args.signing_key
+    if len(key) == 64 and all(c in "0123456789abcdefABCDEF" for c in key):
+        key = bytes.fromhex(key)
+    return {"signing_key": key, "signing_link_id": args.signing_link_id,
+            "signing_wall_t0_s": time.time(), "allow_unsigned": args.allow_unsigned}
 
 
 def truth_log(sim: SimAutopilot) -> dict:
@@ -199,7 +213,7 @@ def main(argv: list[str] | None = None) -> int:
         scenario = get_scenario(args.scenario, args.seed) if args.scenario else None
         sim = SimAutopilot(flavour=args.flavour, scenario=scenario, sysid=args.sysid, compid=args.compid,
                            cp_dist_m=args.cp_dist, cp_in_all_modes=not args.cp_real_modes,
-                           physics_rate_hz=args.rate_hz)
+                           physics_rate_hz=args.rate_hz, **_signing(args))
         url = args.url or DEFAULT_URLS[args.flavour]
         link = open_link(url)
     except (ValueError, OSError) as err:

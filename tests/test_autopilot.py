@@ -772,3 +772,22 @@ def test_ardupilot_parameters_use_its_units():
     assert h.ap.cruise_speed_m_s == 3.0 and h.ap.cp_dist_m == 2.0  # AVOID_MARGIN default 2 m
     h.set_mode("GUIDED")
     assert h.arm() == 4  # PRX1: No Data, now that a proximity sensor is configured
+
+
+def test_signed_link_accepts_signed_and_rejects_unsigned_commands():
+    key = bytes(range(32))
+    wall0 = 1_770_000_000.0
+    h = Lockstep(flavour="px4", signing_key=key, signing_wall_t0_s=wall0)
+    h.rx.signing.secret_key = key  # the companion's side checks our signatures
+    h.rx.signing.timestamp = int((wall0 - 1420070400) * 100_000)
+    got = h.run(1.05)
+    assert any(m.get_type() == "HEARTBEAT" for m in got)  # signed and verified
+    unsigned = h.gcs.command_long_encode(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0).pack(h.gcs)
+    assert h.ap.feed(unsigned, h.t_ns) == 0 and not h.ap.armed and h.ap.rx_bad_packets == 1
+    signer = m2.MAVLink(None, srcSystem=255, srcComponent=190)
+    signer.signing.secret_key, signer.signing.sign_outgoing = key, True
+    signer.signing.timestamp = int((wall0 + 1.0 - 1420070400) * 100_000)
+    assert h.ap.feed(signer.command_long_encode(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0).pack(signer), h.t_ns) == 1
+    assert h.ap.armed
+    with pytest.raises(ValueError):
+        SimAutopilot(signing_key=key)  # no wall time for the signing clock
