@@ -144,11 +144,16 @@ class SimAutopilot:
                  boot_t_ns: int = 0, cruise_speed_m_s: float | None = None, rtl_alt_m: float = 15.0,
                  trajectory_rate_hz: float = 10.0, signing_key: bytes | str | None = None,
                  signing_link_id: int = 0, signing_wall_t0_s: float | None = None,
-                 allow_unsigned: bool = False) -> None:
+                 allow_unsigned: bool = False, velocity_tracking: float = 1.0) -> None:
         if flavour not in ("px4", "ardupilot"):
             raise ValueError(f"flavour must be 'px4' or 'ardupilot', not {flavour!r}")
         if not physics_rate_hz > 0 or not trajectory_rate_hz > 0 or cp_dist_m < 0:
             raise ValueError("physics_rate_hz and trajectory_rate_hz must be > 0, cp_dist_m >= 0")
+        if not 0.1 <= velocity_tracking <= 1.5:
+            raise ValueError("velocity_tracking must be within 0.1..1.5")
+        # steady-state speed / commanded speed for offboard/guided velocity setpoints: 1.0 is
+        # ideal; PX4's SIH SITL was seen settling 2.0 m/s commands at ~1.75 (0.875)
+        self.velocity_tracking = float(velocity_tracking)
         self.flavour = flavour
         self.px4 = flavour == "px4"
         self.modes = modes_for(flavour)
@@ -840,8 +845,8 @@ class SimAutopilot:
                               yaw_to_travel=sp.yaw_rad is None and not self.px4)
             self._guided_kind = "position"
         else:
-            self.vehicle.set_velocity(sp.v_ned_m_s, yaw_rad=sp.yaw_rad, yaw_rate_rad_s=sp.yaw_rate_rad_s,
-                                      yaw_to_travel=sp.yaw_to_travel)
+            self.vehicle.set_velocity(sp.v_ned_m_s * self.velocity_tracking, yaw_rad=sp.yaw_rad,
+                                      yaw_rate_rad_s=sp.yaw_rate_rad_s, yaw_to_travel=sp.yaw_to_travel)
             self._guided_kind = "velocity"
 
     def _offboard_stream_ok(self, t_ns: int) -> bool:

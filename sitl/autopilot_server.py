@@ -162,6 +162,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--cp-real-modes", action="store_true",
                     help="collision prevention only where the real autopilot does it (PX4 POSCTL, "
                          "ArduPilot GUIDED/LOITER), not in missions and offboard")
+    ap.add_argument("--velocity-tracking", type=float, default=1.0,
+                    help="steady speed / commanded speed for velocity setpoints (PX4 SIH: ~0.875)")
     ap.add_argument("--sysid", type=int, default=1)
     ap.add_argument("--compid", type=int, default=1)
     ap.add_argument("--truth-log", type=Path, help="write the truth JSON here at exit")
@@ -213,7 +215,8 @@ def main(argv: list[str] | None = None) -> int:
         scenario = get_scenario(args.scenario, args.seed) if args.scenario else None
         sim = SimAutopilot(flavour=args.flavour, scenario=scenario, sysid=args.sysid, compid=args.compid,
                            cp_dist_m=args.cp_dist, cp_in_all_modes=not args.cp_real_modes,
-                           physics_rate_hz=args.rate_hz, **_signing(args))
+                           physics_rate_hz=args.rate_hz, velocity_tracking=args.velocity_tracking,
+                           **_signing(args))
         url = args.url or DEFAULT_URLS[args.flavour]
         link = open_link(url)
     except (ValueError, OSError) as err:

@@ -791,3 +791,13 @@ def test_signed_link_accepts_signed_and_rejects_unsigned_commands():
     assert h.ap.armed
     with pytest.raises(ValueError):
         SimAutopilot(signing_key=key)  # no wall time for the signing clock
+
+
+def test_velocity_tracking_option_reproduces_px4_sih_shortfall():
+    h = Lockstep(flavour="px4", velocity_tracking=0.875)
+    takeoff_px4(h)
+    h.on_tick = lambda s: s.velocity((2.0, 0.0, 0.0)) if s.t_ns % (NS // 10) == 0 else None
+    h.run(1.5)
+    h.set_mode("OFFBOARD")
+    h.run(4.0)
+    assert abs(h.ap.vehicle.v_ned_m_s[0] - 1.75) < 0.02  # as seen on PX4 SIH
