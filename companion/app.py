@@ -222,7 +222,7 @@ class Companion:
         cmd = decision.command if decision is not None else None
         actions = self.handover.step(t_ns, vehicle, cmd) if self.config.output == "velocity" else []
         if self.recorder is not None:
-            self.recorder.write_act(t_ns, vehicle, actions)
+            self.recorder.write_act(t_ns, vehicle, actions, command=cmd)
         for action in actions:
             self._execute(action, decision)
         for note in self.notifier.step(t_ns, cmd):

@@ -115,7 +115,8 @@ TOPICS: dict[str, tuple[str, dict]] = {
     "/decision": ("companion.Decision", _own("companion.Decision", command={"type": "object"},
                                              t_capture_ns={"type": ["integer", "null"]},
                                              vehicle_id={"type": ["integer", "null"]})),
-    "/act": ("companion.Act", _own("companion.Act", vehicle_id={"type": "integer"}, actions=_ARRAY)),
+    "/act": ("companion.Act", _own("companion.Act", vehicle_id={"type": "integer"}, actions=_ARRAY,
+                                   command_t_ns={"type": ["integer", "null"]})),
     "/vehicle": ("companion.VehicleState", _own("companion.VehicleState", vehicle_id={"type": "integer"})),
 }
 
@@ -293,6 +294,7 @@ class ActRecord:
     t_ns: int  # one output step
     vehicle_id: int
     actions: tuple[object, ...]
+    command_t_ns: int | None = None  # the decision it acted on (None: none yet)
 
 
 @dataclass(frozen=True)
@@ -533,12 +535,15 @@ class FlightLogWriter:
             "t_ns": int(t_ns), "command": command_json(command),
             "t_capture_ns": None if t_capture_ns is None else int(t_capture_ns), "vehicle_id": vid})
 
-    def write_act(self, t_ns: int, vehicle: VehicleState, actions: Iterable[object]) -> None:
-        """One output step: the vehicle state it saw and the hand-over actions it took."""
+    def write_act(self, t_ns: int, vehicle: VehicleState, actions: Iterable[object], *,
+                  command: VelocityCommand | None = None) -> None:
+        """One output step: the vehicle state it saw, the command it acted on (referred to by
+        the command's `t_ns`, the time it was decided) and the hand-over actions it took."""
         actions = tuple(actions)
         vid = self.write_vehicle(vehicle)
+        cmd_t = None if command is None else int(command.t_ns)
         if vid is not None:
-            self._put("/act", t_ns, lambda: {"t_ns": int(t_ns), "vehicle_id": vid,
+            self._put("/act", t_ns, lambda: {"t_ns": int(t_ns), "vehicle_id": vid, "command_t_ns": cmd_t,
                                              "actions": [action_json(a) for a in actions]})
 
     def raw_tap(self, direction: str, t_ns: int, data: bytes) -> None:
@@ -715,7 +720,7 @@ _DECODERS: dict[str, Any] = {
     "/decision": lambda d: DecisionRecord(int(d["t_ns"]), _command(d["command"]), d["t_capture_ns"],
                                           d["vehicle_id"]),
     "/act": lambda d: ActRecord(int(d["t_ns"]), int(d["vehicle_id"]),
-                                tuple(_action(x) for x in d["actions"])),
+                                tuple(_action(x) for x in d["actions"]), d.get("command_t_ns")),
     "/vehicle": lambda d: VehicleRecord(int(d["vehicle_id"]), _vehicle(d)),
 }
 
