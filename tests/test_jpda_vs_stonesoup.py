@@ -14,6 +14,8 @@ import datetime as dt
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from companion import jpda
 from companion.motion import predict
@@ -157,3 +159,9 @@ def test_matches_stonesoup_jpda_with_ehm_on_five_targets():
 def test_fallback_equals_stonesoup_pda():
     """Past the joint-event bound the cluster uses per-track PDA: compare with Stone Soup's PDA."""
     run_both(3, n_targets=3, associator=PDA, max_joint_events=1)
+
+
+@settings(max_examples=6, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(2, 4), st.floats(0.5, 4.0), st.floats(0.0, 6.0))
+def test_matches_stonesoup_jpda_on_random_scenes(seed, n_targets, spread_m, clutter_per_scan):
+    run_both(seed, n_targets, JPDA, spread_m=spread_m, clutter_per_scan=clutter_per_scan, n_steps=6)
