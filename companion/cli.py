@@ -19,6 +19,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "eval-localizer": ("companion.eval_localizer", "score 3D localization on a frame-set"),
     "eval-tracker": ("companion.eval_tracker", "score the tracker on simulated multi-intruder scenarios"),
     "campaign": ("sitl.campaign", "randomised closed-loop encounter campaigns"),
+    "replay": ("companion.replay", "replay a flight log through fresh stages (--diff: what changed)"),
 }
 
 

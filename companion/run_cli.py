@@ -39,6 +39,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                     help="upload the scenario's mission, arm, take off and start it")
     ap.add_argument("--start-timeout", type=float, default=300.0,
                     help="seconds to wait for the mission to start")
+    ap.add_argument("--log", default=None, metavar="DIR",
+                    help="record a flight log (MCAP + .tlog) in DIR, for `companion replay DIR`")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--plot", default=None)
     ap.add_argument("--verbose", "-v", action="store_true")
@@ -65,7 +67,7 @@ def main(argv: list[str]) -> int:
             return 1
         clock, monitor = ScenarioClock(), SeparationMonitor()
         opts = SessionOptions(output=args.mode, detector=args.detector, model_path=args.model,
-                              seed=args.seed)
+                              seed=args.seed, log_dir=args.log)
         comp = build_companion(link, scenario, opts, clock, monitor)
         comp.start()
         if args.fly_mission:
@@ -78,6 +80,8 @@ def main(argv: list[str]) -> int:
         summary = {"scenario": scenario.name, "mavlink": args.mavlink, "mode": args.mode,
                    "ended": ended, **separation_summary(monitor, scenario.safety_radius_m),
                    **comp.summary(), "link": link.stats()}
+        if comp.recorder is not None:
+            summary["flight_log"] = comp.recorder.stats()
     finally:
         if comp is not None:
             comp.stop()

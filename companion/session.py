@@ -50,6 +50,29 @@ class SessionOptions:
     seed: int = 1
     camera_hz: float = 15.0
     avoidance: AvoidanceConfig = field(default_factory=AvoidanceConfig)
+    log_dir: str | None = None  # record a flight log there (companion.flightlog)
+
+
+def make_recorder(link, scenario: Scenario, opts: SessionOptions):
+    """A FlightLogWriter for `opts.log_dir` with what replay needs to rebuild the companion,
+    tapping the link's raw MAVLink for the .tlog; None without a log directory."""
+    if opts.log_dir is None:
+        return None
+    from companion.flightlog import FlightLogWriter
+    from companion.replay import session_info
+
+    info = session_info(detector=opts.detector, model_path=opts.model_path, output=opts.output,
+                        camera_hz=opts.camera_hz, avoidance=opts.avoidance,
+                        mission_ned_m=list(scenario.mission_ned_m),
+                        cruise_speed_m_s=scenario.cruise_speed_m_s, scenario=scenario.name,
+                        seed=opts.seed)
+    # the link's clock is time.monotonic_ns unless injected: the tlog wants Unix time
+    live = getattr(link, "clock_ns", None) is time.monotonic_ns
+    offset = time.time_ns() - time.monotonic_ns() if live else 0
+    recorder = FlightLogWriter(opts.log_dir, session=info, epoch_offset_ns=offset)
+    if hasattr(link, "add_raw_tap"):
+        link.add_raw_tap(recorder.raw_tap)
+    return recorder
 
 
 def build_companion(link, scenario: Scenario, opts: SessionOptions, clock: ScenarioClock,
@@ -72,7 +95,7 @@ def build_companion(link, scenario: Scenario, opts: SessionOptions, clock: Scena
         intent=MissionIntent(list(scenario.mission_ned_m), cruise_speed_m_s=scenario.cruise_speed_m_s),
         config=CompanionConfig(output=opts.output, camera_hz=opts.camera_hz,
                                avoidance=opts.avoidance),
-        on_tick=on_tick)
+        on_tick=on_tick, recorder=make_recorder(link, scenario, opts))
     comp.camera = source.camera
     return comp
 

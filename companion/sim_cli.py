@@ -47,6 +47,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--cp-dist", type=float, default=None,
                     help="collision-prevention distance of the simulated autopilot "
                          "(default: 3 m in obstacle-distance mode, off otherwise)")
+    ap.add_argument("--log", default=None, metavar="DIR",
+                    help="record a flight log (MCAP + .tlog) in DIR, for `companion replay DIR`")
     ap.add_argument("--json", action="store_true", help="print the summary as JSON (last line)")
     ap.add_argument("--plot", default="out/sim.png", help="top-down trajectory plot (PNG)")
     ap.add_argument("--verbose", "-v", action="store_true")
@@ -91,7 +93,7 @@ def main(argv: list[str]) -> int:
             raise RuntimeError(f"no HEARTBEAT from the simulated autopilot on {url}")
         clock, monitor = ScenarioClock(), SeparationMonitor()
         opts = SessionOptions(output=mode, detector=args.detector, model_path=args.model,
-                              seed=args.seed)
+                              seed=args.seed, log_dir=args.log)
         comp = build_companion(link, scenario, opts, clock, monitor)
         comp.start()  # stream OBSTACLE_DISTANCE from the start (ArduPilot needs proximity data)
         upload_mission(link, list(scenario.mission_ned_m), speed_m_s=scenario.cruise_speed_m_s)
@@ -105,6 +107,8 @@ def main(argv: list[str]) -> int:
                    **separation_summary(monitor, scenario.safety_radius_m),
                    **comp.summary(), "link": link.stats(),
                    "wall_s": round(time.monotonic() - t_wall, 1)}
+        if comp.recorder is not None:
+            summary["flight_log"] = comp.recorder.stats()
     finally:
         if comp is not None:
             comp.stop()
