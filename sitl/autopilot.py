@@ -13,7 +13,15 @@ stream for about a second) and its COM_OF_LOSS_T = 1 s fallback to AUTO.LOITER, 
 is home), collision prevention from OBSTACLE_DISTANCE(_3D). Simulator-only choices are named:
 `cp_in_all_modes` applies collision prevention in missions and offboard/guided too (the real
 PX4 does it only in POSCTL, ArduPilot only in GUIDED/LOITER); the default cruise speed is
-the scenario's when a scenario is given (as if MPC_XY_CRUISE / WPNAV_SPEED were set to it).
+the scenario's when a scenario is given (as if MPC_XY_CRUISE / WPNAV_SPEED were set to it);
+`velocity_tracking` < 1 reproduces SIH's steady-state speed shortfall. Also spoken: the
+parameter protocol for the few settings a companion may touch (PX4 integers byte-wise),
+MAVLink 2 signing (give `signing_wall_t0_s`), TIMESYNC, MESSAGE_INTERVAL, MANUAL_CONTROL
+sticks in POSCTL/LOITER (ArduPilot: only from MAV_GCS_SYSID).
+
+Not modelled: wind, drag, sensors and their failures, batteries beyond a linear gauge, geofence,
+RC and its failsafes, PX4's CP_GUIDE_ANG re-routing and its hold after 5 s without data,
+ArduPilot's PRX1_YAW_CORR and AP_Avoidance (ADSB). The truth (`self.truth`) is never sent.
 """
 
 from __future__ import annotations
@@ -135,7 +143,15 @@ class _Setpoint:
 
 
 class SimAutopilot:
-    """PX4- or ArduCopter-flavoured autopilot logic around a `Vehicle` (see module doc)."""
+    """PX4- or ArduCopter-flavoured autopilot logic around a `Vehicle` (see module doc).
+
+    Keywords: `flavour` px4 | ardupilot; `scenario` gives intruders for the truth, the takeoff
+    altitude and the default cruise speed; `cp_dist_m` > 0 turns on collision prevention
+    (PX4 CP_DIST; ArduPilot PRX1_TYPE=2 with AVOID_MARGIN = cp_dist_m), `cp_in_all_modes`
+    and `cp_go_no_data` (CP_GO_NO_DATA) shape it; `physics_rate_hz` is the integration rate
+    within each `step`; `boot_t_ns` is the injected time of boot; `signing_*` /
+    `allow_unsigned` set MAVLink 2 signing; `velocity_tracking` see the module doc.
+    """
 
     def __init__(self, *, flavour: str = "px4", scenario: Scenario | None = None, sysid: int = 1,
                  compid: int = 1, cp_dist_m: float = 0.0, cp_in_all_modes: bool = True,
