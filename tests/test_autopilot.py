@@ -801,3 +801,37 @@ def test_velocity_tracking_option_reproduces_px4_sih_shortfall():
     h.set_mode("OFFBOARD")
     h.run(4.0)
     assert abs(h.ap.vehicle.v_ned_m_s[0] - 1.75) < 0.02  # as seen on PX4 SIH
+
+
+@settings(max_examples=50, deadline=None)
+@given(n=st.floats(-3000, 3000), e=st.floats(-3000, 3000), d=st.floats(-500, 10))
+def test_geo_origin_round_trip(n, e, d):
+    o = GeoOrigin()
+    lat, lon, alt = o.global_from_ned(np.array([n, e, d]))
+    assert np.allclose(o.ned_from_global(lat, lon, alt), [n, e, d], atol=1e-6)
+
+
+def test_global_position_and_landed_state_agree_with_local_position():
+    h = Lockstep(flavour="px4")
+    h.decode_all = True
+    h.run(1.1)
+    assert [m for m in h.log if m.get_type() == "EXTENDED_SYS_STATE"][-1].landed_state == 1  # on ground
+    takeoff_px4(h, 6.0)
+    got = h.run(0.2)
+    gp = [m for m in got if m.get_type() == "GLOBAL_POSITION_INT"][-1]
+    lp = [m for m in got if m.get_type() == "LOCAL_POSITION_NED"][-1]
+    p = GeoOrigin().ned_from_global(gp.lat / 1e7, gp.lon / 1e7, gp.alt / 1000.0)
+    assert np.allclose(p, [lp.x, lp.y, lp.z], atol=0.05)
+    assert abs(gp.relative_alt / 1000.0 + lp.z) < 0.01
+    sys_status = [m for m in h.log if m.get_type() == "SYS_STATUS"][-1]
+    assert 0 < sys_status.battery_remaining <= 100
+
+
+def test_mission_item_in_amsl_frame_uses_home_altitude():
+    h = Lockstep(flavour="px4", cruise_speed_m_s=4.0)
+    lat, lon = geo(10, 0)
+    h.upload([(22, 0, 0, 488.0 + 4.0), (16, lat, lon, 488.0 + 7.0)], frame=5)  # GLOBAL_INT: AMSL
+    h.set_mode("AUTO.MISSION")
+    h.arm()
+    h.run(15.0)
+    assert np.linalg.norm(h.p() - [10, 0, -7]) < 0.3
