@@ -45,13 +45,14 @@ def validate_frame(frame: DepthFrame) -> str | None:
                 f"({cam.height}, {cam.width})")
     if depth.size == 0:
         return "depth is empty"
+    if cam.valid_depth(depth).any():
+        return None
+    # Only a frame with no usable pixel pays for finding out why.
     if np.issubdtype(depth.dtype, np.floating) and np.isnan(depth).all():
         return "depth is all NaN"
     if not np.any(depth):
         return "depth is all zero"
-    if not cam.valid_depth(depth).any():
-        return (f"no pixel has valid depth in [{cam.min_depth_m}, {cam.max_depth_m}] m")
-    return None
+    return f"no pixel has valid depth in [{cam.min_depth_m}, {cam.max_depth_m}] m"
 
 
 def clip_bbox(bbox: tuple[int, int, int, int], width: int, height: int

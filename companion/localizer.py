@@ -9,10 +9,14 @@ reprojected to 3D.
 
 Ours, `cluster`: the nearest *dense* depth cluster in the box. Flying pixels (stereo mixes
 of drone and background at the silhouette) and speckle are sparse, so they never form a
-cluster, and a background that fills most of the box is farther than the drone. The
-cluster's robust centre (median depth, mean pixel of its members) is then pushed back
-along the viewing ray by `surface_offset_m`, since stereo sees the near surface and the
-labels (and the tracker) want the drone's geometric centre.
+cluster, and a background that fills most of the box is farther than the drone. The near
+edge of the cluster is the first depth whose window (the drone's depth extent, taken equal
+to its lateral extent from the box size, and 3 sigma_Z in quadrature) holds enough pixels;
+a few median-shift steps then settle the window on the drone's depth mode. The cluster's
+robust centre (median depth, mean pixel of its members) is pushed back along the viewing
+ray by `offset_per_size` x the drone's extent, since stereo sees the near side of the drone
+and the labels (and the tracker) want its geometric centre. Measured (bench/localizer.py):
+its RMS depth error is 5-10x below `min`'s in every range bin.
 
 Pixel convention: pixel (u, v) = (column, row) has its centre at integer coordinates, the
 convention of `CameraModel.cx, cy` (OpenCV).
@@ -30,7 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from companion.detector import clip_bbox
+from companion.detector import clip_bbox, validate_frame
 from companion.frames import R_ned_cam, cam_to_ned
 from companion.types import CameraModel, DepthFrame, Detection, Pose, Target
 
@@ -110,7 +114,10 @@ class ClusterConfig:
     offset_per_size: centre-behind-surface offset as a fraction of the drone's lateral extent
         (visible pixels are the near side of the drone; the label is its geometric centre).
         0.086 is the least-squares fit of (Z_centre - median true visible depth) / extent
-        over 400 rendered drones of all six models (noise-free, seed 11, 1-20 m).
+        over 400 rendered drones of all six models (noise-free, seed 11, 1-20 m), and again
+        the fit minimising the relative depth error of this method on 585 noisy,
+        untruncated frames (default StereoNoiseModel, seed 13); both are dev sets, the
+        figures we quote come from other seeds.
     max_extent_m: cap on the extent taken from the box (a box with background in it).
     """
 
@@ -204,10 +211,11 @@ class Localizer:
         `pose` defaults to `frame.pose`; without a pose, `p_ned_m` and `cov_ned_m2` are None.
         """
         pose = pose if pose is not None else frame.pose
-        depth = np.asarray(frame.depth_m)
-        if depth.ndim != 2:
-            log.warning("localizer: skipping frame %d: depth is not 2-D", frame.seq)
+        reason = validate_frame(frame)
+        if reason is not None:
+            log.warning("localizer: skipping frame %d: %s", frame.seq, reason)
             return []
+        depth = frame.depth_m
         targets = []
         for det in detections:
             point = self.locate(depth, frame.camera, det.bbox)

@@ -213,3 +213,10 @@ def test_bad_arguments_are_rejected():
         Localizer(pixel_sigma_px=-1.0)
     assert Localizer().localize(DepthFrame(0, np.zeros(5, np.float32), CAM),
                                 [Detection((0, 0, 1, 1), 1.0)]) == []
+
+
+def test_a_frame_that_does_not_match_its_camera_is_skipped(caplog):
+    wrong = DepthFrame(0, np.full((CAM.height + 1, CAM.width), 5.0, np.float32), CAM, seq=3)
+    with caplog.at_level(logging.WARNING, logger="companion.localizer"):
+        assert Localizer().localize(wrong, [Detection((0, 0, 5, 5), 1.0)]) == []
+    assert "skipping frame 3" in caplog.text and "does not match" in caplog.text
