@@ -1,0 +1,112 @@
+"""Benchmark of the SGBM depth generator (sitl.stereo_sgbm) at ZED VGA.
+
+Renders `sitl.scenario.default_scene()` with two drones from varied host poses along the
+head-on flight line (as bench/render.py does) and times the stages of `SgbmStereo.depth`:
+rendering both views, shading the pair, matching, and the total; then the matcher alone in
+each SGBM mode on the same pairs (how the default mode was chosen). Prints one JSON object
+as the last line with median and p90 milliseconds, wall and this thread's CPU time (the
+wall figures grow when other processes share the cores). Single-threaded.
+
+    .venv/bin/python bench/stereo_sgbm.py [--frames N] [--camera zed-vga]
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS"):
+    os.environ[_var] = "1"
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import time  # noqa: E402
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+
+from companion.frames import R_from_euler  # noqa: E402
+from companion.types import CAMERA_PRESETS, Pose, camera_preset  # noqa: E402
+from sitl.drones import DRONE_MODELS, DroneInstance  # noqa: E402
+from sitl.scenario import default_scene  # noqa: E402
+from sitl.stereo_sgbm import SgbmStereo  # noqa: E402
+
+
+def _cases(rng: np.random.Generator, n: int) -> list[tuple[Pose, list[DroneInstance]]]:
+    cases = []
+    for _ in range(n):
+        host = np.array([rng.uniform(0, 40), rng.uniform(-2, 2), -6.0 + rng.uniform(-1, 1)])
+        R = R_from_euler(*rng.uniform([-0.2, -0.2, -0.3], [0.2, 0.2, 0.3]))
+        drones = []
+        for _ in range(2):
+            ahead = R @ np.array([rng.uniform(3, 25), rng.uniform(-3, 3), rng.uniform(-1.5, 1.5)])
+            drones.append(DroneInstance(str(rng.choice(DRONE_MODELS)), host + ahead,
+                                        R_from_euler(*rng.uniform(-0.3, 0.3, 3))))
+        cases.append((Pose(0, host, R), drones))
+    return cases
+
+
+def _stats(wall_ms: list[float], cpu_ms: list[float]) -> dict:
+    a, c = np.asarray(wall_ms), np.asarray(cpu_ms)
+    return {"median_ms": round(float(np.median(a)), 1), "p90_ms": round(float(np.percentile(a, 90)), 1),
+            "cpu_median_ms": round(float(np.median(c)), 1),
+            "cpu_p90_ms": round(float(np.percentile(c, 90)), 1)}
+
+
+def _timed(fn, wall: list[float], cpu: list[float]):
+    t0, c0 = time.perf_counter(), time.thread_time()
+    out = fn()
+    wall.append((time.perf_counter() - t0) * 1e3)
+    cpu.append((time.thread_time() - c0) * 1e3)
+    return out
+
+
+def bench(camera: str, frames: int, seed: int = 0) -> dict:
+    cam = camera_preset(camera)
+    stereo = SgbmStereo(cam)
+    scene = default_scene()
+    rng = np.random.default_rng(seed)
+    cases = _cases(rng, frames)
+    stereo.depth(scene, *cases[0], rng=rng)  # compile the scene, drone models, texture tile
+    keys = ("render_pair", "shading", "sgbm", "total")
+    wall: dict[str, list[float]] = {k: [] for k in keys}
+    cpu: dict[str, list[float]] = {k: [] for k in keys}
+    pairs, valid = [], []
+    for pose, drones in cases:
+        t0, c0 = time.perf_counter(), time.thread_time()
+        pair = _timed(lambda pose=pose, drones=drones: stereo.render(scene, pose, drones),
+                      wall["render_pair"], cpu["render_pair"])
+        imgs = _timed(lambda pair=pair: stereo.images(pair, rng), wall["shading"], cpu["shading"])
+        depth = _timed(lambda imgs=imgs: stereo.match(*imgs), wall["sgbm"], cpu["sgbm"])
+        wall["total"].append((time.perf_counter() - t0) * 1e3)
+        cpu["total"].append((time.thread_time() - c0) * 1e3)
+        pairs.append(imgs)
+        valid.append(float(np.count_nonzero(depth)) / depth.size)
+    out = {"camera": camera, "width": cam.width, "height": cam.height, "frames": frames,
+           "valid_fraction_median": round(float(np.median(valid)), 3)}
+    out.update({k: _stats(wall[k], cpu[k]) for k in keys})
+    modes = {}
+    for mode in ("3way", "sgbm", "hh4"):
+        matcher = SgbmStereo(cam, mode=mode)
+        w: list[float] = []
+        c: list[float] = []
+        for imgs in pairs[: max(3, frames // 3)]:
+            _timed(lambda imgs=imgs, m=matcher: m.match(*imgs), w, c)
+        modes[mode] = _stats(w, c)
+    out["sgbm_by_mode"] = modes
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=20)
+    ap.add_argument("--camera", default="zed-vga", choices=CAMERA_PRESETS)
+    args = ap.parse_args()
+    cv2.setNumThreads(1)
+    out = {"bench": "stereo_sgbm", "threads": 1, "opencv": cv2.__version__,
+           "load_avg_1min": round(os.getloadavg()[0], 2), "cpu_count": os.cpu_count()}
+    out.update(bench(args.camera, args.frames))
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
