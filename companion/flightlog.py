@@ -432,7 +432,8 @@ class FlightLogWriter:
     them (the 16-bit PNG is the costly part, some 10-40 ms a VGA frame) and writes, so
     recording adds no latency to the stages that call in. At most `max_pending_frames`
     depth frames wait in the queue: beyond that a frame is dropped (counted in `stats()`)
-    rather than stalling the caller; the small messages are always queued.
+    rather than stalling the caller, or with `drop_frames=False` (offline, e.g. a replay
+    writing a log) the caller waits; the small messages are always queued.
 
     Keyword-only tuning: `rotate_s` (new MCAP file after this much log time), `chunk_bytes`
     (MCAP chunk size, the most a crash can lose), `flush_s` (close a chunk at least this
@@ -443,7 +444,8 @@ class FlightLogWriter:
 
     def __init__(self, path_dir: str | Path, *, rotate_s: float = 60.0, chunk_bytes: int = 64 * 1024,
                  flush_s: float = 1.0, epoch_offset_ns: int = 0, session: dict | None = None,
-                 compression: str = "zstd", max_pending_frames: int = 8) -> None:
+                 compression: str = "zstd", max_pending_frames: int = 8,
+                 drop_frames: bool = True) -> None:
         if rotate_s <= 0 or chunk_bytes <= 0 or flush_s <= 0 or max_pending_frames < 1:
             raise ValueError("rotate_s, chunk_bytes, flush_s and max_pending_frames must be > 0")
         if compression not in ("zstd", "lz4", "none"):
@@ -461,6 +463,8 @@ class FlightLogWriter:
         self._compression = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
                              "none": CompressionType.NONE}[compression]
         self._lock = threading.Lock()  # caller side: ids, pending count, closed flag
+        self._frame_done = threading.Condition(self._lock)
+        self.drop_frames = bool(drop_frames)
         self._queue: queue.Queue = queue.Queue()
         self._tlog = TlogWriter(self.dir / TLOG_NAME, epoch_offset_ns=epoch_offset_ns)
         self._file: _CountingFile | None = None
@@ -486,6 +490,9 @@ class FlightLogWriter:
         with self._lock:
             if self._closed:
                 return
+            while not self.drop_frames and self._pending_frames >= self.max_pending_frames \
+                    and self._thread.is_alive():
+                self._frame_done.wait(1.0)
             if self._pending_frames >= self.max_pending_frames:
                 self.frames_dropped += 1
                 if self.frames_dropped in (1, 10, 100, 1000):
@@ -602,6 +609,7 @@ class FlightLogWriter:
                 if kind == "frame":
                     with self._lock:
                         self._pending_frames -= 1
+                        self._frame_done.notify_all()
 
     def _handle(self, kind: str, item: Any) -> None:
         if kind == "msg":
