@@ -1,7 +1,8 @@
 """`companion dataset make|import|export`: labelled depth frame-sets (../shared/FRAMESET.md).
 
-- ``make OUT --frames N --seed S [--models ...] [--camera ...]``: randomised frames from the
-  simulator (sitl.dataset).
+- ``make OUT --frames N --seed S [--models ...] [--camera ...] [--depth model|sgbm]``:
+  randomised frames from the simulator (sitl.dataset); ``--depth sgbm`` matches a rendered
+  stereo pair with OpenCV SGBM instead of the parametric noise model.
 - ``import SRC OUT --camera ...``: a folder of depth and segmentation images from another
   simulator (AirSim-style): ``SRC/depth/<stem>.{png,pfm,npy}`` and ``SRC/seg/<stem>.png``.
   Drone pixels are those whose segmentation value (grey level or id) is in ``--drone-ids``, or
@@ -174,6 +175,8 @@ def _parser() -> argparse.ArgumentParser:
     m.add_argument("--seed", type=int, required=True)
     m.add_argument("--models", nargs="+", default=None, help="drone models (default: the training model)")
     m.add_argument("--camera", default="zed-vga", choices=CAMERA_PRESETS)
+    m.add_argument("--depth", default="model", choices=("model", "sgbm"),
+                   help="depth source: parametric stereo noise (model) or SGBM on a rendered pair")
     m.add_argument("--no-progress", action="store_true")
     i = sub.add_parser("import", help="depth + segmentation images from another simulator")
     i.add_argument("src", type=Path)
@@ -199,7 +202,7 @@ def main(argv: list[str] | None = None) -> int:
             from sitl.dataset import make_frameset
 
             make_frameset(args.out, frames=args.frames, seed=args.seed, models=args.models,
-                          camera=args.camera, progress=not args.no_progress)
+                          camera=args.camera, progress=not args.no_progress, depth_source=args.depth)
             summary = {"out": str(args.out), "frames": args.frames}
         elif args.cmd == "import":
             n = import_folder(args.src, args.out, _camera(args.camera), args.depth_unit,

@@ -11,7 +11,10 @@ are kept) and two seeds never share a frame. Per frame:
   anywhere in the image and a little beyond (so some are cut by the frame edge), any
   attitude (mostly near level, sometimes steep), sometimes behind a deliberate occluder;
 - 0-4 distractors (`sitl.drones.DISTRACTOR_KINDS`) in view;
-- stereo noise from `StereoNoiseModel.randomised` (a different matcher every frame).
+- stereo noise from `StereoNoiseModel.randomised` (a different matcher every frame), or with
+  ``depth_source="sgbm"`` depth matched by OpenCV SGBM on a rendered textured stereo pair
+  (`sitl.stereo_sgbm.SgbmStereo.randomised`, a different matcher setting every frame; such
+  frames carry ``"depth": "sgbm"`` in their extra keys).
 
 Labels: a drone with at least `MIN_VISIBLE_PX` visible pixels, at most `MAX_OCCLUDED`
 hidden and Z <= the camera's max depth is a labelled drone; any other drone with a visible
@@ -36,12 +39,14 @@ from sitl.drones import DISTRACTOR_KINDS, TRAIN_MODELS, DroneInstance, distracto
 from sitl.render import DepthRenderer
 from sitl.scene import Box, Cylinder, Ground, Primitive, Sphere
 from sitl.stereo import StereoNoiseModel
+from sitl.stereo_sgbm import SgbmStereo
 
 log = logging.getLogger(__name__)
 
 MIN_VISIBLE_PX = 8
 MAX_OCCLUDED = 0.75
 SCENE_KINDS = ("outdoor", "indoor", "open")
+DEPTH_SOURCES = ("model", "sgbm")
 
 
 @dataclass(frozen=True)
@@ -150,8 +155,8 @@ def _occluder(rng: np.random.Generator, host: np.ndarray, target: np.ndarray) ->
 MIN_VALID_FRACTION = 0.01
 
 
-def sample_frame(rng: np.random.Generator, renderer: DepthRenderer, models: tuple[str, ...]
-                 ) -> SampledFrame:
+def sample_frame(rng: np.random.Generator, renderer: DepthRenderer, models: tuple[str, ...],
+                 depth_source: str = "model") -> SampledFrame:
     """Draw and render one labelled frame (see the module docstring).
 
     A draw whose noisy depth has under `MIN_VALID_FRACTION` usable pixels (camera in the sky,
@@ -159,13 +164,14 @@ def sample_frame(rng: np.random.Generator, renderer: DepthRenderer, models: tupl
     score, and a detector rejects it as invalid input: it is drawn again from the same rng.
     """
     for _ in range(20):
-        f = _draw(rng, renderer, models)
+        f = _draw(rng, renderer, models, depth_source)
         if np.count_nonzero(f.depth_m) >= MIN_VALID_FRACTION * f.depth_m.size:
             return f
     return f
 
 
-def _draw(rng: np.random.Generator, renderer: DepthRenderer, models: tuple[str, ...]) -> SampledFrame:
+def _draw(rng: np.random.Generator, renderer: DepthRenderer, models: tuple[str, ...],
+          depth_source: str = "model") -> SampledFrame:
     cam = renderer.camera
     kind = str(rng.choice(SCENE_KINDS, p=(0.5, 0.3, 0.2)))
     ceiling = np.inf
@@ -195,8 +201,12 @@ def _draw(rng: np.random.Generator, renderer: DepthRenderer, models: tuple[str, 
         extra_prims.extend(distractor_primitives(k, p, rng))
         kinds.append(k)
 
-    rendered = renderer.render(scene, pose, drones, tuple(extra_prims))
-    depth = StereoNoiseModel.randomised(rng).apply(rendered, cam, rng)
+    if depth_source == "sgbm":
+        depth, rendered = SgbmStereo.randomised(cam, rng).depth(scene, pose, drones, tuple(extra_prims),
+                                                                 rng=rng)
+    else:
+        rendered = renderer.render(scene, pose, drones, tuple(extra_prims))
+        depth = StereoNoiseModel.randomised(rng).apply(rendered, cam, rng)
     labels, ignore = [], []
     seg = np.zeros(rendered.seg.shape, np.uint8)
     for k, t in enumerate(rendered.drones, start=1):
@@ -211,16 +221,22 @@ def _draw(rng: np.random.Generator, renderer: DepthRenderer, models: tuple[str, 
             ignore.append(tuple(int(v) for v in t.bbox))
     extra = {"ignore": [list(b) for b in ignore], "distractors": kinds, "scene": kind,
              "models": [d.model for d in drones]}
+    if depth_source == "sgbm":
+        extra["depth"] = "sgbm"
     return SampledFrame(depth, labels, ignore, seg, extra)
 
 
 def make_frameset(out_dir: str | Path, *, frames: int, seed: int, models: list[str] | None = None,
-                  camera: str | CameraModel = "zed-vga", progress: bool = True) -> Path:
-    """Write `frames` frames to `out_dir` (FRAMESET v1); frames already there are kept."""
+                  camera: str | CameraModel = "zed-vga", progress: bool = True,
+                  depth_source: str = "model") -> Path:
+    """Write `frames` frames to `out_dir` (FRAMESET v1); frames already there are kept.
+    `depth_source`: "model" (parametric stereo noise) or "sgbm" (real matching)."""
     from tqdm import tqdm
 
     if frames < 0:
         raise ValueError("frames must be >= 0")
+    if depth_source not in DEPTH_SOURCES:
+        raise ValueError(f"depth source must be one of {', '.join(DEPTH_SOURCES)}, got {depth_source!r}")
     cam = camera_preset(camera) if isinstance(camera, str) else camera
     models_t = tuple(models) if models else TRAIN_MODELS
     for m in models_t:
@@ -233,7 +249,7 @@ def make_frameset(out_dir: str | Path, *, frames: int, seed: int, models: list[s
         name = f"{i:06d}"
         if (out / "frames" / f"{name}.json").is_file():
             continue
-        f = sample_frame(np.random.default_rng([seed, i]), renderer, models_t)
+        f = sample_frame(np.random.default_rng([seed, i]), renderer, models_t, depth_source)
         # The depth PNG is written before the labels, so a frame counts only once complete.
         write_frame(out, name, f.depth_m, f.drones, seg=f.seg, extra=f.extra)
     return out
