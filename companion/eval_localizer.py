@@ -4,7 +4,8 @@ Each box is localized (companion.localizer) and its 3D point compared with the l
 `center_m` (the drone's geometric centre, camera optical frame). Reported per range bin of
 ground-truth Z (companion.frameset.RANGE_BINS_M, as the paper's Table II) and overall:
 the count, RMS and max of the depth error (Z) and of the 3D position error, the RMS of the
-depth error relative to the true depth, and how many boxes had no valid depth ("missed").
+depth error relative to the true depth, how many boxes had no valid depth ("missed"), and
+how well the localizer's covariance fits its errors (mean NEES, 3 when it is right).
 
 Boxes come from the labels (`--boxes gt`, the default: this isolates the localizer) or from
 a detector (`--boxes detector`): then only detector boxes matched to a drone (IoU >= 0.5,
@@ -35,43 +36,57 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class MethodErrors:
-    """Per-box errors of one method: ground-truth Z, Z error and 3D error, per range bin."""
+    """Per-box errors of one method: ground-truth Z, Z error, 3D error and the normalised
+    squared error e^T C^-1 e of the localizer's covariance C (NEES: 3 on average, and above
+    the chi-square 99 % point 11.34 for 1 % of boxes, when C is right), per range bin."""
 
     z_true: list[float] = field(default_factory=list)
     dz: list[float] = field(default_factory=list)
     d3: list[float] = field(default_factory=list)
+    nees: list[float] = field(default_factory=list)
     missed_z: list[float] = field(default_factory=list)
 
-    def add(self, p_cam_m: np.ndarray | None, center_m: np.ndarray) -> None:
+    def add(self, p_cam_m: np.ndarray | None, center_m: np.ndarray,
+            cov_cam_m2: np.ndarray | None = None) -> None:
         if p_cam_m is None:
             self.missed_z.append(float(center_m[2]))
             return
+        e = p_cam_m - center_m
         self.z_true.append(float(center_m[2]))
-        self.dz.append(float(p_cam_m[2] - center_m[2]))
-        self.d3.append(float(np.linalg.norm(p_cam_m - center_m)))
+        self.dz.append(float(e[2]))
+        self.d3.append(float(np.linalg.norm(e)))
+        self.nees.append(float(e @ np.linalg.solve(cov_cam_m2, e)) if cov_cam_m2 is not None
+                         else float("nan"))
 
 
-def _stats(z: np.ndarray, dz: np.ndarray, d3: np.ndarray, missed: int) -> dict:
+CHI2_3DOF_99 = 11.345
+
+
+def _stats(z: np.ndarray, dz: np.ndarray, d3: np.ndarray, nees: np.ndarray, missed: int) -> dict:
     if z.size == 0:
         return {"count": 0, "missed": missed, "rms_z_m": None, "max_z_m": None,
-                "rms_z_rel": None, "rms_3d_m": None, "max_3d_m": None, "bias_z_m": None}
+                "rms_z_rel": None, "rms_3d_m": None, "max_3d_m": None, "bias_z_m": None,
+                "nees_mean": None, "nees_over_chi2_99": None}
+    have_nees = bool(np.isfinite(nees).all())
     return {"count": int(z.size), "missed": missed,
             "rms_z_m": float(np.sqrt(np.mean(dz ** 2))), "max_z_m": float(np.max(np.abs(dz))),
             "rms_z_rel": float(np.sqrt(np.mean((dz / z) ** 2))),
             "rms_3d_m": float(np.sqrt(np.mean(d3 ** 2))), "max_3d_m": float(np.max(d3)),
-            "bias_z_m": float(np.mean(dz))}
+            "bias_z_m": float(np.mean(dz)),
+            "nees_mean": float(np.mean(nees)) if have_nees else None,
+            "nees_over_chi2_99": float(np.mean(nees > CHI2_3DOF_99)) if have_nees else None}
 
 
 def summarize(errors: MethodErrors) -> dict:
     """{"bins": [per RANGE_BINS_M bin], "all": {...}}; boxes beyond the last bin count in "all"."""
-    z, dz, d3 = (np.asarray(a, float) for a in (errors.z_true, errors.dz, errors.d3))
+    z, dz, d3, nees = (np.asarray(a, float) for a in (errors.z_true, errors.dz, errors.d3, errors.nees))
     missed = np.asarray(errors.missed_z, float)
     bins = []
     for i, (lo, hi) in enumerate(RANGE_BINS_M):
         sel = np.array([range_bin(v) == i for v in z], bool)
         n_missed = int(sum(range_bin(v) == i for v in missed))
-        bins.append({"range_m": [lo, hi], **_stats(z[sel], dz[sel], d3[sel], n_missed)})
-    return {"bins": bins, "all": _stats(z, dz, d3, int(missed.size))}
+        bins.append({"range_m": [lo, hi], **_stats(z[sel], dz[sel], d3[sel], nees[sel], n_missed)})
+    return {"bins": bins, "all": _stats(z, dz, d3, nees, int(missed.size))}
 
 
 def _make_detector(name: str):
@@ -133,7 +148,8 @@ def evaluate(dir_: str | Path, methods: tuple[str, ...] = ("cluster",), boxes: s
             for p, j in zip(points[m], matched, strict=True):
                 if j is not None:
                     errors[m].add(None if p is None else p.p_cam_m,
-                                  np.asarray(f.drones[j].center_m, float))
+                                  np.asarray(f.drones[j].center_m, float),
+                                  None if p is None else localizers[m].covariance(p, camera))
         if predictions is not None:
             predictions[f.name] = [
                 {"bbox": list(d.bbox), "confidence": d.confidence,
@@ -157,14 +173,15 @@ def format_table(report: dict) -> str:
              + (f", {report['truncated_skipped']} truncated left out)" if report["truncated_skipped"]
                 else ")")]
     head = (f"{'method':<10} {'range m':<9} {'n':>5} {'miss':>4} {'rmsZ m':>8} {'maxZ m':>8} "
-            f"{'rmsZ %':>7} {'rms3D m':>8} {'max3D m':>8} {'biasZ m':>8}")
+            f"{'rmsZ %':>7} {'rms3D m':>8} {'max3D m':>8} {'biasZ m':>8} {'NEES':>6}")
     lines += [head, "-" * len(head)]
     for m, s in report["methods"].items():
         for b in [*s["bins"], {"range_m": None, **s["all"]}]:
             rng = "all" if b["range_m"] is None else f"{b['range_m'][0]:g}-{b['range_m'][1]:g}"
             lines.append(f"{m:<10} {rng:<9} {b['count']:>5} {b['missed']:>4} {_fmt(b['rms_z_m']):>8} "
                          f"{_fmt(b['max_z_m']):>8} {_fmt(b['rms_z_rel'], 100, 2):>7} "
-                         f"{_fmt(b['rms_3d_m']):>8} {_fmt(b['max_3d_m']):>8} {_fmt(b['bias_z_m']):>8}")
+                         f"{_fmt(b['rms_3d_m']):>8} {_fmt(b['max_3d_m']):>8} {_fmt(b['bias_z_m']):>8} "
+                         f"{_fmt(b['nees_mean'], 1, 2):>6}")
     return "\n".join(lines)
 
 

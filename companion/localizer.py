@@ -105,11 +105,15 @@ def choose_pixel(us: np.ndarray, vs: np.ndarray, zs: np.ndarray, z_ref: float,
 class ClusterConfig:
     """Parameters of the `cluster` method.
 
-    seed_extent_m: depth window that finds the cluster's near edge: a window
-        sqrt(seed_extent^2 + (3 sigma_Z)^2) deep starting at a pixel is "dense" when it holds
-        at least `min_fraction` of the box's valid pixels and at least `min_pixels`.
+    seed_extent_m: smallest depth extent of the window that finds the cluster's near edge:
+        a window sqrt(extent^2 + (3 sigma_Z)^2) deep starting at a pixel is "dense" when it
+        holds at least `min_fraction` of the box's valid pixels and at least `min_pixels`.
+        With rotor discs and thin arms lost to stereo, a drone can be under 15 % of its box
+        (0.15 made near-range errors 30x worse on the dev set; 0.02-0.08 gave the same).
     k_sigma: half-width of the cluster in noise sigmas, added (in quadrature) to half the
-        drone's depth extent (taken equal to its lateral extent, from the box).
+        drone's depth extent (taken equal to its lateral extent, from the box); 1.5 kept a
+        far drone apart from a background 2-3 sigma behind it more often than 2.5 (dev set:
+        RMS depth error at 10-15 m 0.35 vs 0.41 m, others equal).
     iterations: median-shift steps that move the window onto the cluster's centre.
     offset_per_size: centre-behind-surface offset as a fraction of the drone's lateral extent
         (visible pixels are the near side of the drone; the label is its geometric centre).
@@ -122,9 +126,9 @@ class ClusterConfig:
     """
 
     seed_extent_m: float = 0.15
-    min_fraction: float = 0.08
+    min_fraction: float = 0.04
     min_pixels: int = 3
-    k_sigma: float = 2.5
+    k_sigma: float = 1.5
     iterations: int = 4
     offset_per_size: float = 0.086
     max_extent_m: float = 2.0

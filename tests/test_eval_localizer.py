@@ -61,6 +61,17 @@ def test_summarize_bins_rms_and_max():
     assert b1["count"] == 0 and b1["missed"] == 1 and b1["rms_z_m"] is None
     assert b2["rms_3d_m"] == pytest.approx(0.5) and b2["rms_z_m"] == pytest.approx(0.0)
     assert b3["count"] == 0 and s["all"]["count"] == 3 and s["all"]["missed"] == 1
+    assert b0["nees_mean"] is None  # no covariance given
+
+
+def test_nees_of_the_covariance():
+    e = MethodErrors()
+    cov = np.diag([0.01, 0.01, 0.04])
+    e.add(np.array([0.1, 0.0, 2.2]), np.array([0.0, 0.0, 2.0]), cov)  # 1 + 1 = 2
+    e.add(np.array([0.0, 0.0, 2.0]), np.array([0.0, 0.0, 3.0]), cov)  # 25: beyond chi2 99 %
+    b0 = summarize(e)["bins"][0]
+    assert b0["nees_mean"] == pytest.approx(13.5)
+    assert b0["nees_over_chi2_99"] == pytest.approx(0.5)
 
 
 def test_cli_all_methods_on_gt_boxes(frameset, capsys):
@@ -73,6 +84,7 @@ def test_cli_all_methods_on_gt_boxes(frameset, capsys):
     cluster, minimum = report["methods"]["cluster"]["all"], report["methods"]["min"]["all"]
     assert cluster["rms_z_m"] < minimum["rms_z_m"]
     assert cluster["rms_3d_m"] < 0.5  # 3-12 m drones, a few decimetres at most
+    assert cluster["nees_mean"] > 0.0
 
 
 def test_cli_table_and_subcommand_dispatch(frameset, capsys):
