@@ -45,13 +45,15 @@ class Head(nn.Module):
 
 
 class DepthNet(nn.Module):
-    stride = 4
-    multiple = 16
+    """`fold` > 1 starts with space-to-depth (see models.encoding.fold): the stride and the
+    padding multiple then count pixels of the unfolded input."""
 
-    def __init__(self, c_in: int = 1, width: int = 16):
+    def __init__(self, c_in: int = 1, width: int = 16, fold: int = 1):
         super().__init__()
         w = width
-        self.s2 = conv_bn(c_in, w, stride=2)
+        self.stride, self.multiple = 4 * fold, 16 * fold
+        self.fold = nn.PixelUnshuffle(fold) if fold > 1 else nn.Identity()
+        self.s2 = conv_bn(c_in * fold * fold, w, stride=2)
         self.s4 = nn.Sequential(conv_bn(w, w + w // 2, stride=2), conv_bn(w + w // 2, w + w // 2))
         self.s8 = nn.Sequential(conv_bn(w + w // 2, 2 * w, stride=2), conv_bn(2 * w, 2 * w))
         self.s16 = nn.Sequential(conv_bn(2 * w, 4 * w, stride=2), conv_bn(4 * w, 4 * w, dilation=2))
@@ -61,7 +63,7 @@ class DepthNet(nn.Module):
         self.head = Head(2 * w, w)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        f4 = self.s4(self.s2(x))
+        f4 = self.s4(self.s2(self.fold(x)))
         f8 = self.s8(f4)
         f16 = self.s16(f8)
         p8 = self.lat8(f8) + F.interpolate(self.top16(f16), scale_factor=2.0, mode="nearest")
@@ -70,13 +72,11 @@ class DepthNet(nn.Module):
 
 
 class TinyYoloV2(nn.Module):
-    stride = 32
-    multiple = 32
-
-    def __init__(self, c_in: int = 3):
+    def __init__(self, c_in: int = 3, fold: int = 1):
         super().__init__()
-        layers: list[nn.Module] = []
-        c = c_in
+        self.stride, self.multiple = 32 * fold, 32 * fold
+        layers: list[nn.Module] = [nn.PixelUnshuffle(fold)] if fold > 1 else []
+        c = c_in * fold * fold
         for i, c_out in enumerate((16, 32, 64, 128, 256, 512)):
             layers.append(conv_bn(c, c_out, act="leaky"))
             if i < 5:
@@ -95,11 +95,11 @@ class TinyYoloV2(nn.Module):
         return self.head(self.body(x))
 
 
-def build(arch: str, c_in: int, width: int = 16) -> nn.Module:
+def build(arch: str, c_in: int, width: int = 16, fold: int = 1) -> nn.Module:
     if arch == "depthnet":
-        return DepthNet(c_in, width)
+        return DepthNet(c_in, width, fold)
     if arch == "tinyyolov2":
-        return TinyYoloV2(c_in)
+        return TinyYoloV2(c_in, fold)
     raise ValueError(f"unknown arch {arch!r}; known: {', '.join(ARCHS)}")
 
 
@@ -136,4 +136,4 @@ def detection_loss(out: torch.Tensor, heat: torch.Tensor, reg: torch.Tensor, reg
     off = (F.l1_loss(out[:, 1:3] * m, reg[:, 0:2] * m, reduction="sum")) / n
     size = (F.l1_loss(out[:, 3:5] * m, reg[:, 2:4] * m, reduction="sum")) / n
     total = hm + off + 0.5 * size
-    return total, {"heat": float(hm), "off": float(off), "size": float(size)}
+    return total, {"heat": hm.item(), "off": off.item(), "size": size.item()}

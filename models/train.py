@@ -56,6 +56,11 @@ class TrainConfig:
     zoom_min: float = 0.75
     zoom_max: float = 1.5
     holes_p: float = 0.5
+    crop_h: int = 192
+    crop_w: int = 320
+    crop_on_drone_p: float = 0.7
+    world_scale_min: float = 0.8
+    world_scale_max: float = 1.25
     extra: dict = field(default_factory=dict)
 
 
@@ -122,7 +127,8 @@ def _holes(depth_m: np.ndarray, rng: np.random.Generator) -> None:
 
 
 def augment(s: Sample, cfg: TrainConfig, rng: np.random.Generator) -> tuple[np.ndarray, list, list]:
-    """Random flip, consistent zoom and holes. Returns depth (m), boxes and ignore boxes."""
+    """Random flip, consistent zoom, world scale and holes. Returns depth (m), boxes and
+    ignore boxes."""
     d = s.depth_u16.astype(np.float32) * np.float32(s.unit_m)
     boxes, ignore = list(s.boxes), list(s.ignore)
     h, w = d.shape
@@ -136,6 +142,10 @@ def augment(s: Sample, cfg: TrainConfig, rng: np.random.Generator) -> tuple[np.n
         d, move = _zoom(d, k, rng)
         boxes, cut = _clip_boxes([move(b) for b in boxes], w, h)
         ignore, _ = _clip_boxes([move(b) for b in ignore], w, h)
+    if rng.random() < 0.5:
+        # A world scaled by s: every depth times s at the same pixels, i.e. drones (and
+        # everything else) 1/s times their modelled size. Varies the training quad's size.
+        d *= np.float32(rng.uniform(cfg.world_scale_min, cfg.world_scale_max))
     if rng.random() < cfg.holes_p:
         _holes(d, rng)
     small = [b for b in boxes if (b[2] - b[0]) < MIN_BOX_PX or (b[3] - b[1]) < MIN_BOX_PX]
@@ -143,15 +153,39 @@ def augment(s: Sample, cfg: TrainConfig, rng: np.random.Generator) -> tuple[np.n
     return d, boxes, ignore + cut + small
 
 
+def crop(d: np.ndarray, boxes: list, ignore: list, cfg: TrainConfig, rng: np.random.Generator
+         ) -> tuple[np.ndarray, list, list]:
+    """A random `crop_h` x `crop_w` window (the network is fully convolutional, so it trains on
+    windows and runs on whole frames), usually around a drone: four times less compute per
+    sample and more positives per step. 0 = no crop."""
+    h, w = d.shape
+    ch, cw = min(cfg.crop_h or h, h), min(cfg.crop_w or w, w)
+    if (ch, cw) == (h, w):
+        return d, boxes, ignore
+    if boxes and rng.random() < cfg.crop_on_drone_p:
+        b = boxes[int(rng.integers(len(boxes)))]
+        cx = (b[0] + b[2]) / 2 + rng.uniform(-cw / 3, cw / 3)
+        cy = (b[1] + b[3]) / 2 + rng.uniform(-ch / 3, ch / 3)
+        x0, y0 = int(np.clip(cx - cw / 2, 0, w - cw)), int(np.clip(cy - ch / 2, 0, h - ch))
+    else:
+        x0, y0 = int(rng.integers(0, w - cw + 1)), int(rng.integers(0, h - ch + 1))
+
+    def move(bs: list) -> list:
+        return [(b[0] - x0, b[1] - y0, b[2] - x0, b[3] - y0) for b in bs]
+    kept, cut = _clip_boxes(move(boxes), cw, ch)
+    ign, _ = _clip_boxes(move(ignore), cw, ch)
+    return d[y0:y0 + ch, x0:x0 + cw], kept, ign + cut
+
+
 def make_batch(samples: list[Sample], idx: np.ndarray, cfg: TrainConfig, pool: int, stride: int,
                multiple: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
     """Augmented, encoded inputs and CenterNet targets for the samples at `idx`."""
-    grid = enc.GridSpec(pool=enc.effective_pool(cfg.encoding, pool), stride=stride)
+    grid = enc.GridSpec(pool=enc.input_pool(cfg.encoding, pool), stride=stride)
     xs, heats, regs, masks, weights = [], [], [], [], []
     for i in idx:
-        d, boxes, ignore = augment(samples[int(i)], cfg, rng)
+        d, boxes, ignore = crop(*augment(samples[int(i)], cfg, rng), cfg, rng)
         x = enc.encode(d, cfg.encoding, pool, multiple)
-        hg, wg = x.shape[1] // stride, x.shape[2] // stride
+        hg, wg = x.shape[1] // stride, x.shape[2] // stride  # exact: shapes are padded to multiple
         heat, reg, mask, weight = enc.encode_targets(boxes, grid, (hg, wg), ignore)
         xs.append(x)
         heats.append(heat)
@@ -176,8 +210,8 @@ def train(samples: list[Sample], cfg: TrainConfig, pool: int, checkpoint: Path |
           progress: bool = True):
     """Train a network on `samples`; resumes from `checkpoint` when it exists and matches.
 
-    Returns (net, finished). `finished` is False when `max_minutes` stopped it early (the
-    checkpoint then holds the state to resume from).
+    Returns (net, finished, steps done). `finished` is False when `max_minutes` stopped it
+    early (the checkpoint then holds the state to resume from).
     """
     import torch
     from tqdm import tqdm
@@ -185,7 +219,7 @@ def train(samples: list[Sample], cfg: TrainConfig, pool: int, checkpoint: Path |
     from models.net import build, detection_loss
 
     torch.manual_seed(cfg.seed)
-    net = build(cfg.arch, enc.channels(cfg.encoding), cfg.width)
+    net = build(cfg.arch, enc.channels(cfg.encoding), cfg.width, enc.fold(cfg.encoding))
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     rng = np.random.default_rng(cfg.seed)
     step = 0
@@ -237,7 +271,7 @@ def train(samples: list[Sample], cfg: TrainConfig, pool: int, checkpoint: Path |
             break
     bar.close()
     net.eval()
-    return net, finished
+    return net, finished, step
 
 
 def export_onnx(net, cfg: TrainConfig, path: Path, metadata: dict) -> None:
@@ -248,7 +282,7 @@ def export_onnx(net, cfg: TrainConfig, path: Path, metadata: dict) -> None:
     from models.net import Exported
 
     c = enc.channels(cfg.encoding)
-    x = torch.zeros(1, c, 192, 352 if net.multiple == 32 else 336)
+    x = torch.zeros(1, c, *enc.input_shape(376, 672, enc.input_pool(cfg.encoding, 2), net.multiple))
     path.parent.mkdir(parents=True, exist_ok=True)
     torch.onnx.export(Exported(net).eval(), x, str(path), input_names=["input"],
                       output_names=["heat", "reg"], opset_version=17, dynamo=False,
@@ -295,9 +329,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--batch", type=int, default=16)
     p.add_argument("--lr", type=float, default=3e-3)
     p.add_argument("--seed", type=int, default=0, help="training seed (init, sampling, augmentation)")
-    p.add_argument("--checkpoint", type=Path, default=None, help="default: <out>.ckpt")
+    p.add_argument("--checkpoint", type=Path, default=None, help="default: checkpoints/<out stem>.ckpt")
     p.add_argument("--checkpoint-every", type=int, default=100)
     p.add_argument("--max-minutes", type=float, default=None, help="stop (resumable) after this long")
+    p.add_argument("--export-partial", action="store_true",
+                   help="on --max-minutes, export the weights reached so far (metadata says so)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--results", type=Path, default=None, help="append a JSON line of results here")
     p.add_argument("--no-progress", action="store_true")
@@ -318,21 +354,23 @@ def main(argv: list[str] | None = None) -> int:
     pool = enc.pool_for(fx)
     cfg = TrainConfig(arch=args.arch, encoding=args.encoding, width=args.width, steps=args.steps,
                       batch=args.batch, lr=args.lr, seed=args.seed)
-    ckpt = args.checkpoint or args.out.with_suffix(".ckpt")
+    ckpt = args.checkpoint or Path("checkpoints") / f"{args.out.stem}.ckpt"
     ckpt.parent.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
-    net, finished = train(samples, cfg, pool, ckpt, args.checkpoint_every, args.max_minutes,
-                          progress=not args.no_progress)
+    net, finished, steps_done = train(samples, cfg, pool, ckpt, args.checkpoint_every, args.max_minutes,
+                                      progress=not args.no_progress)
     train_s = time.monotonic() - t0
     if not finished:
-        log.info("time limit reached; rerun the same command to resume from %s", ckpt)
-        return 3
+        log.info("time limit reached at step %d; rerun the same command to resume from %s", steps_done, ckpt)
+        if not args.export_partial:
+            return 3
     meta = {"train_data": str(args.data), "train_frames": len(samples), "data_seed": args.data_seed,
+            "steps_done": steps_done, "finished": finished,
             "command": "companion train " + " ".join(argv if argv is not None else sys.argv[1:])}
     export_onnx(net, cfg, args.out, meta)
     log.info("wrote %s (%.1f kB)", args.out, args.out.stat().st_size / 1e3)
     result = {"out": str(args.out), "config": asdict(cfg), "train_frames": len(samples),
-              "train_s_this_run": round(train_s, 1)}
+              "train_s_this_run": round(train_s, 1), "steps_done": steps_done, "finished": finished}
     if args.val is not None:
         ensure_frameset(args.val, args.val_frames, args.val_seed, args.models, args.camera)
         from companion.detector_onnx import OnnxDetector
