@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from companion.frames import R_from_euler
+from companion.frames import R_from_euler, ned_to_cam
 from companion.localizer import (
     METHODS,
     ClusterConfig,
@@ -181,6 +181,19 @@ def test_cam_to_ned_with_a_known_pose():
     assert t.cov_ned_m2[1, 1] == pytest.approx(t.cov_cam_m2[2, 2])
     assert t.cov_ned_m2[2, 2] == pytest.approx(t.cov_cam_m2[1, 1])
     assert t.t_ns == 7 and t.detection.bbox == box
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.floats(-np.pi, np.pi), st.floats(-0.5, 0.5), st.floats(-0.5, 0.5),
+       arrays(np.float64, 3, elements=st.floats(-100, 100)), st.floats(1.0, 19.0))
+def test_ned_point_maps_back_to_the_camera_point(yaw, pitch, roll, p_ned, z):
+    pose = Pose(0, p_ned, R_from_euler(roll, pitch, yaw))
+    depth = np.full((CAM.height, CAM.width), z, np.float32)
+    [t] = Localizer().localize(DepthFrame(0, depth, CAM, pose=pose), [Detection((3, 4, 9, 8), 1.0)])
+    np.testing.assert_allclose(ned_to_cam(CAM, pose, t.p_ned_m), t.p_cam_m, atol=1e-9)
+    np.testing.assert_allclose(t.cov_ned_m2, t.cov_ned_m2.T, atol=1e-12)
+    np.testing.assert_allclose(np.linalg.eigvalsh(t.cov_ned_m2), np.linalg.eigvalsh(t.cov_cam_m2),
+                               rtol=1e-9, atol=1e-12)
 
 
 def test_explicit_pose_overrides_frame_pose_and_no_pose_gives_none():
