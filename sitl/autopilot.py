@@ -20,7 +20,7 @@ MAVLink 2 signing (give `signing_wall_t0_s`), TIMESYNC, MESSAGE_INTERVAL, MANUAL
 sticks in POSCTL/LOITER (ArduPilot: only from MAV_GCS_SYSID).
 
 Not modelled: wind, drag, sensors and their failures, batteries beyond a linear gauge, geofence,
-RC and its failsafes, PX4's CP_GUIDE_ANG re-routing and its hold after 5 s without data,
+RC and its failsafes, PX4 collision prevention's hold after 5 s without data,
 ArduPilot's PRX1_YAW_CORR and AP_Avoidance (ADSB). The truth (`self.truth`) is never sent.
 """
 
@@ -1340,6 +1340,7 @@ PX4_PARAMS = [
     Param("CP_DIST", _REAL, lambda a: a.cp_dist_m, lambda a, v: a._set_cp_dist(v)),
     Param("CP_DELAY", _REAL, *_px4_cp("cp_delay_s", lambda v: max(0.0, v))),
     Param("CP_GO_NO_DATA", _INT32, *_px4_cp("go_no_data", lambda v: v >= 0.5)),
+    Param("CP_GUIDE_ANG", _REAL, *_px4_cp("guide_ang_deg", lambda v: min(max(0.0, v), 90.0))),
     Param("COM_OF_LOSS_T", _REAL, *_attr("offboard_loss_s", 0.1)),
     Param("MPC_XY_CRUISE", _REAL, lambda a: a.cruise_speed_m_s, lambda a, v: a._set_cruise(v)),
     Param("NAV_ACC_RAD", _REAL, *_attr("accept_radius_m", 0.05)),

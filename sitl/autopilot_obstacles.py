@@ -8,8 +8,8 @@ Two flavours, each copying what its real autopilot does with OBSTACLE_DISTANCE (
   along the setpoint direction is capped so that the vehicle can still stop CP_DIST short
   of every obstacle in front of it (P law with MPC_XY_P and a jerk-limited braking law,
   plus CP_DELAY of reaction), and it will not move into a bin without data unless
-  CP_GO_NO_DATA. (This is PX4's velocity-constraint algorithm; CP_GUIDE_ANG re-routing is
-  not modelled.)
+  CP_GO_NO_DATA; first the setpoint direction may turn by up to CP_GUIDE_ANG towards more
+  room (PX4's velocity-constraint algorithm with _adaptSetpointDirection).
 - `ArduProximity`: ArduPilot's AP_Proximity + AC_Avoid. Eight 45 deg sectors in the body
   frame keep the nearest valid value (0, 65535 and out-of-range values are skipped, the
   `frame` field is ignored); OBSTACLE_DISTANCE_3D points (body FRD metres) are grouped by
@@ -62,6 +62,7 @@ class Px4CpParams:
     xy_p: float = 0.95
     jerk_m_s3: float = 8.0
     accel_m_s2: float = 3.0
+    guide_ang_deg: float = 30.0  # CP_GUIDE_ANG
 
 
 class Px4ObstacleMap:
@@ -111,8 +112,8 @@ class Px4ObstacleMap:
         speed = float(np.hypot(v[0], v[1]))
         if speed < 1e-6:
             return v
-        direction = v[:2] / speed
         d = self.current(t_ns)
+        direction = self._adapt_direction(v[:2] / speed, d, params)
         vel_max = speed
         known = np.isfinite(d)
         if np.any(known):
@@ -132,6 +133,31 @@ class Px4ObstacleMap:
             vel_max = 0.0
         v[:2] = direction * max(vel_max, 0.0)
         return v
+
+    def _adapt_direction(self, direction: np.ndarray, d: np.ndarray, params: Px4CpParams) -> np.ndarray:
+        """PX4's _adaptSetpointDirection: turn the setpoint by up to CP_GUIDE_ANG towards the
+        bin with the most room (3-bin moving average, unknown counted as CP_DIST, each bin of
+        deviation costing CP_DIST * 50 cm), which lets it slide past narrow obstacles."""
+        n_guide = int(params.guide_ang_deg // BIN_DEG)
+        if n_guide <= 0:
+            return direction
+        sp_bin = int(round(math.degrees(math.atan2(direction[1], direction[0])) / BIN_DEG)) % N_BINS
+        free_cm = self.max_range_m * 100.0 + 1.0
+        cm = np.where(np.isnan(d), np.nan, np.where(np.isinf(d), free_cm, d * 100.0))
+        filled = np.where(np.isnan(cm), params.cp_dist_m * 100.0, cm)
+        best_cost, best = math.inf, sp_bin
+        for off in range(-n_guide, n_guide + 1):
+            b = (sp_bin + off) % N_BINS
+            if np.isnan(cm[b]):
+                continue
+            mean = (filled[(b - 1) % N_BINS] + filled[b] + filled[(b + 1) % N_BINS]) / 3.0
+            cost = params.cp_dist_m * 50.0 * abs(off) - mean - cm[b]
+            if cost < best_cost:
+                best_cost, best = cost, b
+        if best == sp_bin:
+            return direction
+        ang = _BIN_ANGLES_RAD[best]
+        return np.array([math.cos(ang), math.sin(ang)])
 
     def fused_fields(self, t_ns: int) -> dict:
         """Fields of the OBSTACLE_DISTANCE echo: NED-fixed bins (frame MAV_FRAME_LOCAL_NED,

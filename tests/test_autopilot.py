@@ -835,3 +835,48 @@ def test_mission_item_in_amsl_frame_uses_home_altitude():
     h.arm()
     h.run(15.0)
     assert np.linalg.norm(h.p() - [10, 0, -7]) < 0.3
+
+
+def segment_scan(h: Lockstep, segs: list, max_cm: int = 2000, fov_deg: float = 45.0) -> None:
+    """OBSTACLE_DISTANCE (1.25 deg bins, forward +-45 deg) of vertical wall segments ((N, E), (N, E))."""
+    p = h.p()[:2]
+    yaw = h.ap.vehicle.yaw_rad
+    d = []
+    for i in range(72):
+        ang = yaw + math.radians(-fov_deg + i * 1.25)
+        r = np.array([math.cos(ang), math.sin(ang)])
+        best = max_cm + 1
+        for a, b in segs:
+            a, b = np.array(a), np.array(b)
+            try:
+                t, u = np.linalg.solve(np.column_stack([r, a - b]), a - p)  # p + t r = a + u (b - a)
+            except np.linalg.LinAlgError:
+                continue
+            if t > 0 and 0 <= u <= 1 and t * 100 <= max_cm:
+                best = min(best, int(t * 100))
+        d.append(best)
+    h.send(h.gcs.obstacle_distance_encode(0, 0, d, 0, 20, max_cm, 1.25, -fov_deg, 12))
+
+
+@pytest.mark.parametrize("guide_deg,passes", [(30.0, True), (0.0, False)])
+def test_px4_collision_prevention_guides_through_a_gap(guide_deg, passes):
+    h = Lockstep(flavour="px4", cp_dist_m=0.5)
+    h.send(h.gcs.param_set_encode(1, 1, b"CP_GUIDE_ANG", guide_deg, 9))
+    # the track grazes the end of a wall; a 5 m gap opens just right of it
+    walls = [((10.0, -20.0), (10.0, -0.3)), ((10.0, 4.7), (10.0, 20.0))]
+
+    def tick(s: Lockstep) -> None:
+        if s.t_ns % (NS // 10) == 0:
+            segment_scan(s, walls)
+            s.velocity((1.5, 0.0, 0.0))
+
+    takeoff_px4(h)
+    h.on_tick = tick
+    h.run(1.5)
+    assert h.set_mode("OFFBOARD") == 0
+    h.run(15.0)
+    assert h.ap.px4_cp.guide_ang_deg == guide_deg
+    if passes:
+        assert h.p()[0] > 15.0 and h.p()[1] > 0.1  # turned into the gap (CP_GUIDE_ANG), through it
+    else:
+        assert 9.3 <= h.p()[0] <= 9.8  # stopped CP_DIST short of the wall's end
