@@ -154,6 +154,8 @@ def compare(a: Any, b: Any, *, rtol: float = 1e-6, atol: float = 1e-6,
         if x == y or (math.isfinite(x) and math.isfinite(y) and abs(x - y) <= atol + rtol * abs(x)):
             return []
         return [(path, a, b)]
+    if isinstance(a, bool) != isinstance(b, bool):  # True == 1 in Python, not in a log
+        return [(path, a, b)]
     return [] if a == b else [(path, a, b)]
 
 
