@@ -193,12 +193,15 @@ def sector_of(body_deg: float) -> int:
 
 
 class ArduProximity:
-    """AP_Proximity-like store of the nearest obstacle per 45 deg body sector."""
+    """AP_Proximity-like store of the nearest obstacle per 45 deg body sector, kept with the
+    body angle it was seen at (AC_Avoid pushes back along that angle, not the sector's)."""
 
     def __init__(self) -> None:
         self.d2_m = np.full(N_SECTORS, np.inf)
+        self.a2_deg = np.arange(N_SECTORS) * SECTOR_DEG
         self.t2_ns = np.full(N_SECTORS, _NEVER, dtype=np.int64)
         self.d3_m = np.full(N_SECTORS, np.inf)
+        self.a3_deg = np.arange(N_SECTORS) * SECTOR_DEG
         self.t3_ns = np.full(N_SECTORS, _NEVER, dtype=np.int64)
         self._group_boot_ms: int | None = None
         self.last_data_ns: int = _NEVER
@@ -209,19 +212,21 @@ class ArduProximity:
         min_cm, max_cm = int(msg.min_distance), int(msg.max_distance)
         covered: set[int] = set()
         nearest = np.full(N_SECTORS, np.inf)
+        angle = self.a2_deg.copy()
         for i, raw in enumerate(msg.distances):
             if i * inc >= 360.0:
                 break
-            s = sector_of(float(msg.angle_offset) + i * inc)
+            body_deg = float(msg.angle_offset) + i * inc
+            s = sector_of(body_deg)
             covered.add(s)
             raw = int(raw)
             if raw in (0, UINT16_MAX) or raw < min_cm or raw > max_cm:
                 continue
-            nearest[s] = min(nearest[s], raw / 100.0)
+            if raw / 100.0 < nearest[s]:
+                nearest[s], angle[s] = raw / 100.0, body_deg
         for s in covered:
             # a new reading of a sector replaces the old one, obstacle or not
-            self.d2_m[s] = nearest[s]
-            self.t2_ns[s] = t_ns
+            self.d2_m[s], self.a2_deg[s], self.t2_ns[s] = nearest[s], angle[s], t_ns
         self.last_data_ns = t_ns
         self.messages += 1
 
@@ -244,26 +249,33 @@ class ArduProximity:
         horiz = math.hypot(x, y)
         if horiz < 1e-6 or abs(z) > horiz:
             return  # more than 45 deg above or below: not in the horizontal boundary
-        s = sector_of(math.degrees(math.atan2(y, x)))
-        self.d3_m[s] = min(self.d3_m[s], horiz)
+        body_deg = math.degrees(math.atan2(y, x))
+        s = sector_of(body_deg)
+        if horiz < self.d3_m[s]:
+            self.d3_m[s], self.a3_deg[s] = horiz, body_deg
 
     def has_data(self) -> bool:
         return self.messages > 0
 
     def current(self, t_ns: int) -> np.ndarray:
         """Nearest distance per body sector now (inf = nothing known)."""
+        return self.current_with_angles(t_ns)[0]
+
+    def current_with_angles(self, t_ns: int) -> tuple[np.ndarray, np.ndarray]:
+        """(nearest distance, its body angle in degrees) per sector now."""
         d2 = np.where((t_ns - self.t2_ns) <= STALE_NS, self.d2_m, np.inf)
         d3 = np.where((t_ns - self.t3_ns) <= STALE_NS, self.d3_m, np.inf)
-        return np.minimum(d2, d3)
+        use3 = d3 < d2
+        return np.where(use3, d3, d2), np.where(use3, self.a3_deg, self.a2_deg)
 
     def limit_velocity(self, v_sp_ned: np.ndarray, yaw_rad: float, t_ns: int,
                        params: ArduAvoidParams) -> np.ndarray:
         v = np.array(v_sp_ned, dtype=np.float64)
-        d = self.current(t_ns)
+        d, ang_deg = self.current_with_angles(t_ns)
         v_xy = v[:2].copy()
         backup = np.zeros(2)
         for s in np.flatnonzero(np.isfinite(d)):
-            ang = yaw_rad + math.radians(s * SECTOR_DEG)
+            ang = yaw_rad + math.radians(float(ang_deg[s]))
             u = np.array([math.cos(ang), math.sin(ang)])
             room = float(d[s]) - params.margin_m
             toward = float(v_xy @ u)

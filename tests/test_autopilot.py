@@ -837,13 +837,15 @@ def test_mission_item_in_amsl_frame_uses_home_altitude():
     assert np.linalg.norm(h.p() - [10, 0, -7]) < 0.3
 
 
-def segment_scan(h: Lockstep, segs: list, max_cm: int = 2000, fov_deg: float = 45.0) -> None:
-    """OBSTACLE_DISTANCE (1.25 deg bins, forward +-45 deg) of vertical wall segments ((N, E), (N, E))."""
+def segment_scan(h: Lockstep, segs: list, max_cm: int = 2000, fov_deg: float = 45.0,
+                 inc_deg: float = 1.25) -> None:
+    """OBSTACLE_DISTANCE of vertical wall segments ((N, E), (N, E)): 72 bins of inc_deg from
+    -fov_deg (default: a forward camera, +-45 deg)."""
     p = h.p()[:2]
     yaw = h.ap.vehicle.yaw_rad
     d = []
     for i in range(72):
-        ang = yaw + math.radians(-fov_deg + i * 1.25)
+        ang = yaw + math.radians(-fov_deg + i * inc_deg)
         r = np.array([math.cos(ang), math.sin(ang)])
         best = max_cm + 1
         for a, b in segs:
@@ -855,7 +857,7 @@ def segment_scan(h: Lockstep, segs: list, max_cm: int = 2000, fov_deg: float = 4
             if t > 0 and 0 <= u <= 1 and t * 100 <= max_cm:
                 best = min(best, int(t * 100))
         d.append(best)
-    h.send(h.gcs.obstacle_distance_encode(0, 0, d, 0, 20, max_cm, 1.25, -fov_deg, 12))
+    h.send(h.gcs.obstacle_distance_encode(0, 0, d, 0, 20, max_cm, inc_deg, -fov_deg, 12))
 
 
 @pytest.mark.parametrize("guide_deg,passes", [(30.0, True), (0.0, False)])
@@ -880,3 +882,22 @@ def test_px4_collision_prevention_guides_through_a_gap(guide_deg, passes):
         assert h.p()[0] > 15.0 and h.p()[1] > 0.1  # turned into the gap (CP_GUIDE_ANG), through it
     else:
         assert 9.3 <= h.p()[0] <= 9.8  # stopped CP_DIST short of the wall's end
+
+
+def test_ardupilot_avoidance_slides_along_a_wall_when_commanded_diagonally():
+    h = Lockstep(flavour="ardupilot", cp_dist_m=2.0)
+
+    def tick(s: Lockstep) -> None:
+        if s.t_ns % (NS // 10) == 0:
+            segment_scan(s, [((12.0, -50.0), (12.0, 50.0))], fov_deg=180.0, inc_deg=5.0)  # a lidar
+            if not s.ap.vehicle.on_ground and s.ap.mode == "GUIDED":
+                s.velocity((1.5, 1.5, 0.0))
+
+    h.on_tick = tick
+    h.run(0.2)
+    takeoff_ap(h)
+    h.run(12.0)
+    e0 = h.p()[1]
+    h.run(3.0)
+    assert 9.6 <= h.p()[0] <= 10.4  # held AVOID_MARGIN off the wall
+    assert (h.p()[1] - e0) / 3.0 > 1.0  # and kept sliding east along it (AVOID_BEHAVE 0)
