@@ -267,8 +267,11 @@ class SgbmStereo:
         # Normal of the surface Z(u, v) behind a pinhole: dP/du x dP/dv up to scale, facing
         # the camera, is (f_x Z_u, f_y Z_v, -(Z + x f_x Z_u + y f_y Z_v)). Component arrays
         # throughout: numpy is several times slower on (N, 3) rows.
-        fzu = _F32(cam.fx) * gu.reshape(-1)[idx]
-        fzv = _F32(cam.fy) * gv.reshape(-1)[idx]
+        # a pixel with sky or a jump on both sides has no slope to measure: cap it at a
+        # surface seen at ~89 deg, so the normal stays finite
+        cap = _F32(100.0) * z
+        fzu = _F32(cam.fx) * np.clip(gu.reshape(-1)[idx], -cap, cap)
+        fzv = _F32(cam.fy) * np.clip(gv.reshape(-1)[idx], -cap, cap)
         nz = -(z + x * fzu + y * fzv)
         inv = _F32(1.0) / np.sqrt(fzu * fzu + fzv * fzv + nz * nz)
         n_cam = (fzu * inv, fzv * inv, nz * inv)

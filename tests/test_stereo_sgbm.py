@@ -1,0 +1,203 @@
+"""SGBM depth from a rendered stereo pair (sitl.stereo_sgbm)."""
+
+import json
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from companion.frames import R_from_euler
+from companion.frameset import iter_frames
+from companion.types import Pose, camera_preset
+from sitl.drones import DroneInstance
+from sitl.scene import Box, Cylinder, Ground, Sphere
+from sitl.stereo_sgbm import SgbmStereo
+
+CAM = camera_preset("zed-vga")
+FB = CAM.fx * CAM.baseline_m
+LEVEL = Pose(0, np.array([0.0, 0.0, -2.0]), np.eye(3))
+HALF = CAM.scaled(336, 188)  # walls and sky: half the pixels, the same behaviour
+FB_HALF = HALF.fx * HALF.baseline_m
+SMALL = CAM.scaled(224, 126)  # for tests of contracts rather than matching quality
+CLEAN = dict(noise_dn=0.0, vignetting=0.0, exposure_jitter=0.0)
+
+
+def _wall(z_m: float, textured: bool = True) -> Box:
+    """A wall filling the view, its front face `z_m` ahead of the LEVEL camera."""
+    return Box((z_m + 0.5, 0.0, -2.0), (1.0, 80.0, 80.0), textured=textured)
+
+
+@pytest.fixture(scope="module")
+def stereo() -> SgbmStereo:
+    return SgbmStereo(CAM)
+
+
+@pytest.fixture(scope="module")
+def half() -> SgbmStereo:
+    return SgbmStereo(HALF, num_disparities=32)
+
+
+@pytest.mark.parametrize("z_m", [1.0, 3.0, 6.0])
+def test_textured_wall_within_stereo_error(half, z_m):
+    depth, left = half.depth((_wall(z_m),), LEVEL, rng=np.random.default_rng(1))
+    assert np.all(left.depth_m == pytest.approx(z_m, rel=1e-4))
+    sigma_z = z_m * z_m * 0.5 / FB_HALF  # SGBM's sub-pixel error, 0.5 px at the upper end
+    good = np.abs(depth - z_m) <= sigma_z
+    assert good.mean() > 0.9
+
+
+def test_textureless_wall_is_mostly_holes(half):
+    plain, _ = half.depth((_wall(4.0, textured=False),), LEVEL, rng=np.random.default_rng(2))
+    textured, _ = half.depth((_wall(4.0),), LEVEL, rng=np.random.default_rng(2))
+    assert np.count_nonzero(plain) < 0.4 * plain.size
+    assert np.count_nonzero(textured) > 0.95 * textured.size
+
+
+def test_sky_gives_no_depth(half):
+    up = Pose(0, np.array([0.0, 0.0, -2.0]), R_from_euler(0.0, 0.6, 0.0))  # horizon low
+    depth, left = half.depth((Ground(0.0),), up, rng=np.random.default_rng(3))
+    sky = np.isinf(left.depth_m)
+    assert sky.mean() > 0.5
+    assert np.count_nonzero(depth[sky]) <= 0.005 * sky.sum()
+
+
+@pytest.mark.parametrize("z_m", [3.0, 5.0, 8.0])
+def test_drone_before_textured_background_has_its_depth(stereo, z_m):
+    rng = np.random.default_rng(4)
+    drone = DroneInstance("quad", np.array([z_m, 0.3, -2.1]), R_from_euler(0.1, 0.05, 0.7))
+    scene = (Ground(0.0), _wall(30.0))
+    depth, left = stereo.depth(scene, LEVEL, [drone], rng=rng)
+    mine = left.seg == 1
+    z_true = left.drones[0].center_cam_m[2]
+    assert mine.sum() > 50
+    tol = 0.3 + 2 * z_true * z_true * 0.5 / FB  # the drone's own depth extent + 2 sigma
+    assert np.mean(np.abs(depth[mine] - z_true) <= tol) > 0.6
+
+
+def test_pair_sees_one_solid_texture():
+    """A wall at an integer disparity shows the same intensities shifted by exactly it."""
+    stereo = SgbmStereo(HALF, num_disparities=32, **CLEAN)
+    d_px = 10
+    pair = stereo.render((_wall(FB_HALF / d_px),), LEVEL)
+    img_l, img_r = (im.astype(float) for im in stereo.images(pair, np.random.default_rng(5)))
+    assert img_l.shape == (HALF.height, HALF.width + stereo.pad)
+
+    def mismatch(shift: int) -> float:
+        return float(np.mean(np.abs(img_l[:, 50:-20] - img_r[:, 50 - shift:-20 - shift])))
+
+    assert mismatch(d_px) < 1.0
+    assert mismatch(d_px - 1) > 3 * mismatch(d_px) + 1.0
+    assert mismatch(d_px + 1) > 3 * mismatch(d_px) + 1.0
+
+
+def test_textureless_surface_is_flat_in_the_images():
+    stereo = SgbmStereo(HALF, num_disparities=32, **CLEAN)
+    pair = stereo.render((_wall(3.0, textured=False),), LEVEL)
+    img_l, _ = stereo.images(pair, np.random.default_rng(6))
+    assert img_l.std() < 1.0
+
+
+def test_left_band_covered_by_padding():
+    scene = (_wall(3.0),)
+    padded, _ = SgbmStereo(HALF, num_disparities=32).depth(scene, LEVEL, rng=np.random.default_rng(7))
+    bare, _ = SgbmStereo(HALF, num_disparities=32, pad_left=False).depth(scene, LEVEL,
+                                                                         rng=np.random.default_rng(7))
+    assert np.count_nonzero(bare[:, :30]) == 0  # no match for columns inside the search range
+    assert np.count_nonzero(padded[:, :30]) > 0.9 * padded[:, :30].size
+
+
+def test_deterministic_per_seed():
+    stereo = SgbmStereo(SMALL, num_disparities=32)
+    scene = (Ground(0.0), _wall(6.0), Sphere((4.0, 1.0, -2.0), 0.5))
+    a, fa = stereo.depth(scene, LEVEL, rng=np.random.default_rng(8))
+    b, fb = stereo.depth(scene, LEVEL, rng=np.random.default_rng(8))
+    c, _ = stereo.depth(scene, LEVEL, rng=np.random.default_rng(9))
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(fa.depth_m, fb.depth_m)
+    assert not np.array_equal(a, c)
+
+
+def test_depth_from_disparity_drops_invalid_and_out_of_range(stereo):
+    d = np.array([-1.0, 0.0, 0.5, FB / 10.0, FB / 0.1], np.float32)
+    z = stereo.depth_from_disparity(d)
+    np.testing.assert_allclose(z, [0.0, 0.0, 0.0, 10.0, 0.0], rtol=1e-6)
+    assert z.dtype == np.float32
+
+
+@pytest.mark.parametrize("kw", [dict(num_disparities=50), dict(num_disparities=0), dict(block_size=4),
+                                dict(mode="bm"), dict(p1=40.0, p2=20.0), dict(texel_m=0.0),
+                                dict(vignetting=1.0), dict(sky_texture=-0.1)])
+def test_bad_settings_raise(kw):
+    with pytest.raises(ValueError):
+        SgbmStereo(SMALL, **kw)
+
+
+def test_match_rejects_wrong_images():
+    stereo = SgbmStereo(SMALL, num_disparities=16)
+    good = np.zeros((SMALL.height, SMALL.width + 16), np.uint8)
+    with pytest.raises(ValueError):
+        stereo.match(good[:, :-1], good[:, :-1])
+    with pytest.raises(ValueError):
+        stereo.match(good.astype(np.float32), good)
+
+
+@settings(max_examples=8, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), height=st.floats(0.5, 30.0), roll=st.floats(-0.6, 0.6),
+       pitch=st.floats(-0.8, 0.8), yaw=st.floats(-3.2, 3.2), randomised=st.booleans())
+def test_output_contract(seed, height, roll, pitch, yaw, randomised):
+    rng = np.random.default_rng(seed)
+    stereo = (SgbmStereo.randomised(SMALL, rng) if randomised
+              else SgbmStereo(SMALL, num_disparities=32))
+    pose = Pose(0, np.array([0.0, 0.0, -height]), R_from_euler(roll, pitch, yaw))
+    scene = (Ground(0.0), Box((6.0, 2.0, -3.0), (2.0, 3.0, 6.0), 0.3, textured=bool(seed % 2)),
+             Cylinder((3.0, -1.0, 0.0), (0.0, 0.0, -1.0), 0.2, 5.0))
+    drone = DroneInstance("quad", np.array([4.0, 0.0, -height]), np.eye(3))
+    depth, left = stereo.depth(scene, pose, [drone], rng=rng)
+    assert depth.dtype == np.float32 and depth.shape == (SMALL.height, SMALL.width)
+    assert np.all(np.isfinite(depth))
+    valid = depth > 0
+    assert np.all(depth[valid] >= np.float32(SMALL.min_depth_m))
+    assert np.all(depth[valid] <= np.float32(SMALL.max_depth_m))
+    assert left.depth_m.shape == depth.shape and len(left.drones) == 1
+
+
+def test_dataset_make_with_sgbm_depth(tmp_path):
+    from sitl.dataset import make_frameset
+
+    out = make_frameset(tmp_path / "fs", frames=2, seed=3, camera=SMALL, progress=False,
+                        depth_source="sgbm")
+    frames = list(iter_frames(out))
+    assert len(frames) == 2
+    for f in frames:
+        assert f.depth_m.shape == (SMALL.height, SMALL.width)
+        assert np.all(np.isfinite(f.depth_m)) and np.count_nonzero(f.depth_m) > 0
+        meta = json.loads((out / "frames" / f"{f.name}.json").read_text())
+        assert meta["depth"] == "sgbm"
+    with pytest.raises(ValueError, match="depth source"):
+        make_frameset(tmp_path / "bad", frames=1, seed=3, camera=SMALL, progress=False,
+                      depth_source="lidar")
+
+
+def test_dataset_cli_depth_option(tmp_path, capsys):
+    from companion.dataset_cli import main
+
+    assert main(["make", str(tmp_path / "cli"), "--frames", "1", "--seed", "4", "--depth", "sgbm",
+                 "--no-progress"]) == 0
+    assert json.loads(capsys.readouterr().out)["frames"] == 1
+    meta = json.loads((tmp_path / "cli" / "frames" / "000000.json").read_text())
+    assert meta["depth"] == "sgbm"
+
+
+def test_isolated_pixels_shade_without_overflow():
+    """A wire thinner than a pixel against the sky leaves pixels with no neighbour on their
+    surface: their normal must stay finite."""
+    import warnings
+
+    stereo = SgbmStereo(SMALL, num_disparities=16)
+    pair = stereo.render((Cylinder((5.0, 0.0, 0.0), (0.0, 0.0, -1.0), 0.005, 5.0),), LEVEL)
+    assert np.isfinite(pair.depth_wide_m).any()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        img_l, img_r = stereo.images(pair, np.random.default_rng(10))
+    assert img_l.dtype == np.uint8 and img_r.shape == img_l.shape
