@@ -237,6 +237,15 @@ def _action(d: dict) -> object:
     raise ValueError(f"unknown action type {kind!r}")
 
 
+# Level 1 without PNG's row filters: on rendered stereo depth (zed-vga, bench/flightlog.py)
+# that took 4.9 ms CPU and 59 kB a frame against 13 ms and 109 kB for OpenCV's default
+# adaptive filtering at level 1 (the filters turn stereo noise and the large zero areas of
+# sky into more entropy, not less). OpenCV before 4.11 has no filter switch: default there.
+_PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1]
+if hasattr(cv2, "IMWRITE_PNG_FILTER"):
+    _PNG_PARAMS += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]
+
+
 def encode_depth_png(depth_m: np.ndarray) -> bytes:
     """Depth (metres, HxW) as a 16-bit PNG of millimetres; invalid or beyond 65.535 m -> 0."""
     d = np.asarray(depth_m, dtype=np.float64)
@@ -245,8 +254,7 @@ def encode_depth_png(depth_m: np.ndarray) -> bytes:
     with np.errstate(invalid="ignore"):
         mm = np.rint(np.where(np.isfinite(d) & (d > 0), d, 0.0) / DEPTH_UNIT_M)
     mm[(mm < 0) | (mm > 65535)] = 0
-    # level 1: most of the size gain for a fraction of the CPU of the default level 3
-    ok, buf = cv2.imencode(".png", mm.astype(np.uint16), [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    ok, buf = cv2.imencode(".png", mm.astype(np.uint16), _PNG_PARAMS)
     if not ok:
         raise ValueError("PNG encoding of the depth map failed")
     return buf.tobytes()
