@@ -244,6 +244,11 @@ class SimAutopilot:
         return custom_mode(self.flavour, self.mode)
 
     @property
+    def mission_current_seq(self) -> int | None:
+        """The mission item being flown (or next to fly); None before any mission mode."""
+        return None if self._executor is None else self._executor.seq
+
+    @property
     def time_boot_ms(self) -> int:
         return max(0, (self.t_ns - self.boot_t_ns) // 1_000_000)
 

@@ -297,21 +297,31 @@ def test_ardupilot_mission_skips_home_and_holds_at_last_waypoint_in_auto():
     assert h.ap.truth.mission_finished
 
 
-def test_hand_back_to_mission_resumes_current_item():
-    h = Lockstep(flavour="px4", cruise_speed_m_s=3.0)
-    h.upload([(22, 0, 0, 5.0), (16, *geo(30, 0), 5.0)])
-    h.set_mode("AUTO.MISSION")
-    h.arm()
-    h.run(8.0)
-    assert h.ap.mode == "AUTO.MISSION"
-    assert h.set_mode("AUTO.LOITER") == 0
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+def test_hand_back_to_mission_resumes_current_item(flavour):
+    h = Lockstep(flavour=flavour, cruise_speed_m_s=3.0)
+    wps = [(22, 0, 0, 5.0), (16, *geo(30, 0), 5.0), (16, *geo(30, 10), 5.0)]
+    h.upload(wps if flavour == "px4" else [(16, 0, 0, 0)] + wps)
+    mission, hold = ("AUTO.MISSION", "AUTO.LOITER") if flavour == "px4" else ("AUTO", "GUIDED")
+    if flavour == "px4":
+        h.set_mode(mission)
+        h.arm()
+        h.run(8.0)
+    else:
+        takeoff_ap(h)
+        assert h.set_mode(mission) == 0
+        h.run(4.0)
+    assert h.ap.mode == mission and 3.0 < h.p()[0] < 25.0
+    seq = h.ap.mission_current_seq
+    assert h.set_mode(hold) == 0
     h.run(3.0)
     n_hold = h.p()[0]
     h.run(2.0)
     assert abs(h.p()[0] - n_hold) < 0.3
-    assert h.set_mode("AUTO.MISSION") == 0
-    h.run(15.0)
-    assert np.linalg.norm(h.p() - [30, 0, -5]) < 0.5
+    assert h.set_mode(mission) == 0
+    assert h.ap.mission_current_seq == seq  # resumed at the item it left, not from the start
+    h.run(20.0)
+    assert np.linalg.norm(h.p() - [30, 10, -5]) < 0.5
 
 
 # ---------------------------------------------------------------- offboard / guided
