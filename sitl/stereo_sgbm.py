@@ -152,7 +152,8 @@ class SgbmStereo:
         self._vignette = (1.0 - self.vignetting * r2 / 2.0).astype(_F32)  # corner r2 = 2
         self._inv_ray_norm = (1.0 / np.sqrt(1.0 + self._xs[None, :] ** 2 + self._ys[:, None] ** 2)
                               ).astype(_F32)
-        self._mips = _mip_pyramid(_TILE_PX)
+        x, y = np.broadcast_arrays(self._xs[None, :], self._ys[:, None])
+        self._x_flat, self._y_flat = x.ravel().copy(), y.ravel().copy()
 
     @classmethod
     def randomised(cls, camera: CameraModel, rng: np.random.Generator) -> SgbmStereo:
@@ -205,10 +206,11 @@ class SgbmStereo:
         """The 8-bit left and right images of the widened camera (steps 2 and 3)."""
         look = self._appearance(pair.n_drones, rng)
         shift = R_ned_cam(self.camera, pair.pose) @ np.array([self.camera.baseline_m, 0.0, 0.0])
+        sky = self._sky(R_ned_cam(self.camera, pair.pose), look)
         rad_l = self._shade(pair.pose, np.zeros(3), pair.depth_wide_m, pair.seg_wide,
-                            pair.textureless_wide, look)
+                            pair.textureless_wide, look, sky)
         rad_r = self._shade(pair.pose, shift, pair.right.depth_m, pair.right.seg,
-                            pair.right.textureless, look)
+                            pair.right.textureless, look, sky)
         return self._sensor(rad_l, _F32(1.0), rng), self._sensor(rad_r, _F32(look.right_gain), rng)
 
     def match(self, img_l: np.ndarray, img_r: np.ndarray) -> np.ndarray:
@@ -242,27 +244,42 @@ class SgbmStereo:
             sky_horizon=float(rng.uniform(0.7, 0.95)), sky_zenith=float(rng.uniform(0.4, 0.75)),
             right_gain=float(1.0 + self.exposure_jitter * rng.standard_normal()))
 
+    def _sky(self, R_nc: np.ndarray, look: Appearance) -> np.ndarray:
+        """Sky radiance over the widened image: a gradient in elevation with clouds, both
+        functions of the ray direction only, hence one image for both views. The clouds are
+        textured at half resolution and upsampled (they need no finer detail to pin the sky
+        at disparity 0)."""
+        r = R_nc[2].astype(_F32)
+        up = -(r[0] * self._xs[None, :] + (r[1] * self._ys + r[2])[:, None]) * self._inv_ray_norm
+        sky = look.sky_horizon + (look.sky_zenith - look.sky_horizon) * np.clip(up, _F32(0.0), _F32(1.0))
+        if self.sky_texture > 0:
+            xs, ys = self._xs[::2], self._ys[::2]
+            x, y = np.broadcast_arrays(xs[None, :], ys[:, None])
+            d = _rotate(R_nc.astype(_F32), (x.ravel(), y.ravel(), np.ones(x.size, _F32)))
+            # a point on the unit cube around the camera; 300 texels per face half-width
+            scale = _F32(300.0) / np.maximum(np.maximum(np.abs(d[0]), np.abs(d[1])), np.abs(d[2]))
+            p = tuple(c * scale for c in d)
+            foot = np.full(x.size, _F32(600.0 / self.camera.fx))
+            tex = self._texture(p, d, foot, look.offsets_m, texel_m=1.0).reshape(x.shape)
+            tex = cv2.resize(tex, (sky.shape[1], sky.shape[0]), interpolation=cv2.INTER_LINEAR)
+            tex *= _F32(self.sky_texture)
+            tex += _F32(1.0)
+            sky *= tex
+        return sky.astype(_F32)
+
     def _shade(self, pose: Pose, shift_ned: np.ndarray, depth: np.ndarray, seg: np.ndarray,
-               plain: np.ndarray, look: Appearance) -> np.ndarray:
+               plain: np.ndarray, look: Appearance, sky: np.ndarray) -> np.ndarray:
         """Radiance in [0, ~1] (float32) of one view of the widened camera."""
         cam = self.camera
         R_nc = R_ned_cam(cam, pose)
         o_ned = np.asarray(pose.p_ned_m, float) + np.asarray(pose.R_ned_body, float) @ cam.t_body_cam_m
-        xs, ys = self._xs, self._ys
-        # sky: smooth in elevation, the same for both views (same orientation, far away)
-        r = R_nc[2].astype(_F32)
-        up = -(r[0] * xs[None, :] + (r[1] * ys + r[2])[:, None]) * self._inv_ray_norm
-        out = (look.sky_horizon + (look.sky_zenith - look.sky_horizon) * np.clip(up, 0.0, 1.0)).astype(_F32)
+        out = sky.copy()
         surface = np.isfinite(depth) & (depth > 0)
-        if self.sky_texture > 0 and not surface.all():
-            self._clouds(out, R_nc, ~surface, look.offsets_m)
         idx = np.flatnonzero(surface)
         if idx.size == 0:
             return out
-        w = depth.shape[1]
-        vv, uu = np.divmod(idx, w)
         z = depth.reshape(-1)[idx]
-        x, y = xs[uu], ys[vv]
+        x, y = self._x_flat[idx], self._y_flat[idx]
         gu, gv = _slopes(np.where(surface, depth, _F32(1e6)))
         # Normal of the surface Z(u, v) behind a pinhole: dP/du x dP/dv up to scale, facing
         # the camera, is (f_x Z_u, f_y Z_v, -(Z + x f_x Z_u + y f_y Z_v)). Component arrays
@@ -299,21 +316,6 @@ class SgbmStereo:
         out.reshape(-1)[idx] = albedo * (_F32(look.ambient) + _F32(1.0 - look.ambient) * lambert)
         return out
 
-    def _clouds(self, out: np.ndarray, R_nc: np.ndarray, sky: np.ndarray, offsets_m: np.ndarray) -> None:
-        """Modulate the sky pixels of `out` by a texture of their ray direction only."""
-        idx = np.flatnonzero(sky)
-        vv, uu = np.divmod(idx, sky.shape[1])
-        x, y = self._xs[uu], self._ys[vv]
-        d = _rotate(R_nc.astype(_F32), (x, y, np.ones_like(x)))
-        # a point on the unit cube around the camera; 300 texels per face half-width
-        scale = _F32(300.0) / np.maximum(np.maximum(np.abs(d[0]), np.abs(d[1])), np.abs(d[2]))
-        p = tuple(c * scale for c in d)
-        tex = self._texture(p, d, np.full(idx.size, _F32(300.0 / self.camera.fx)), offsets_m,
-                            texel_m=1.0)
-        tex *= _F32(self.sky_texture)
-        tex += _F32(1.0)
-        out.reshape(-1)[idx] *= tex
-
     def _texture(self, p: tuple[np.ndarray, ...], n: tuple[np.ndarray, ...], foot_m: np.ndarray,
                  offsets_m: np.ndarray, texel_m: float | None = None) -> np.ndarray:
         """Zero-mean solid texture at world points `p` with normals `n` (component arrays
@@ -338,26 +340,22 @@ class SgbmStereo:
 
     def _sample(self, u: np.ndarray, v: np.ndarray, foot_texel: np.ndarray) -> np.ndarray:
         """Trilinear mip-mapped lookup of the tile at texel coordinates (u, v), the level from
-        each pixel's footprint in texels (so a pixel averages what it covers)."""
+        each pixel's footprint in texels (so a pixel averages what it covers): two bilinear
+        lookups in the mip atlas, at the level below and above, blended."""
+        atlas, scale, ox, oy = _mip_atlas(_TILE_PX)
         u, v = _wrap(u), _wrap(v)
-        lod = np.clip(np.log2(np.maximum(foot_texel, _F32(1e-6))), 0.0, _MIP_LEVELS - 1.001)
-        lvl = lod.astype(np.int8)
+        lod = np.clip(np.log2(np.maximum(foot_texel, _F32(1e-6))), _F32(0.0), _F32(_MIP_LEVELS - 1.001))
+        lvl = lod.astype(np.intp)
         frac = lod - lvl
-        out = np.empty(len(u), _F32)
-        for level in range(_MIP_LEVELS):
-            sel = np.flatnonzero(lvl == level)
-            if sel.size == 0:
-                continue
-            us, vs = u[sel] * _F32(0.5 ** level), v[sel] * _F32(0.5 ** level)
-            a = _remap(self._mips[level], us, vs)
-            us *= _F32(0.5)
-            vs *= _F32(0.5)
-            b = _remap(self._mips[level + 1], us, vs)
-            b -= a
-            b *= frac[sel]
-            b += a
-            out[sel] = b
-        return out
+        k = np.take(scale, lvl)
+        a = _remap(atlas, u * k + np.take(ox, lvl), v * k + np.take(oy, lvl))
+        lvl += 1
+        k *= _F32(0.5)
+        b = _remap(atlas, u * k + np.take(ox, lvl), v * k + np.take(oy, lvl))
+        b -= a
+        b *= frac
+        b += a
+        return b
 
     def _sensor(self, radiance: np.ndarray, gain: np.float32, rng: np.random.Generator) -> np.ndarray:
         img = radiance * self._vignette * (gain * _F32(220.0))
@@ -377,8 +375,8 @@ def _rotate(R: np.ndarray, v: tuple[np.ndarray, ...]) -> tuple[np.ndarray, ...]:
 
 
 def _remap(tile: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Bilinear, wrapping lookup at texel coordinates in [0, tile size). The points are laid
-    out as rows of 1024, since cv2.remap takes maps of under 32767 rows."""
+    """Bilinear lookup at pixel coordinates of `tile`. The points are laid out as rows of
+    1024, since cv2.remap takes maps of under 32767 rows."""
     n = len(u)
     rows = -(-n // 1024)
     mu = np.zeros(rows * 1024, _F32)
@@ -386,7 +384,7 @@ def _remap(tile: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     mu[:n] = u
     mv[:n] = v
     out = cv2.remap(tile, mu.reshape(rows, 1024), mv.reshape(rows, 1024), cv2.INTER_LINEAR,
-                    borderMode=cv2.BORDER_WRAP)
+                    borderMode=cv2.BORDER_REPLICATE)
     return out.reshape(-1)[:n]
 
 
@@ -428,3 +426,26 @@ def _mip_pyramid(size: int, seed: int = 20180901) -> tuple[np.ndarray, ...]:
         tile.flags.writeable = False
         levels.append(tile)
     return tuple(levels)
+
+
+@lru_cache(maxsize=2)
+def _mip_atlas(size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """All mip levels in one image, so that one remap serves pixels of every level: level 0
+    on the left, the others stacked in a column to its right; each block repeats its first
+    row and column after its last (bilinear lookups wrap). Returns the atlas and per level
+    the coordinate scale (1 / 2^level) and the block's x and y offsets."""
+    mips = _mip_pyramid(size)
+    column = sum(t.shape[0] + 1 for t in mips[1:])
+    atlas = np.zeros((max(size + 1, column), size + 1 + size // 2 + 1), _F32)
+    ox, oy, y = [], [], 0
+    for level, tile in enumerate(mips):
+        n = tile.shape[0]
+        x0, y0 = (0, 0) if level == 0 else (size + 1, y)
+        atlas[y0:y0 + n + 1, x0:x0 + n + 1] = np.pad(tile, ((0, 1), (0, 1)), mode="wrap")
+        if level:
+            y += n + 1
+        ox.append(x0)
+        oy.append(y0)
+    atlas.flags.writeable = False
+    scale = np.array([0.5 ** k for k in range(len(mips))], _F32)
+    return atlas, scale, np.array(ox, _F32), np.array(oy, _F32)
