@@ -145,15 +145,13 @@ class Px4ObstacleMap:
         free_cm = self.max_range_m * 100.0 + 1.0
         cm = np.where(np.isnan(d), np.nan, np.where(np.isinf(d), free_cm, d * 100.0))
         filled = np.where(np.isnan(cm), params.cp_dist_m * 100.0, cm)
-        best_cost, best = math.inf, sp_bin
-        for off in range(-n_guide, n_guide + 1):
-            b = (sp_bin + off) % N_BINS
-            if np.isnan(cm[b]):
-                continue
-            mean = (filled[(b - 1) % N_BINS] + filled[b] + filled[(b + 1) % N_BINS]) / 3.0
-            cost = params.cp_dist_m * 50.0 * abs(off) - mean - cm[b]
-            if cost < best_cost:
-                best_cost, best = cost, b
+        offs = np.arange(-n_guide, n_guide + 1)
+        bins = (sp_bin + offs) % N_BINS
+        mean = (np.roll(filled, 1) + filled + np.roll(filled, -1))[bins] / 3.0
+        cost = params.cp_dist_m * 50.0 * np.abs(offs) - mean - cm[bins]
+        cost[np.isnan(cm[bins])] = np.inf  # never steer into a bin without data
+        k = int(np.argmin(cost))  # first minimum: ties go to the most negative offset, as PX4's loop
+        best = int(bins[k]) if np.isfinite(cost[k]) else sp_bin
         if best == sp_bin:
             return direction
         ang = _BIN_ANGLES_RAD[best]
