@@ -34,6 +34,13 @@ Per call:
 Assumptions: a pinhole pair without distortion or rolling shutter; opaque, matte surfaces;
 the true depth of the left view is the ground truth the labels come from. Deterministic for
 a given rng state (OpenCV's SGBM is deterministic).
+
+What the matcher does with these images (ZED VGA, measured by bench/stereo_sgbm.py): on
+textured ground 2-20 m away the disparity error is about 0.2 px RMS (0.23 px median over
+`randomised` settings), with pixel locking (sub-pixel estimates pulled towards whole
+pixels) as SGBM's Birchfield-Tomasi cost gives; a textureless wall keeps about 20% of its
+pixels, filled with wrong disparities propagated along the scanlines; a featureless sky
+(`sky_texture=0`) fills with streaks of arbitrary disparity.
 """
 
 from __future__ import annotations
@@ -93,8 +100,8 @@ class SgbmStereo:
 
     Matcher keywords follow `cv2.StereoSGBM_create` (P1/P2 as multiples of block_size^2,
     OpenCV's recommended 8 and 32 for one channel). `mode` is "3way" by default: the
-    fastest in bench/stereo_sgbm.py (MODE_SGBM is about twice as slow, HH4 slower still on
-    this CPU). Appearance keywords: `texture_contrast` (std of the albedo modulation),
+    fastest in bench/stereo_sgbm.py (74 ms CPU per ZED VGA pair against 97 for MODE_SGBM and
+    162 for MODE_HH4). Appearance keywords: `texture_contrast` (std of the albedo modulation),
     `texel_m` (world size of a fine texel), `noise_dn` (read noise, 8-bit levels),
     `vignetting` (relative fall-off at the image corner), `exposure_jitter` (std of the
     right/left gain ratio), `sky_texture` (std of the cloud modulation; 0 = a featureless
@@ -332,8 +339,10 @@ class SgbmStereo:
         t += np.where(along_n, off[0, 1], np.where(along_d, off[2, 1], off[1, 1]))
         k = _F32(1.0 / texel_m)
         fine = self._sample(s * k, t * k, foot_m * k)
+        # the coarse layer's texels are ~37 pixel footprints wide even at the far limit, so
+        # its finest level serves (no mip-mapping needed)
         k = _F32(1.0 / (texel_m * _COARSE_SCALE))
-        coarse = self._sample(s * k + _F32(0.5), t * k + _F32(0.5), foot_m * k)
+        coarse = _remap(_mip_atlas(_TILE_PX)[0], _wrap(s * k + _F32(0.5)), _wrap(t * k + _F32(0.5)))
         coarse *= _F32(0.6)
         coarse += fine
         return coarse
