@@ -452,7 +452,7 @@ class FlightLogWriter:
 
     def __init__(self, path_dir: str | Path, *, rotate_s: float = 60.0, chunk_bytes: int = 64 * 1024,
                  flush_s: float = 1.0, epoch_offset_ns: int = 0, session: dict | None = None,
-                 compression: str = "zstd", max_pending_frames: int = 8,
+                 compression: str = "zstd", max_pending_frames: int = 16,
                  drop_frames: bool = True) -> None:
         if rotate_s <= 0 or chunk_bytes <= 0 or flush_s <= 0 or max_pending_frames < 1:
             raise ValueError("rotate_s, chunk_bytes, flush_s and max_pending_frames must be > 0")
@@ -526,9 +526,11 @@ class FlightLogWriter:
         self._put("/tracks", t_ns, lambda: {"t_ns": int(t_ns), "tracks": [_track_json(t) for t in tracks]})
         self._put("/tracks/scene", t_ns, lambda: _scene(t_ns, tracks))
 
-    def write_vehicle(self, vehicle: VehicleState) -> int | None:
+    def write_vehicle(self, vehicle: VehicleState, *, t_ns: int | None = None) -> int | None:
         """Records a vehicle state once (the same object again is not rewritten); returns
-        its id, which decisions and output steps refer to. None when closed."""
+        its id, which decisions and output steps refer to. None when closed. `t_ns`: the
+        time of the step that refers to it; the message is logged at the earlier of that
+        and the state's own time, so a reader meets it before the step."""
         with self._lock:
             if self._closed:
                 return None
@@ -537,15 +539,16 @@ class FlightLogWriter:
             self._vehicle_id += 1
             self._last_vehicle = vehicle
             vid = self._vehicle_id
-        self._put("/vehicle", vehicle.t_ns, lambda: {"vehicle_id": vid, **_vehicle_json(vehicle)})
-        self._put("/tf", vehicle.t_ns, lambda: _transform(vehicle))
+        t_log = vehicle.t_ns if t_ns is None else min(int(t_ns), int(vehicle.t_ns))
+        self._put("/vehicle", t_log, lambda: {"vehicle_id": vid, **_vehicle_json(vehicle)})
+        self._put("/tf", t_log, lambda: _transform(vehicle))
         return vid
 
     def write_decision(self, t_ns: int, command: VelocityCommand, *, t_capture_ns: int | None = None,
                        vehicle: VehicleState | None = None) -> None:
         """What avoidance decided at `t_ns`, on the track set captured at `t_capture_ns`, for
         `vehicle` (recorded too)."""
-        vid = self.write_vehicle(vehicle) if vehicle is not None else None
+        vid = self.write_vehicle(vehicle, t_ns=t_ns) if vehicle is not None else None
         self._put("/decision", t_ns, lambda: {
             "t_ns": int(t_ns), "command": command_json(command),
             "t_capture_ns": None if t_capture_ns is None else int(t_capture_ns), "vehicle_id": vid})
@@ -555,7 +558,7 @@ class FlightLogWriter:
         """One output step: the vehicle state it saw, the command it acted on (referred to by
         the command's `t_ns`, the time it was decided) and the hand-over actions it took."""
         actions = tuple(actions)
-        vid = self.write_vehicle(vehicle)
+        vid = self.write_vehicle(vehicle, t_ns=t_ns)
         cmd_t = None if command is None else int(command.t_ns)
         if vid is not None:
             self._put("/act", t_ns, lambda: {"t_ns": int(t_ns), "vehicle_id": vid, "command_t_ns": cmd_t,

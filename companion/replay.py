@@ -192,6 +192,7 @@ class _Replayer:
         self.recorded_targets: OrderedDict[int, TargetsRecord] = OrderedDict()
         self.tracksets: OrderedDict[int, TrackSet] = OrderedDict()
         self.commands: OrderedDict[int, Any] = OrderedDict()  # decide t_ns -> replayed command
+        self.deferred_acts: dict[int, list[ActRecord]] = {}
         self.differences: list[Difference] = []
         self.n_diff = 0
         self.by_topic: dict[str, int] = {}
@@ -278,21 +279,31 @@ class _Replayer:
         decision = self.comp.decide(rec.t_ns, vehicle, trackset)
         self.counts["decisions"] += 1
         _bounded_put(self.commands, rec.t_ns, decision.command)
+        for act in self.deferred_acts.pop(rec.t_ns, []):
+            self._act(act)
         if self.diff:
             self._compare("/decision", rec.t_ns, command_json(rec.command), command_json(decision.command))
 
     def _act(self, rec: ActRecord) -> None:
+        velocity = self.comp.config.output == "velocity"  # else the step sends no commands
+        cmd = None
+        if velocity and rec.command_t_ns is not None:
+            cmd = self.commands.get(rec.command_t_ns)
+            if cmd is None and rec.command_t_ns > rec.t_ns:
+                # threads: the step read the clock, then a decision stamped later landed in
+                # its slot before it looked; act once that decision has been replayed
+                self.deferred_acts.setdefault(rec.command_t_ns, []).append(rec)
+                return
+            if cmd is None:
+                self.counts["missing_inputs"] += 1
+                log.warning("replay: output step at t=%d ns acted on the decision of t=%d ns, "
+                            "not in the log", rec.t_ns, rec.command_t_ns)
         vehicle = self._lookup_vehicle(rec.vehicle_id, "/act", rec.t_ns)
         if vehicle is None:
             return
         self.counts["output_steps"] += 1
-        if self.comp.config.output != "velocity":
+        if not velocity:
             return
-        cmd = None
-        if rec.command_t_ns is not None:
-            cmd = self.commands.get(rec.command_t_ns)
-            if cmd is None:
-                self.counts["missing_inputs"] += 1
         self.set_vehicle(vehicle)
         actions = self.comp.handover.step(rec.t_ns, vehicle, cmd)
         if self.comp.recorder is not None:
@@ -367,6 +378,10 @@ def replay(log_dir: str, *, detector: Detector | None = None, detector_name: str
     finally:
         if comp.recorder is not None:
             comp.recorder.close(timeout_s=600.0)
+    unmatched = sum(len(v) for v in r.deferred_acts.values())
+    if unmatched:  # their decision never came (a damaged log)
+        r.counts["missing_inputs"] += unmatched
+        log.warning("replay: %d output steps acted on decisions not in the log", unmatched)
     c = comp.counters
     used = type(detector).__name__ if detector is not None else \
         detector_name or reader.session.get("detector", "onnx")

@@ -13,7 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from avoidance.planner import Avoider
-from companion.app import Companion, CompanionConfig, TrackSet
+from companion.app import Companion, CompanionConfig, Perceived, TrackSet
 from companion.camera_sim import ScenarioClock, SimCameraSource
 from companion.detector_classical import ClassicalDetector, ClassicalDetectorConfig
 from companion.flightlog import FlightLogReader, FlightLogWriter, decode_depth_png, encode_depth_png
@@ -21,9 +21,10 @@ from companion.handover import Handover
 from companion.intent import MissionIntent
 from companion.localizer import Localizer
 from companion.mission_client import arm_and_takeoff, start_mission, upload_mission
-from companion.replay import compare, main, replay, session_info
+from companion.replay import build_replay_companion, compare, main, replay, session_info
 from companion.session import make_detector
 from companion.tracker import Tracker
+from companion.types import Detection, Target, VehicleState
 from sitl.lockstep import LockstepOptions, LockstepWorld
 from sitl.scenario import IntruderPath, Scenario, default_scene
 
@@ -209,3 +210,51 @@ json_values = st.recursive(
 @given(json_values)
 def test_compare_finds_nothing_between_a_value_and_itself(v):
     assert compare(v, v, rtol=0.0, atol=0.0) == []
+
+
+def _synthetic_session() -> dict:
+    from avoidance.planner import AvoidanceConfig
+
+    return session_info(detector="classical", model_path=None, output="velocity", camera_hz=15.0,
+                        avoidance=AvoidanceConfig(), mission_ned_m=[[40.0, 0.0, -4.0]],
+                        cruise_speed_m_s=2.0)
+
+
+def _airborne(t_ns: int) -> VehicleState:
+    return VehicleState(t_ns, np.array([2.0 * t_ns / NS, 0.0, -4.0]), np.array([2.0, 0.0, 0.0]), np.eye(3),
+                        armed=True, landed=False, mode="AUTO.MISSION", autopilot="px4")
+
+
+def test_an_output_step_stamped_before_its_decision_acts_on_it(tmp_path):
+    """Threads: the output step reads the clock, then a decision stamped later lands in its slot."""
+    session = _synthetic_session()
+    comp, _ = build_replay_companion(session)
+    with FlightLogWriter(tmp_path / "log", session=session) as w:
+        comp.recorder = w
+        for i in range(10):
+            t_decide = i * 50_000_000 + 10_000_000
+            v = _airborne(t_decide)
+            d = comp.decide(t_decide, v, None)
+            t_act = t_decide - 5_000_000
+            w.write_act(t_act, v, comp.handover.step(t_act, v, d.command), command=d.command)
+    result = replay(str(tmp_path / "log"), diff=True, rtol=0.0, atol=0.0)
+    assert result.n_differences == 0
+    assert result.summary["output_steps"] == 10 and result.summary["missing_inputs"] == 0
+    assert result.summary["setpoints"] > 0  # PX4: the vehicle's velocity streams while idle
+
+
+def test_a_tracker_update_whose_frame_was_dropped_gets_the_recorded_targets(tmp_path):
+    session = _synthetic_session()
+    comp, _ = build_replay_companion(session)
+    with FlightLogWriter(tmp_path / "log", session=session) as w:
+        comp.recorder = w
+        for i in range(8):  # a target closing in; the frames themselves never reached the log
+            t = i * 67_000_000
+            p_ned = np.array([20.0 - 0.3 * i, 0.5, -4.0])
+            target = Target(t, np.array([0.5, 0.0, 20.0 - 0.3 * i]), np.eye(3) * 0.05,
+                            Detection((10, 10, 20, 16), 0.9), p_ned, np.eye(3) * 0.05)
+            w.write_targets(t, i, [target])
+            comp.track(Perceived(t, (target,), 1))
+    result = replay(str(tmp_path / "log"), diff=True, rtol=0.0, atol=0.0)
+    assert result.n_differences == 0
+    assert result.summary["tracker_fed_recorded_targets"] == 8 and result.summary["confirmed_tracks"] == 1
