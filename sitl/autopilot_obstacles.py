@@ -142,12 +142,14 @@ class Px4ObstacleMap:
         if n_guide <= 0:
             return direction
         sp_bin = int(round(math.degrees(math.atan2(direction[1], direction[0])) / BIN_DEG)) % N_BINS
+        if np.isinf(d[sp_bin]) and np.isinf(d[sp_bin - 1]) and np.isinf(d[(sp_bin + 1) % N_BINS]):
+            return direction  # free ahead: no bin can cost less than the setpoint's own
         free_cm = self.max_range_m * 100.0 + 1.0
         cm = np.where(np.isnan(d), np.nan, np.where(np.isinf(d), free_cm, d * 100.0))
         filled = np.where(np.isnan(cm), params.cp_dist_m * 100.0, cm)
         offs = np.arange(-n_guide, n_guide + 1)
         bins = (sp_bin + offs) % N_BINS
-        mean = (np.roll(filled, 1) + filled + np.roll(filled, -1))[bins] / 3.0
+        mean = (filled[(bins - 1) % N_BINS] + filled[bins] + filled[(bins + 1) % N_BINS]) / 3.0
         cost = params.cp_dist_m * 50.0 * np.abs(offs) - mean - cm[bins]
         cost[np.isnan(cm[bins])] = np.inf  # never steer into a bin without data
         k = int(np.argmin(cost))  # first minimum: ties go to the most negative offset, as PX4's loop
