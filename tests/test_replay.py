@@ -258,3 +258,40 @@ def test_a_tracker_update_whose_frame_was_dropped_gets_the_recorded_targets(tmp_
     result = replay(str(tmp_path / "log"), diff=True, rtol=0.0, atol=0.0)
     assert result.n_differences == 0
     assert result.summary["tracker_fed_recorded_targets"] == 8 and result.summary["confirmed_tracks"] == 1
+
+
+def test_a_session_log_holds_what_replay_rebuilds_the_companion_from(tmp_path):
+    from avoidance.planner import AvoidanceConfig
+    from companion.session import SessionOptions, make_recorder
+
+    scenario = _close_head_on()
+    world = LockstepWorld(scenario, LockstepOptions())
+    opts = SessionOptions(output="obstacle-distance", detector="classical", seed=4,
+                          avoidance=AvoidanceConfig(safety_radius_m=3.0), log_dir=str(tmp_path / "log"))
+    recorder = make_recorder(world.link, scenario, opts)
+    assert world.link.wait_heartbeat(timeout_s=5.0)  # the tap sees the autopilot's bytes
+    recorder.write_tracks(world.t_ns, [])
+    recorder.close()
+    reader = FlightLogReader(tmp_path / "log")
+    assert reader.session["detector"] == "classical" and reader.session["seed"] == 4
+    comp, _ = build_replay_companion(reader.session)
+    assert comp.config.output == "obstacle-distance"
+    assert comp.avoider.config.safety_radius_m == 3.0
+    assert comp.intent.cruise_speed_m_s == scenario.cruise_speed_m_s
+    assert (tmp_path / "log" / "mavlink.tlog").stat().st_size > 0
+    assert make_recorder(world.link, scenario, SessionOptions()) is None
+
+
+@pytest.mark.slow
+def test_companion_sim_log_replays_with_the_same_commands(tmp_path, capsys):
+    """The threaded program end to end: record `companion sim`, replay it. Depth is logged
+    to the millimetre, so numbers may differ slightly; the hand-over's actions should not."""
+    from companion.sim_cli import main as sim_main
+
+    log_dir = tmp_path / "log"
+    assert sim_main(["--detector", "classical", "--log", str(log_dir), "--json", "--plot", ""]) == 0
+    live = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    result = replay(str(log_dir), diff=True, rtol=1e-3, atol=1e-3)
+    assert result.summary["missing_inputs"] == 0
+    assert result.summary["threat_decisions"] == live["threat_decisions"]
+    assert result.summary["setpoints"] == live["setpoints_sent"]
