@@ -792,8 +792,11 @@ class FlightLogReader:
             for path in self.files:
                 for rec in self._records(path, quiet=True):
                     if isinstance(rec, Metadata) and rec.name == "session":
-                        self._session = {k: json.loads(v) for k, v in rec.metadata.items()}
-                        return self._session
+                        try:
+                            self._session = {k: json.loads(v) for k, v in rec.metadata.items()}
+                            return self._session
+                        except ValueError as e:
+                            self._skip(f"{path.name}: unreadable session metadata: {e}")
                     if isinstance(rec, Message):
                         break
         return self._session
