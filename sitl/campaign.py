@@ -32,34 +32,62 @@ log = logging.getLogger("companion.campaign")
 MODES = ("none", "obstacle-distance", "velocity")
 
 
-def envelope_check(spec: EncounterSpec, *, detection_range_m: float, latency_s: float,
-                   safety_radius_m: float = 2.0, max_speed_m_s: float = 4.0) -> dict:
-    """Is every intruder of this encounter avoidable at all? (avoidance/envelope.py)."""
+# --- The physical envelope: what this sensor and vehicle can avoid at all -------------------------
+# Assumptions (each a measured or configured property of the system, not a tuning knob):
+# - detection range: a confirmed track exists once the intruder is within DETECTION_RANGE_M. Measured
+#   in closed loop (the runs' `first_confirmed` records: range at the capture time of the first
+#   confirmed track), not from the detector's best case; see ENVELOPE_NOTES in the report.
+# - field of view: the camera preset's (zed-vga: +-43.8 deg horizontally, +-28.2 deg vertically, looking
+#   along the host's heading, level), shrunk by FOV_MARGIN_DEG on every side: a drone cut by the image
+#   border is not boxed whole, and one whose centre is within its own angular half-size of the edge
+#   (1.4 deg at 12 m for a 0.6 m hexarotor) plus the detector's border ring is not detected.
+# - latency: LATENCY_S from capture until the vehicle's velocity responds: perception 0.12 s (the
+#   lockstep model of capture->decision), 3-of-5 confirmation at 10 Hz (0.2 s after the first hit),
+#   2 threat decisions at 20 Hz before a take-over (0.1 s), and the velocity loop's first-order lag
+#   (tau 0.35 s: under a first-order lag the displacement trails the commanded one by tau).
+# - acceleration: the avoider's limit (3 m/s^2, MAX_ACCEL_M_S2), lateral escape only, speed cap 4 m/s;
+#   intruders hold their course (after a turn, the leg that leads into the conflict is judged).
+# An encounter is inside the envelope when every intruder is seen, inside that field of view and
+# range, early enough that the lateral displacement reachable in (time to breach of the safety
+# radius - latency) covers what the safety radius needs (avoidance/envelope.py).
+CAMERA_HALF_FOV_DEG = (43.8, 28.2)  # zed-vga: atan(336 / 350.4), atan(188 / 350.4)
+FOV_MARGIN_DEG = 3.0
+DETECTION_RANGE_M = 15.0
+LATENCY_S = 0.8
+
+
+def envelope_check(spec: EncounterSpec, *, detection_range_m: float = DETECTION_RANGE_M,
+                   latency_s: float = LATENCY_S, safety_radius_m: float = 2.0,
+                   max_speed_m_s: float = 4.0, fov_margin_deg: float = FOV_MARGIN_DEG) -> dict:
+    """Is every intruder of this encounter avoidable at all? (assumptions above)."""
     from avoidance.envelope import detectable_in_time
+    from sitl.encounters import host_nominal_n
 
     scenario = make_scenario(spec)
-    p_host = np.array([0.0, 0.0, -scenario.takeoff_alt_m])
+    h_half = max(CAMERA_HALF_FOV_DEG[0] - fov_margin_deg, 0.0)
+    v_half = max(CAMERA_HALF_FOV_DEG[1] - fov_margin_deg, 0.0)
     v_host = np.array([spec.host_speed_m_s, 0.0, 0.0])
     checks = []
     for path in scenario.intruders:
         # judge from the part of the path that leads into the conflict (turning: after the turn)
         k = max(0, len(path.t_s) - 3)
         t_k = path.t_s[k]
-        p_i = path.position(t_k)
-        v_i = path.velocity(t_k + 1e-3)
-        from sitl.encounters import host_nominal_n
-
-        p_h = p_host + np.array([host_nominal_n(t_k, spec.host_speed_m_s), 0.0, 0.0])
-        chk = detectable_in_time(p_h, v_host, p_i, v_i, fov_deg_body=(-43.8, 43.8),
+        p_h = np.array([host_nominal_n(t_k, spec.host_speed_m_s), 0.0, -scenario.takeoff_alt_m])
+        chk = detectable_in_time(p_h, v_host, path.position(t_k), path.velocity(t_k + 1e-3),
+                                 fov_deg_body=(-h_half, h_half) if h_half > 0 else (-1e-9, 1e-9),
                                  detection_range_m=detection_range_m,
                                  safety_radius_m=safety_radius_m, latency_s=latency_s,
                                  max_accel_m_s2=MAX_ACCEL_M_S2, max_speed_m_s=max_speed_m_s,
-                                 yaw_rad=0.0, vfov_deg=56.4)
+                                 yaw_rad=0.0, vfov_deg=2.0 * v_half)
         checks.append(chk)
     inside = all(c.avoidable for c in checks)
+    reason = None
+    if not inside:
+        reason = "not seen" if any(c.conflict and not c.detected for c in checks) else "seen too late"
     closing = max((c.closing_speed_m_s for c in checks if np.isfinite(c.closing_speed_m_s)),
                   default=float("nan"))
-    return {"in_envelope": bool(inside), "closing_speed_m_s": round(float(closing), 2),
+    return {"in_envelope": bool(inside), "envelope_reason": reason,
+            "closing_speed_m_s": round(float(closing), 2),
             "margin_m": round(float(min(c.margin_m for c in checks)), 2) if checks else None}
 
 
@@ -80,14 +108,27 @@ def run_spec(job: dict) -> dict:
         log.exception("run %s failed", job)
         result = {"error": f"{type(e).__name__}: {e}", "collided": False,
                   "min_separation_m": float("nan")}
-    env = envelope_check(spec, detection_range_m=job.get("detection_range_m", 15.0),
-                         latency_s=job.get("latency_s", 0.4))
+    env = envelope_check(spec, detection_range_m=job.get("detection_range_m", DETECTION_RANGE_M),
+                         latency_s=job.get("latency_s", LATENCY_S))
     return {**job, **asdict(spec), **env, **result}
+
+
+def parse_modes(text: str) -> tuple[str, ...]:
+    """`all`, one mode, or a comma list (`none,velocity`: the baseline that mission delay is measured
+    against, without the obstacle-distance runs)."""
+    if text == "all":
+        return MODES
+    modes = tuple(m.strip() for m in text.split(",") if m.strip())
+    bad = [m for m in modes if m not in MODES]
+    if bad or not modes:
+        raise argparse.ArgumentTypeError(f"unknown mode(s) {bad or text!r}; "
+                                         f"choose from {', '.join(MODES)} or all")
+    return modes
 
 
 def make_jobs(args: argparse.Namespace) -> list[dict]:
     geoms = args.geometry or list(GEOMETRIES)
-    modes = MODES if args.mode == "all" else (args.mode,)
+    modes = parse_modes(args.mode)
     jobs = []
     for i in range(args.runs):
         g = geoms[i % len(geoms)]
@@ -221,14 +262,16 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--geometry", action="append", choices=GEOMETRIES,
                     help="restrict to these geometries (repeatable); default: all, round-robin")
-    ap.add_argument("--mode", default="all", choices=(*MODES, "all"))
+    ap.add_argument("--mode", default="all",
+                    help="none | obstacle-distance | velocity | all, or a comma list (e.g. none,velocity); "
+                         "mission delay needs the none runs")
     ap.add_argument("--flavour", default="px4", choices=("px4", "ardupilot"))
     ap.add_argument("--detector", default="onnx", choices=("onnx", "classical"))
     ap.add_argument("--camera-hz", type=float, default=10.0)
-    ap.add_argument("--detection-range", type=float, default=15.0,
+    ap.add_argument("--detection-range", type=float, default=DETECTION_RANGE_M,
                     help="detection range assumed by the envelope [m]")
-    ap.add_argument("--latency", type=float, default=0.4,
-                    help="capture-to-acting latency assumed by the envelope [s]")
+    ap.add_argument("--latency", type=float, default=LATENCY_S,
+                    help="capture-to-response latency assumed by the envelope [s]")
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--plots", default=None, help="folder for plots")
@@ -240,6 +283,11 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
 
 def main(argv: list[str]) -> int:
     args = parse_args(argv)
+    try:
+        parse_modes(args.mode)
+    except argparse.ArgumentTypeError as e:
+        print(f"companion campaign: {e}", file=sys.stderr)
+        return 2
     logging.basicConfig(level=logging.WARNING, format="%(name)s %(levelname)s %(message)s")
     if args.autopilot:
         from sitl.campaign_external import run_external

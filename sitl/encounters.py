@@ -25,6 +25,7 @@ from sitl.scenario import IntruderPath, Scenario, default_scene
 GEOMETRIES = ("head-on", "oblique", "crossing", "climbing", "descending", "turning", "two", "three")
 _SINGLE = ("head-on", "oblique", "crossing", "climbing", "descending", "turning")
 MAX_ACCEL_M_S2 = 3.0  # host acceleration assumed for the nominal path (the autopilot's limit)
+_HOVER_M_S = 0.05  # host speeds below this: the host hovers at its start point
 
 
 @dataclass(frozen=True)
@@ -39,7 +40,7 @@ class EncounterSpec:
 
 def host_nominal_n(t_s: float, speed_m_s: float, accel_m_s2: float = MAX_ACCEL_M_S2) -> float:
     """North position of the host on its nominal path (accelerates from rest, then cruises)."""
-    if speed_m_s <= 0 or t_s <= 0:
+    if speed_m_s <= _HOVER_M_S or t_s <= 0:
         return 0.0
     t_acc = speed_m_s / accel_m_s2
     if t_s <= t_acc:
@@ -116,8 +117,11 @@ def make_scenario(spec: EncounterSpec, *, intruder_models: tuple[str, ...] = ("q
     t_c_last = max(t_cs)
     # the mission goes on ~10 s past the last conflict, so a resumed mission can be timed
     length = host_nominal_n(t_c_last + 10.0, spec.host_speed_m_s)
-    mission = ((length, 0.0, -alt),) if spec.host_speed_m_s > 0.05 else ((0.0, 0.0, -alt),)
+    moving = spec.host_speed_m_s > _HOVER_M_S
+    mission = ((length, 0.0, -alt),) if moving else ((0.0, 0.0, -alt),)
+    # The mission flies at exactly the drawn speed: the intruders aim at the nominal path at that
+    # speed, so any other cruise speed would turn a collision course into a miss.
     return Scenario(
         name=f"{spec.geometry}-{spec.seed}", scene=default_scene(rng), takeoff_alt_m=alt,
-        mission_ned_m=mission, cruise_speed_m_s=max(spec.host_speed_m_s, 0.5),
+        mission_ned_m=mission, cruise_speed_m_s=spec.host_speed_m_s if moving else 0.5,
         intruders=tuple(intruders), duration_s=t_c_last + 6.0)

@@ -33,6 +33,7 @@ from sitl.scenario import Scenario
 
 log = logging.getLogger(__name__)
 NS = 1_000_000_000
+_MAV_CMD_SET_MESSAGE_INTERVAL = 511
 
 
 @dataclass(frozen=True)
@@ -51,6 +52,10 @@ class LockstepOptions:
     avoidance: AvoidanceConfig = field(default_factory=AvoidanceConfig)
     max_extra_s: float = 40.0  # after the scenario's duration, wait this long at most for the
     # mission to finish and the companion to hand control back
+    # Streams the companion turns off (SET_MESSAGE_INTERVAL -1), as an onboard link would: ATTITUDE
+    # repeats ATTITUDE_QUATERNION (same stamp, same attitude) and the autopilot's own OBSTACLE_DISTANCE
+    # is not read; parsing them cost ~5 % of a run's CPU time.
+    quiet_streams: tuple[int, ...] = (30, 330)
 
 
 class _Pipe:
@@ -119,6 +124,7 @@ def run_encounter(scenario: Scenario, *, seed: int, opts: LockstepOptions | None
     link = world.link
     if not link.wait_heartbeat(timeout_s=5.0):
         raise RuntimeError("lockstep: no heartbeat from the simulated autopilot")
+    _quiet(link, opts.quiet_streams, opts.flavour)
     upload_mission(link, list(scenario.mission_ned_m), speed_m_s=scenario.cruise_speed_m_s)
     arm_and_takeoff(link, scenario.takeoff_alt_m)
     start_mission(link)
@@ -137,6 +143,7 @@ def run_encounter(scenario: Scenario, *, seed: int, opts: LockstepOptions | None
     next_traj = 0
     took_over = False
     t_limit = None
+    first_seen: dict[int, dict] = {}  # intruder index -> geometry when a confirmed track first matched it
     while True:
         t = world.t_ns
         vehicle = link.vehicle
@@ -162,6 +169,7 @@ def run_encounter(scenario: Scenario, *, seed: int, opts: LockstepOptions | None
             trackset = TrackSet(p.t_capture_ns, tuple(tracks))
             comp.counters.max_confirmed_tracks = max(comp.counters.max_confirmed_tracks,
                                                      sum(tr.confirmed for tr in tracks))
+            _note_first_confirmed(first_seen, world.autopilot, tracks, p.t_capture_ns, clock)
         if vehicle is not None and t >= next_avoid:
             next_avoid += avoid_dt
             decision = comp.decide(t, vehicle, trackset)
@@ -190,12 +198,49 @@ def run_encounter(scenario: Scenario, *, seed: int, opts: LockstepOptions | None
         "final_mode": truth["mode"], "path_deviation_m": round(max_deviation, 2),
         "frames": comp.counters.frames, "detections": comp.counters.detections,
         "max_confirmed_tracks": comp.counters.max_confirmed_tracks,
+        "first_confirmed": [first_seen.get(k) for k in range(len(scenario.intruders))],
         "sim_s": round((world.t_ns - (clock.t0_ns or 0)) / NS, 2),
         "wall_s": round(time.perf_counter() - wall0, 2),
     }
     if record_trajectory:
         result["trajectory"] = {"host": traj_host, "intruders": traj_intr}
     return result
+
+
+def _quiet(link: MavlinkLink, msg_ids: tuple[int, ...], flavour: str) -> None:
+    """Turn off telemetry streams the companion does not need (ArduPilot sends none of the PX4-only
+    ones, and refuses to be asked)."""
+    for msg_id in msg_ids:
+        if flavour != "px4" and msg_id in (330, 331):
+            continue
+        result = link.command_long(_MAV_CMD_SET_MESSAGE_INTERVAL, (float(msg_id), -1.0), timeout_s=1.0)
+        if result != 0:  # MAV_RESULT_ACCEPTED
+            log.warning("could not turn off stream %d: MAV_RESULT %s", msg_id, result)
+
+
+def _note_first_confirmed(first_seen: dict[int, dict], autopilot: SimAutopilot, tracks, t_capture_ns: int,
+                          clock: ScenarioClock, match_m: float = 3.0) -> None:
+    """Record, per intruder, the truth geometry (range, bearing off the nose, elevation) at the capture
+    time of the first confirmed track within `match_m` of it: the detection range and field of view the
+    perception chain really achieves, which the envelope's assumptions are checked against."""
+    confirmed = [tr for tr in tracks if tr.confirmed]
+    if not confirmed or clock.t0_ns is None:
+        return
+    truth = autopilot.intruder_positions(t_capture_ns)
+    veh = autopilot.vehicle
+    for k, p_i in enumerate(truth):
+        if k in first_seen:
+            continue
+        if min(float(np.linalg.norm(tr.p_ned_m - p_i)) for tr in confirmed) > match_m:
+            continue
+        rel = p_i - veh.p_ned_m  # host now (acting time): within latency x speed of the capture pose
+        c, s = np.cos(veh.yaw_rad), np.sin(veh.yaw_rad)
+        fwd, right = rel[0] * c + rel[1] * s, -rel[0] * s + rel[1] * c
+        elevation = np.arctan2(-rel[2], np.hypot(fwd, right))
+        first_seen[k] = {"t_s": round((t_capture_ns - clock.t0_ns) / NS, 2),
+                         "range_m": round(float(np.linalg.norm(rel)), 2),
+                         "bearing_deg": round(float(np.degrees(np.arctan2(right, fwd))), 1),
+                         "elevation_deg": round(float(np.degrees(elevation)), 1)}
 
 
 def _deviation(p_ned_m: np.ndarray, scenario: Scenario) -> float:

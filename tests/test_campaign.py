@@ -1,0 +1,86 @@
+"""Campaign: jobs, the envelope check, aggregation, and a tiny end-to-end run (perception off)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import pytest
+
+from sitl import campaign
+from sitl.encounters import EncounterSpec
+
+
+def _record(mode: str, seed: int, sep: float, *, inside: bool = True, finished_t: float | None = 20.0,
+            geometry: str = "head-on") -> dict:
+    return {"mode": mode, "seed": seed, "geometry": geometry, "min_separation_m": sep,
+            "collided": sep < 1.0, "in_envelope": inside, "mission_finished": finished_t is not None,
+            "mission_finished_t_s": finished_t, "handed_back": True, "took_over": mode == "velocity",
+            "closing_speed_m_s": 2.0, "path_deviation_m": 1.0, "wall_s": 3.0}
+
+
+def test_parse_modes():
+    assert campaign.parse_modes("all") == campaign.MODES
+    assert campaign.parse_modes("none,velocity") == ("none", "velocity")
+    with pytest.raises(argparse.ArgumentTypeError):
+        campaign.parse_modes("velocity,warp")
+
+
+def test_unknown_mode_is_a_clear_error(capsys):
+    assert campaign.main(["--runs", "1", "--mode", "warp"]) == 2
+    assert "unknown mode" in capsys.readouterr().err
+
+
+def test_jobs_fly_every_encounter_in_every_mode():
+    args = campaign.parse_args(["--runs", "3", "--seed", "4", "--mode", "none,velocity"])
+    jobs = campaign.make_jobs(args)
+    assert len(jobs) == 6
+    assert {(j["seed"], j["mode"]) for j in jobs} == {(400_000 + i, m) for i in range(3)
+                                                      for m in ("none", "velocity")}
+
+
+def test_aggregate_counts_in_and_out_of_envelope_and_delay():
+    rs = [_record("none", 1, 0.2, finished_t=20.0), _record("none", 2, 0.3, finished_t=18.0),
+          _record("velocity", 1, 2.5, finished_t=23.0),
+          _record("velocity", 2, 0.5, inside=False, finished_t=19.0)]
+    s = campaign.aggregate(rs)
+    v = s["per_mode"]["velocity"]
+    assert s["mode"] == "velocity" and s["runs"] == 2
+    assert v["collisions"] == 1 and v["collisions_in_envelope"] == 0
+    assert v["runs_outside_envelope"] == 1 and v["near_misses_in_envelope"] == 0
+    assert v["mission_delay_s"]["median"] == pytest.approx(2.0)  # (3 + 1) / 2
+    assert s["per_mode"]["none"]["collisions_in_envelope"] == 2
+
+
+def test_slow_head_on_is_inside_and_fast_crossing_is_outside():
+    slow = campaign.envelope_check(EncounterSpec("head-on", 3, 1.0, (1.0,)))
+    assert slow["in_envelope"]
+    fast = campaign.envelope_check(EncounterSpec("crossing", 3, 0.3, (3.0,)))
+    assert not fast["in_envelope"]
+    assert fast["envelope_reason"]
+
+
+def test_envelope_needs_the_intruder_inside_the_image_not_on_its_edge():
+    """Seen only at the very edge of the field of view (where the detector cannot box it whole)
+    does not count as seen."""
+    spec = EncounterSpec("head-on", 3, 1.0, (1.0,))
+    full = campaign.envelope_check(spec, fov_margin_deg=0.0)
+    assert full["in_envelope"]
+    blind = campaign.envelope_check(spec, fov_margin_deg=44.0)
+    assert not blind["in_envelope"] and blind["envelope_reason"] == "not seen"
+
+
+def test_two_run_campaign_without_perception(tmp_path, capsys):
+    out = tmp_path / "runs.jsonl"
+    rc = campaign.main(["--runs", "2", "--seed", "1", "--mode", "none", "--json",
+                        "--results", str(out)])
+    assert rc == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    for key in ("runs", "collisions", "collisions_in_envelope", "near_misses_in_envelope",
+                "runs_outside_envelope", "min_separation_m", "per_geometry"):
+        assert key in summary
+    assert summary["runs"] == 2
+    records = [json.loads(line) for line in out.read_text().splitlines()]
+    assert len(records) == 2 and all(r["mission_finished"] for r in records)
+    # without avoidance the generated encounters are real threats
+    assert all(r["min_separation_m"] < 1.0 for r in records)
