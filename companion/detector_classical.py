@@ -49,6 +49,11 @@ class ClassicalDetectorConfig:
     background_pool: estimate the background this many times coarser than each scale
         (block maxima, then expanded): about 1 ms cheaper per frame at ZED VGA, at a
         measured cost of about 1 % of precision, so off (1) by default.
+    split_depth_ratio, split_min_px: components of at least split_min_px (reduced-resolution)
+        pixels spanning more than this depth ratio are cut down to their near layer (see
+        `_split_by_depth`), the split_max_components largest only; <= 1 turns it off.
+    max_candidates: per scale, at most this many components (the largest) are scored, so a
+        frame of noise costs a bounded time.
     group_gap_px: candidate components this close (reduced-resolution pixels) form a chain;
         a chain more elongated than `max_elongation` (the dashes of a wire a fraction of a
         pixel thick) is rejected as a whole.
@@ -78,6 +83,10 @@ class ClassicalDetectorConfig:
     max_vertical_elongation: float = 2.5
     range_limit_sigmas: float = 2.5
     group_gap_px: int = 2
+    split_depth_ratio: float = 2.0
+    split_min_px: int = 32
+    split_max_components: int = 8
+    max_candidates: int = 50
     background_pool: int = 1
     sky_fattening_px: int = 1
     ring_px: int = 2
@@ -214,6 +223,7 @@ class ClassicalDetector:
         thr = self._threshold_inv(cam)
         mask = (small > 0) & (contrast > thr) & (small > bg * (1.0 + c.min_relative_contrast))
         n, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+        labels, stats, n = self._split_by_depth(small, labels, stats, n)
         lab = labels.ravel()
         area = stats[:, cv2.CC_STAT_AREA].astype(np.float64)
         keep = area * s * s >= c.min_area_px
@@ -227,14 +237,62 @@ class ClassicalDetector:
         keep &= attached <= c.max_attached_fraction
         keep &= inv_mean * self._depth_limit_m(cam) >= 1.0
         keep &= ~self._in_long_chain(labels, keep, n)
+        idx = np.flatnonzero(keep)
+        if idx.size > c.max_candidates:
+            # Only a frame of noise has this many; judge its largest components and move on.
+            log.debug("classical detector: %d candidates at scale %d, keeping the %d largest",
+                      idx.size, s, c.max_candidates)
+            idx = idx[np.argsort(-area[idx], kind="stable")[: c.max_candidates]]
         blobs = []
-        for i in np.flatnonzero(keep):
+        for i in idx:
             x, y, w, h = (int(v) for v in stats[i, :4])
             comp = labels[y: y + h, x: x + w] == i
             inv_obj = float(np.median(small[y: y + h, x: x + w][comp]))
             blobs.append(self._make_blob(inv, inv_obj, bg[y: y + h, x: x + w][comp], comp,
                                          (x, y, w, h), s, thr, float(attached[i]), cam))
         return blobs
+
+    def _split_by_depth(self, small: np.ndarray, labels: np.ndarray, stats: np.ndarray, n: int
+                        ) -> tuple[np.ndarray, np.ndarray, int]:
+        """Split components that span very different depths (a drone seen against part of a
+        building that also stands out at this scale) into their near layer's components.
+
+        A component of at least `split_min_px` pixels whose 95th/5th percentile inverse
+        depths differ by more than `split_depth_ratio` keeps only the pixels no farther than
+        that ratio behind its near part (95th percentile), relabelled by connectivity; its
+        far remainder is dropped (a structure too large for this scale). Labels and stats
+        are updated in place where possible; new labels are appended.
+        """
+        c = self.config
+        if c.split_depth_ratio <= 1.0:
+            return labels, stats, n
+        extra = []
+        areas = stats[:, cv2.CC_STAT_AREA].copy()
+        areas[0] = 0
+        # The largest few only: a real frame has a handful of large components, and a frame
+        # of pure noise must not cost a percentile per speck.
+        order = np.argsort(-areas)[: c.split_max_components]
+        for i in order[areas[order] >= c.split_min_px]:
+            x, y, w, h = (int(v) for v in stats[i, :4])
+            win, sub = labels[y: y + h, x: x + w], labels[y: y + h, x: x + w] == i
+            vals = small[y: y + h, x: x + w]
+            lo, hi = np.percentile(vals[sub], [5.0, 95.0])
+            if hi <= lo * c.split_depth_ratio:
+                continue
+            near = sub & (vals >= hi / c.split_depth_ratio)
+            win[sub] = 0
+            stats[i, cv2.CC_STAT_AREA] = 0
+            m, sub_labels, sub_stats, _ = cv2.connectedComponentsWithStats(near.astype(np.uint8),
+                                                                           connectivity=8)
+            if m > 1:
+                win[near] = sub_labels[near] + (n + len(extra) - 1)
+                st = sub_stats[1:].copy()
+                st[:, 0] += x
+                st[:, 1] += y
+                extra.extend(st)
+        if not extra:
+            return labels, stats, n
+        return labels, np.vstack([stats, np.asarray(extra, stats.dtype)]), n + len(extra)
 
     def _in_long_chain(self, labels: np.ndarray, keep: np.ndarray, n: int) -> np.ndarray:
         """Per label: True for members of a chain of surviving components, each within
@@ -253,10 +311,23 @@ class ClassicalDetector:
         group_of = np.zeros(n, np.int64)
         group_of[labels[members]] = groups[members]
         sizes = np.bincount(group_of[keep], minlength=m)
-        for grp in np.flatnonzero(sizes >= 2):
-            ys, xs = np.nonzero(members & (groups == grp))
-            if _elongation(xs.astype(np.float64), ys.astype(np.float64))[0] > self.config.max_elongation:
-                out[keep & (group_of == grp)] = True
+        chains = sizes >= 2
+        if not chains[1:].any():
+            return out
+        # Elongation of every group's member pixels at once, from second moments.
+        ys, xs = np.nonzero(members)
+        gid = groups[ys, xs]
+        cnt = np.bincount(gid, minlength=m).astype(np.float64)
+        safe = np.maximum(cnt, 1.0)
+        mx, my = np.bincount(gid, xs, m) / safe, np.bincount(gid, ys, m) / safe
+        sxx = np.bincount(gid, xs * xs.astype(np.float64), m) / safe - mx * mx + 1.0 / 12.0
+        syy = np.bincount(gid, ys * ys.astype(np.float64), m) / safe - my * my + 1.0 / 12.0
+        sxy = np.bincount(gid, xs * ys.astype(np.float64), m) / safe - mx * my
+        half_tr, det = 0.5 * (sxx + syy), sxx * syy - sxy * sxy
+        disc = np.sqrt(np.maximum(half_tr * half_tr - det, 0.0))
+        ratio = np.sqrt((half_tr + disc) / np.maximum(half_tr - disc, 1e-9))
+        long_groups = chains & (ratio > self.config.max_elongation)
+        out[keep] = long_groups[group_of[keep]]
         return out
 
     def _make_blob(self, inv: np.ndarray, inv_obj: float, bg_comp: np.ndarray, comp: np.ndarray,

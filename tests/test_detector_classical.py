@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 
+import cv2
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -215,3 +216,18 @@ def test_coarse_background_still_finds_the_blob():
     det = ClassicalDetector(config=ClassicalDetectorConfig(background_pool=2))
     dets = det.detect(frame(noisy(depth, np.random.default_rng(11))))
     assert len(dets) == 1 and iou(dets[0].bbox, box) >= 0.5
+
+
+def test_a_component_spanning_two_depths_keeps_its_near_layer():
+    small = np.zeros((40, 60), np.float32)
+    small[5:30, 10:40] = 1.0 / 30.0   # a far structure (building) ...
+    small[12:20, 36:48] = 1.0 / 5.0   # ... touched by a near drone
+    mask = (small > 0).astype(np.uint8)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    assert n == 2
+    labels2, stats2, n2 = ClassicalDetector()._split_by_depth(small, labels.copy(), stats.copy(), n)
+    assert n2 == 3 and stats2[1, cv2.CC_STAT_AREA] == 0
+    assert np.array_equal(labels2 == 2, small == np.float32(1.0 / 5.0))
+    assert tuple(stats2[2, :4]) == (36, 12, 12, 8)
+    off = ClassicalDetector(config=ClassicalDetectorConfig(split_depth_ratio=1.0))
+    assert off._split_by_depth(small, labels.copy(), stats.copy(), n)[2] == 2
