@@ -46,13 +46,17 @@ def _frames(n: int) -> list:
     return out
 
 
-def _one_flight(frames: list, rng: np.random.Generator, d: Path) -> tuple[float, float]:
-    """Write the frames at 15 Hz with 20 Hz decisions/tracks, as the companion would; returns
-    (CPU seconds of this process while writing incl. the writer thread, wall seconds)."""
-    cpu0, wall0 = time.process_time(), time.perf_counter()
-    with FlightLogWriter(d, drop_frames=False) as w:
+def _one_flight(frames: list, rng: np.random.Generator, d: Path, enqueue_us: list) -> float:
+    """Write the frames with ~20 Hz of tracks, decisions and output steps, as the companion
+    would; returns the CPU seconds of this process (the writer thread included). The
+    caller-side cost of each write_frame (what a stage pays) goes to `enqueue_us`."""
+    cpu0 = time.process_time()
+    # room for every frame: the caller never waits, the writer thread catches up at close
+    with FlightLogWriter(d, max_pending_frames=len(frames) + 1) as w:
         for i, f in enumerate(frames):
+            t0 = time.perf_counter()
             w.write_frame(f)
+            enqueue_us.append((time.perf_counter() - t0) * 1e6)
             w.write_detections(f.t_ns, f.seq, [])
             w.write_targets(f.t_ns, f.seq, [])
             A = rng.normal(size=(6, 6))
@@ -64,7 +68,7 @@ def _one_flight(frames: list, rng: np.random.Generator, d: Path) -> tuple[float,
                 cmd = VelocityCommand(t, rng.normal(size=3), True, "avoid: right", 2.0, 3.0)
                 w.write_decision(t, cmd, t_capture_ns=f.t_ns, vehicle=v)
                 w.write_act(t, v, [], command=cmd)
-    return time.process_time() - cpu0, time.perf_counter() - wall0
+    return time.process_time() - cpu0
 
 
 def main() -> None:
@@ -74,18 +78,19 @@ def main() -> None:
     args = ap.parse_args()
     frames = _frames(args.frames)
     flight_s = len(frames) / 15.0
-    encode_ms, sizes = [], []
+    encode_ms, encode_cpu_ms, sizes = [], [], []
     for f in frames:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         png = encode_depth_png(f.depth_m)
         encode_ms.append((time.perf_counter() - t0) * 1e3)
+        encode_cpu_ms.append((time.process_time() - c0) * 1e3)
         sizes.append(len(png))
-    cpu_per_s, log_mb_per_s, read_ms = [], [], []
+    cpu_per_s, log_mb_per_s, read_ms, enqueue_us = [], [], [], []
     rng = np.random.default_rng(0)
     for _ in range(args.repeat):
         with tempfile.TemporaryDirectory() as tmp:
             d = Path(tmp) / "log"
-            cpu_s, _ = _one_flight(frames, rng, d)
+            cpu_s = _one_flight(frames, rng, d, enqueue_us)
             cpu_per_s.append(cpu_s / flight_s)
             log_mb_per_s.append(sum(p.stat().st_size for p in d.iterdir()) / 1e6 / flight_s)
             t0 = time.perf_counter()
@@ -94,7 +99,9 @@ def main() -> None:
     print(json.dumps({
         "camera": frames[0].camera.name, "frames": len(frames),
         "png_encode_ms_median": round(statistics.median(encode_ms), 2),
+        "png_encode_cpu_ms_median": round(statistics.median(encode_cpu_ms), 2),
         "png_kb_median": round(statistics.median(sizes) / 1e3, 1),
+        "write_frame_call_us_median": round(statistics.median(enqueue_us), 1),
         "writer_cpu_s_per_flight_s_median": round(statistics.median(cpu_per_s), 3),
         "log_mb_per_flight_s_median": round(statistics.median(log_mb_per_s), 2),
         "read_decode_ms_per_frame_median": round(statistics.median(read_ms), 2),
