@@ -27,7 +27,7 @@ from companion.intent import MissionIntent
 from companion.localizer import Localizer
 from companion.pipeline import LatencyStats, LatestSlot, RateLimiter, StageThread
 from companion.tracker import Tracker
-from companion.types import DepthFrame, Target, Track, VehicleState, VelocityCommand
+from companion.types import CameraModel, DepthFrame, Target, Track, VehicleState, VelocityCommand
 
 log = logging.getLogger(__name__)
 
@@ -90,8 +90,9 @@ class Companion:
                  intent: MissionIntent, config: CompanionConfig,
                  clock_ns: Callable[[], int] = time.monotonic_ns,
                  on_tick: Callable[[int, VehicleState | None], None] | None = None,
-                 recorder=None) -> None:
+                 recorder=None, camera: CameraModel | None = None) -> None:
         self.link = link
+        self.camera = camera  # sets which OBSTACLE_DISTANCE sectors count as seen
         self.capture = capture
         self.detector = detector
         self.localizer = localizer
@@ -267,11 +268,16 @@ class Companion:
                                      note.alt_min_m, note.horiz_min_m)
 
     def _fov_deg(self) -> tuple[float, float]:
-        cam = getattr(self, "camera", None)
+        """Body-frame yaw angles of the image's left and right edges (at the principal row),
+        through the camera mount; ±45° when the camera is not known."""
+        cam = self.camera
         if cam is None:
             return (-45.0, 45.0)
-        half = float(np.degrees(np.arctan2(cam.width / 2.0, cam.fx)))
-        return (-half, half)
+        yaws = []
+        for u in (0.0, float(cam.width)):
+            d_body = cam.R_body_cam @ np.array([(u - cam.cx) / cam.fx, 0.0, 1.0])
+            yaws.append(float(np.degrees(np.arctan2(d_body[1], d_body[0]))))
+        return (min(yaws), max(yaws))
 
     def _out_step(self) -> bool:
         if not self._out_rate.wait():

@@ -95,8 +95,7 @@ def build_companion(link, scenario: Scenario, opts: SessionOptions, clock: Scena
         intent=MissionIntent(list(scenario.mission_ned_m), cruise_speed_m_s=scenario.cruise_speed_m_s),
         config=CompanionConfig(output=opts.output, camera_hz=opts.camera_hz,
                                avoidance=opts.avoidance),
-        on_tick=on_tick, recorder=make_recorder(link, scenario, opts))
-    comp.camera = source.camera
+        on_tick=on_tick, recorder=make_recorder(link, scenario, opts), camera=source.camera)
     return comp
 
 

@@ -113,3 +113,17 @@ def test_frame_without_pose_is_localized_with_the_pose_at_capture_time():
     assert asked == [123_000_000]
     # camera looks along body x = north with identity attitude: 5 m ahead of N = 100
     assert any(abs(t.p_ned_m[0] - 105.0) < 0.6 for t in p.targets)
+
+
+def test_field_of_view_follows_the_camera_and_its_mount():
+    from companion.frames import R_from_euler
+
+    c = _companion(FakeLink())
+    assert c._fov_deg() == (-45.0, 45.0)  # camera unknown
+    c.camera = CAM
+    left, right = c._fov_deg()
+    assert abs(left + 43.8) < 0.1 and abs(right - 43.8) < 0.1  # ZED VGA: atan(336 / 350.4)
+    yawed = CAM.with_mount(R_from_euler(0, 0, np.deg2rad(90)) @ CAM.R_body_cam, np.zeros(3))
+    c.camera = yawed  # looking right
+    left, right = c._fov_deg()
+    assert abs(left - 46.2) < 0.1 and abs(right - 133.8) < 0.1
