@@ -35,8 +35,10 @@ MODES = ("none", "obstacle-distance", "velocity")
 # --- The physical envelope: what this sensor and vehicle can avoid at all -------------------------
 # Assumptions (each a measured or configured property of the system, not a tuning knob):
 # - detection range: a confirmed track exists once the intruder is within DETECTION_RANGE_M. Measured
-#   in closed loop (the runs' `first_confirmed` records: range at the capture time of the first
-#   confirmed track), not from the detector's best case; see ENVELOPE_NOTES in the report.
+#   in closed loop with the classical detector (the runs' `first_confirmed` records: range at the
+#   capture time of the first confirmed track): intruders that came into view beyond 20 m were
+#   confirmed at 20.5-26.6 m (median 23 m, development seed 3), so 20 m is below every one of them;
+#   the camera's usable depth (25 m) caps it anyway.
 # - field of view: the camera preset's (zed-vga: +-43.8 deg horizontally, +-28.2 deg vertically, looking
 #   along the host's heading, level), shrunk by FOV_MARGIN_DEG on every side: a drone cut by the image
 #   border is not boxed whole, and one whose centre is within its own angular half-size of the edge
@@ -52,7 +54,7 @@ MODES = ("none", "obstacle-distance", "velocity")
 # radius - latency) covers what the safety radius needs (avoidance/envelope.py).
 CAMERA_HALF_FOV_DEG = (43.8, 28.2)  # zed-vga: atan(336 / 350.4), atan(188 / 350.4)
 FOV_MARGIN_DEG = 3.0
-DETECTION_RANGE_M = 15.0
+DETECTION_RANGE_M = 20.0
 LATENCY_S = 0.8
 
 
