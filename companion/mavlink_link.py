@@ -28,7 +28,7 @@ import socket
 import threading
 import time
 from collections import Counter, deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -41,6 +41,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # noqa: E402
 from companion import autopilot_modes  # noqa: E402
 from companion.frames import R_from_quat  # noqa: E402
 from companion.pose_history import PoseHistory  # noqa: E402
+from companion.stream_requests import StreamRequester  # noqa: E402
 from companion.types import Pose, VehicleState  # noqa: E402
 
 if mavlink2.WIRE_PROTOCOL_VERSION != "2.0":  # pragma: no cover - guards a broken install
@@ -63,6 +64,9 @@ STATUSTEXT_CHUNK = 50
 _NOT_A_VEHICLE = frozenset({6, 18, 26, 27, 30, 31, 32, 33, 34, 36, 37, 38, 39, 40, 41, 42, 44, 48})
 _UNIX_TIME_US = 10**15  # time_usec above this (~31 years of uptime) is Unix time, not boot time
 _SIGNING_EPOCH_S = 1420070400  # 2015-01-01 00:00:00 UTC
+# a HEARTBEAT gap this long (2.5 missed at 1 Hz) may be an autopilot restart or a dropped
+# TCP link: ask for the telemetry streams again (idempotent, a few commands)
+_REREQUEST_GAP_NS = 2_500_000_000
 
 
 # ---------------------------------------------------------------------------------------
@@ -433,7 +437,9 @@ class MavlinkLink:
                  pump: Callable[[float], None] | None = None, url: str = "",
                  connect_timeout_s: float = 10.0, signing_key: bytes | str | None = None,
                  signing_link_id: int = 0, allow_unsigned: bool = False,
-                 wall_time_s: Callable[[], float] = time.time) -> None:
+                 wall_time_s: Callable[[], float] = time.time,
+                 streams_hz: Mapping[str, float] | None = None,
+                 request_streams: bool = True) -> None:
         if isinstance(transport, str):
             url, transport = transport, open_transport(transport, connect_timeout_s=connect_timeout_s)
         self.transport = transport
@@ -482,6 +488,14 @@ class MavlinkLink:
         self._statustext_id = 0
         self._was_connected = False
         self.link_losses = 0
+        # telemetry rates asked for on the first autopilot HEARTBEAT, after a reboot or a
+        # reconnect (`companion.stream_requests`); `streams_hz` replaces the default table
+        self.streams = StreamRequester(self.send_command_long, self._send_data_stream,
+                                       streams_hz=streams_hz)
+        self._request_streams = bool(request_streams)
+        self._streams_due = False
+        self._home_due = False
+        self._streams_reboots = 0
 
     def _setup_signing(self, key: bytes | str, link_id: int, allow_unsigned: bool,
                        wall_time_s: Callable[[], float]) -> None:
@@ -670,6 +684,7 @@ class MavlinkLink:
                          autopilot_modes.autopilot_name(msg.autopilot))
             self.target_system, self.target_component = src
             self._autopilot = autopilot_modes.autopilot_name(msg.autopilot)
+            self._streams_due = True  # a new (or regained) autopilot: ask for telemetry
 
     # ---- message handlers (caller holds the lock) --------------------------------------
     def _stamp_ms(self, time_boot_ms: int, rx_ns: int) -> int:
@@ -681,10 +696,15 @@ class MavlinkLink:
         return self.clock_map.update(int(time_usec) * 1000, rx_ns)
 
     def _on_heartbeat(self, msg: Any, rx_ns: int) -> None:
+        if self._last_ap_hb_ns is not None and rx_ns - self._last_ap_hb_ns >= _REREQUEST_GAP_NS:
+            self._streams_due = True
         self._last_ap_hb_ns = rx_ns
         self._was_connected = True
         t = self._tel
-        t.armed = bool(msg.base_mode & autopilot_modes.MAV_MODE_FLAG_SAFETY_ARMED)
+        armed = bool(msg.base_mode & autopilot_modes.MAV_MODE_FLAG_SAFETY_ARMED)
+        if armed and not t.armed:
+            self._home_due = True  # both autopilots set home on arming
+        t.armed = armed
         t.system_status = int(msg.system_status)
         if msg.base_mode & autopilot_modes.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             t.custom_mode = int(msg.custom_mode)
@@ -762,6 +782,8 @@ class MavlinkLink:
         self._ack_serial += 1
         self._acks[int(msg.command)] = CommandAck(int(msg.command), int(msg.result), rx_ns,
                                                   self._ack_serial)
+        if self._request_streams:
+            self.streams.on_ack(int(msg.command), int(msg.result), rx_ns)
 
     def _on_statustext(self, msg: Any, rx_ns: int) -> None:
         text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode("utf-8", "replace")
@@ -803,7 +825,12 @@ class MavlinkLink:
     def _landed(self) -> bool:
         ls = self._tel.landed_state
         if ls is None or ls == mavlink2.MAV_LANDED_STATE_UNDEFINED:
-            return not self._tel.armed
+            if not self._tel.armed:
+                return True
+            # no EXTENDED_SYS_STATE: ArduCopter's HEARTBEAT says MAV_STATE_STANDBY while
+            # land_complete (armed on the ground too), ACTIVE when flying; PX4 says
+            # STANDBY only disarmed, so this only ever adds information
+            return self._autopilot == "ardupilot" and self._tel.system_status == mavlink2.MAV_STATE_STANDBY
         return ls == mavlink2.MAV_LANDED_STATE_ON_GROUND
 
     @property
@@ -847,7 +874,10 @@ class MavlinkLink:
                     "ignored": self.ignored,
                     "bytes_sent": self.bytes_sent, "bytes_received": self.bytes_received,
                     "clock_offset_ns": self.clock_map.offset_ns,
-                    "autopilot_reboots": self.clock_map.reboots}
+                    "autopilot_reboots": self.clock_map.reboots,
+                    "streams_accepted": dict(self.streams.accepted),
+                    "streams_refused": dict(self.streams.refused),
+                    "data_streams": dict(self.streams.data_streams)}
 
     stats = summary
 
@@ -861,9 +891,30 @@ class MavlinkLink:
                 self.link_losses += 1
                 log.warning("autopilot heartbeat lost (%.1f s without one)", self._lost_ns * 1e-9)
             self._was_connected = up
+            if self._request_streams and self.target_system is not None:
+                self._tick_streams(now)
         if self._last_hb_sent_ns is None or now - self._last_hb_sent_ns >= self._hb_period_ns:
             self._last_hb_sent_ns = now
             self.send_heartbeat()
+
+    def _tick_streams(self, now: int) -> None:
+        """Start, continue or restart the telemetry requests (caller holds the lock)."""
+        if self.clock_map.reboots != self._streams_reboots:
+            self._streams_reboots = self.clock_map.reboots
+            self._streams_due = True  # a rebooted autopilot forgot our rates
+        if self._streams_due:
+            self._streams_due = self._home_due = False
+            self.streams.start(now, self._autopilot)
+        elif self._home_due:
+            self._home_due = False
+            self.streams.request_once(now, "HOME_POSITION")
+        else:
+            self.streams.tick(now)
+
+    def _send_data_stream(self, stream_id: int, rate_hz: int) -> None:
+        """Legacy REQUEST_DATA_STREAM (ArduPilot's SRx_* rates; no acknowledgement)."""
+        ts, tc = self._targets()
+        self._send(self._mav.request_data_stream_encode(ts, tc, int(stream_id), int(rate_hz), 1))
 
     def poll(self, timeout_s: float = 0.0) -> int:
         """Read whatever the transport has (waiting up to `timeout_s` for the first bytes),

@@ -195,6 +195,20 @@ def test_landed_state_home_mission_current_statustext():
     assert link.statustexts[-1][1:] == (4, "PreArm: hello")
 
 
+@pytest.mark.parametrize("autopilot,status,landed", [
+    (ARDU, mavlink2.MAV_STATE_STANDBY, True),  # ArduCopter: armed, land_complete
+    (ARDU, mavlink2.MAV_STATE_ACTIVE, False),  # ArduCopter: flying
+    (PX4, mavlink2.MAV_STATE_STANDBY, False),  # PX4 says STANDBY only disarmed: no inference
+    (PX4, mavlink2.MAV_STATE_ACTIVE, False),
+])
+def test_landed_without_extended_sys_state_from_heartbeat_status(autopilot, status, landed):
+    link, peer, _ = lockstep()
+    link.feed(peer.pack(peer.mav.heartbeat_encode(2, autopilot, ARMED_CUSTOM, 0, status)))
+    assert link.armed and link.landed is landed
+    link.feed(peer.pack(peer.mav.heartbeat_encode(2, autopilot, 1, 0, mavlink2.MAV_STATE_STANDBY)))
+    assert link.landed  # disarmed is always on the ground
+
+
 def test_bad_numbers_in_a_message_are_skipped_not_raised():
     link, peer, _ = lockstep()
     feed_state(link, peer)
@@ -396,7 +410,8 @@ def test_raw_tap_sees_both_directions():
     link.feed(hb)
     link.tick()
     assert seen[0] == ("rx", clock.t_ns, hb)
-    assert seen[1][0] == "tx" and seen[1][2] == peer.raw[-1]
+    # everything sent (heartbeat, first telemetry request) was tapped, in order
+    assert [b for d, _, b in seen[1:]] == peer.raw and all(d == "tx" for d, _, _ in seen[1:])
 
 
 def test_signed_link_signs_and_rejects_unsigned_or_replayed():
