@@ -64,6 +64,10 @@ STATUSTEXT_CHUNK = 50
 _NOT_A_VEHICLE = frozenset({6, 18, 26, 27, 30, 31, 32, 33, 34, 36, 37, 38, 39, 40, 41, 42, 44, 48})
 _UNIX_TIME_US = 10**15  # time_usec above this (~31 years of uptime) is Unix time, not boot time
 _SIGNING_EPOCH_S = 1420070400  # 2015-01-01 00:00:00 UTC
+# MAV_SEVERITY (0 EMERGENCY .. 7 DEBUG) -> logging level; PreArm failures come as CRITICAL
+# (ArduPilot) or CRITICAL / WARNING (PX4), so they show at the default level
+_STATUSTEXT_LOG_LEVEL = {0: logging.CRITICAL, 1: logging.CRITICAL, 2: logging.ERROR, 3: logging.ERROR,
+                         4: logging.WARNING, 5: logging.INFO, 6: logging.INFO, 7: logging.DEBUG}
 # a HEARTBEAT gap this long (2.5 missed at 1 Hz) may be an autopilot restart or a dropped
 # TCP link: ask for the telemetry streams again (idempotent, a few commands)
 _REREQUEST_GAP_NS = 2_500_000_000
@@ -779,6 +783,11 @@ class MavlinkLink:
         self.mission_current_seq = int(msg.seq)
 
     def _on_command_ack(self, msg: Any, rx_ns: int) -> None:
+        # PX4 publishes command acks to every MAVLink instance: one addressed to a ground
+        # station (or another component) answers its command, not ours (0 = unaddressed)
+        ts, tc = int(getattr(msg, "target_system", 0)), int(getattr(msg, "target_component", 0))
+        if ts not in (0, self.system_id) or tc not in (0, self.component_id):
+            return
         self._ack_serial += 1
         self._acks[int(msg.command)] = CommandAck(int(msg.command), int(msg.result), rx_ns,
                                                   self._ack_serial)
@@ -789,7 +798,8 @@ class MavlinkLink:
         text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode("utf-8", "replace")
         text = text.rstrip("\x00")
         self.statustexts.append((rx_ns, int(msg.severity), text))
-        log.info("autopilot says [%d]: %s", msg.severity, text)
+        log.log(_STATUSTEXT_LOG_LEVEL.get(int(msg.severity), logging.INFO),
+                "autopilot says [%d]: %s", msg.severity, text)
 
     # ---- state -------------------------------------------------------------------------
     @property

@@ -156,19 +156,27 @@ def upload_mission(link: MavlinkLink, waypoints_ned_m: Sequence[Sequence[float]]
 
 
 # ---- arming, take-off, mission start ----------------------------------------------------
-def arm_and_takeoff(link: MavlinkLink, alt_m: float, *, arm_timeout_s: float = 30.0,
+def arm_and_takeoff(link: MavlinkLink, alt_m: float, *, arm_timeout_s: float = 60.0,
                     climb_timeout_s: float = 60.0, tolerance_m: float | None = None) -> None:
     """Arm and climb to `alt_m` above home.
 
-    PX4: arm (in its current armable mode, e.g. AUTO.LOITER), then MAV_CMD_NAV_TAKEOFF,
-    which switches it to AUTO.TAKEOFF. ArduPilot: GUIDED, arm, NAV_TAKEOFF. Both: wait until
-    the altitude is within `tolerance_m` (default max(0.3 m, 5 %)) of the target.
+    PX4: arm in AUTO.LOITER (Hold; asked for first when the vehicle sits in a manual mode,
+    which needs RC to arm), then MAV_CMD_NAV_TAKEOFF, which switches it to AUTO.TAKEOFF.
+    ArduPilot: GUIDED, arm, NAV_TAKEOFF. Arming is retried while pre-arm checks fail (a
+    freshly started SITL needs tens of seconds for GPS lock and the EKF) for up to
+    `arm_timeout_s`; the error then quotes the autopilot's last PreArm / Arm text. Both:
+    wait until the altitude is within `tolerance_m` (default max(0.3 m, 5 %)) of the target.
     """
     if not (math.isfinite(alt_m) and alt_m > 0):
         raise ValueError(f"take-off altitude must be > 0 m, got {alt_m!r}")
     ap = _require_autopilot(link)
     if ap == "ardupilot":
         set_mode_and_wait(link, "GUIDED")
+    elif not link.mode.startswith("AUTO.") and not link.armed:
+        try:
+            set_mode_and_wait(link, "AUTO.LOITER")
+        except MissionError as e:  # e.g. no position yet: arming below retries and says why
+            log.warning("could not switch to AUTO.LOITER before arming: %s", e)
     _arm(link, arm_timeout_s)
     if ap == "px4":
         wait_home(link)  # NAV_TAKEOFF takes an AMSL altitude on PX4
@@ -216,17 +224,28 @@ def set_mode_and_wait(link: MavlinkLink, name: str, *, timeout_s: float = 5.0) -
         raise MissionError(f"mode {name} accepted but HEARTBEAT still says {link.mode}")
 
 
+_ARMING_TEXT = ("PreArm", "Arm", "Arming", "Preflight", "Disarm")
+
+
 def _arm(link: MavlinkLink, timeout_s: float) -> None:
-    """Arm, retrying while the autopilot refuses (pre-arm checks may still be settling)."""
-    t_end = link.clock_ns() + int(timeout_s * 1e9)
+    """Arm, retrying once a second while the autopilot refuses (pre-arm checks may still be
+    settling: ArduPilot answers MAV_RESULT_FAILED with a "PreArm: ..." text, PX4 DENIED
+    with "Arming denied: ..." / "Preflight Fail: ...")."""
+    t_start = link.clock_ns()
+    t_end = t_start + int(timeout_s * 1e9)
+    result = None
     while not link.armed:
-        result = _command(link, "arming", lambda: link.arm())
+        try:
+            result = int(link.arm())
+        except CommandTimeout:
+            result = None  # busy or lossy link: keep trying until the deadline
         if result == mavlink2.MAV_RESULT_ACCEPTED:
             if link.wait_for(lambda: link.armed, 2.0):
                 return
         if link.clock_ns() >= t_end:
-            raise MissionError(f"arming refused for {timeout_s} s: {_enum_name('MAV_RESULT', result)}"
-                               f"{_last_text(link)}")
+            got = "no COMMAND_ACK" if result is None else _enum_name("MAV_RESULT", result)
+            raise MissionError(f"arming refused for {timeout_s} s: {got}"
+                               f"{_last_text(link, since_ns=t_start, prefixes=_ARMING_TEXT)}")
         link.wait_for(lambda: False, 1.0)  # let the autopilot's checks move on
 
 
@@ -262,5 +281,14 @@ def _enum_name(enum: str, value: int) -> str:
     return entry.name if entry is not None else str(value)
 
 
-def _last_text(link: MavlinkLink) -> str:
-    return f" (autopilot said: {link.statustexts[-1][2]!r})" if link.statustexts else ""
+def _last_text(link: MavlinkLink, *, since_ns: int | None = None,
+               prefixes: tuple[str, ...] = ()) -> str:
+    """The autopilot's last STATUSTEXT, preferring one that starts with one of `prefixes`
+    (received after `since_ns`): a PreArm reason says more than a later unrelated text."""
+    texts = list(link.statustexts)
+    if prefixes:
+        fresh = [x for x in texts if since_ns is None or x[0] >= since_ns]
+        match = [x for x in fresh if x[2].lstrip().startswith(prefixes)]
+        if match:
+            return f" (autopilot said: {match[-1][2]!r})"
+    return f" (autopilot said: {texts[-1][2]!r})" if texts else ""

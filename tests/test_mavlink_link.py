@@ -487,6 +487,17 @@ def test_command_long_times_out_clearly():
         link.arm(timeout_s=0.1, retries=2)
 
 
+def test_acks_addressed_to_someone_else_are_not_ours():
+    link, peer, _ = lockstep()
+    link.feed(peer.heartbeat())
+    link.feed(peer.pack(peer.mav.command_ack_encode(400, 4, 0, 0, 255, 190)))  # to the GCS
+    link.feed(peer.pack(peer.mav.command_ack_encode(400, 4, 0, 0, 1, 191)))  # another component
+    assert link.last_ack(400) is None
+    link.feed(peer.pack(peer.mav.command_ack_encode(400, 0, 0, 0, 1, 196)))
+    link.feed(peer.pack(peer.mav.command_ack_encode(176, 0)))  # unaddressed (old firmware)
+    assert link.last_ack(400).result == 0 and link.last_ack(176).result == 0
+
+
 def test_set_mode_uses_the_autopilot_table():
     link, peer = acking()
     assert link.set_mode("AUTO.MISSION") == 0

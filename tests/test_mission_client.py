@@ -203,3 +203,79 @@ def test_arming_refused_reports_the_autopilot_reason():
     with pytest.raises(MissionError, match="arming refused.*PRX1: No Data"):
         arm_and_takeoff(link, 5.0, arm_timeout_s=2.0)
     assert not ap.armed and link.mode == "GUIDED"
+
+
+# ---- arming: retried while pre-arm checks fail -------------------------------------------
+class PreArmAutopilot:
+    """ArduCopter-like: refuses to arm (FAILED + a PreArm text) until `ready_after_s`, then
+    arms; `chatter` is an unrelated text sent after every refusal."""
+
+    def __init__(self, ready_after_s: float, chatter: str | None = None) -> None:
+        self.clock = Clock()
+        self.mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+        self.rx = mavlink2.MAVLink(None)
+        self.ready_ns = int(ready_after_s * 1e9)
+        self.chatter = chatter
+        self.armed = False
+        self.attempts = 0
+        self.link = MavlinkLink.from_transport(self._receive, clock_ns=self.clock, pump=self.pump,
+                                               request_streams=False)
+        self.inbox: list = []
+        self._hb()
+
+    def _send(self, msg) -> None:
+        buf = msg.pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) % 256
+        self.link.feed(buf)
+
+    def _hb(self) -> None:
+        base = 1 | (128 if self.armed else 0)
+        self._send(self.mav.heartbeat_encode(2, mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA, base, 4, 3))
+
+    def _receive(self, data: bytes) -> None:
+        self.inbox += self.rx.parse_buffer(data) or []
+
+    def pump(self, dt_s: float) -> None:
+        self.clock.t_ns += int(dt_s * 1e9)
+        todo, self.inbox = self.inbox, []
+        for m in todo:
+            if m.get_type() == "COMMAND_LONG" and m.command == 400:
+                self.attempts += 1
+                if self.clock.t_ns >= self.ready_ns:
+                    self.armed = True
+                    self._send(self.mav.command_ack_encode(400, 0, 0, 0, 1, 196))
+                else:
+                    self._send(self.mav.statustext_encode(2, b"PreArm: Need Position Estimate", 0, 0))
+                    self._send(self.mav.command_ack_encode(400, 4, 0, 0, 1, 196))
+                    if self.chatter:
+                        self._send(self.mav.statustext_encode(6, self.chatter.encode(), 0, 0))
+        self._hb()
+
+
+def test_arming_is_retried_while_prearm_fails_then_succeeds():
+    from companion.mission_client import _arm
+
+    ap = PreArmAutopilot(ready_after_s=5.0)
+    _arm(ap.link, timeout_s=20.0)
+    assert ap.armed and ap.link.armed and ap.attempts >= 4
+    assert 5.0 <= ap.clock.t_ns / 1e9 < 8.0  # about once a second, not a busy loop
+
+
+def test_arming_timeout_quotes_the_prearm_reason_not_later_chatter():
+    from companion.mission_client import _arm
+
+    ap = PreArmAutopilot(ready_after_s=1e9, chatter="EKF3 IMU0 is using GPS")
+    with pytest.raises(MissionError, match="arming refused for 3.0 s: MAV_RESULT_FAILED.*PreArm: Need"):
+        _arm(ap.link, timeout_s=3.0)
+
+
+def test_px4_in_a_manual_mode_is_put_in_hold_before_arming():
+    link, ap = sim_link("px4")
+    assert link.wait_heartbeat(5.0)
+    ap.mode = "POSCTL"  # e.g. a pilot left it there; arming needs an RC there on real PX4
+    link.wait_for(lambda: link.mode == "POSCTL", 2.0)
+    arm_and_takeoff(link, 3.0)
+    events = [text for _, text in ap.truth.events]
+    i_hold = next(i for i, t in enumerate(events) if "-> AUTO.LOITER" in t)
+    i_arm = next(i for i, t in enumerate(events) if t.startswith("armed"))
+    assert i_hold < i_arm and ap.armed
