@@ -14,7 +14,9 @@ replay. Rules (see /work/shared/AUTOPILOTS.md):
 - The mode the vehicle was in at take-over (e.g. AUTO.MISSION / AUTO) is remembered and
   restored when the threat has been clear for `hold_after_clear_s`; setpoints continue until
   the vehicle has left the offboard mode, so neither autopilot's setpoint timeout
-  (PX4 COM_OF_LOSS_T 1 s, ArduPilot GUIDED ~3 s) fires in between.
+  (PX4 COM_OF_LOSS_T 1 s, ArduPilot GUIDED ~3 s) fires in between. With no mode to give
+  back (taken over in the offboard mode itself, or an unknown mode) the vehicle is parked in
+  AUTO.LOITER (PX4) or BRAKE (ArduCopter; `ardupilot_hold_mode`).
 - A mode change we did not ask for while engaged (pilot, GCS or an autopilot failsafe) wins:
   we stop commanding, say so in a STATUSTEXT, and do not take over again until the threat
   has been clear for `hold_after_clear_s`.
@@ -85,12 +87,18 @@ class HandoverConfig:
     px4_stream_while_idle: bool = True
     idle_stream_hz: float = 10.0
     stream_max_gap_s: float = 0.3  # a longer pause means the stream starts over
+    # ArduCopter mode to park in when there is nothing to give back to: LOITER (the table's
+    # hold) takes its climb rate from the throttle stick, and ArduPilot SITL's RC throttle
+    # sits at 1000 us with no RC attached (SITL_State::init), so LOITER would descend to the
+    # ground; BRAKE holds position and altitude without any pilot input
+    ardupilot_hold_mode: str = "BRAKE"
 
     def __post_init__(self) -> None:
         if self.min_threat_steps < 1 or self.px4_prestream_s < 0 or self.hold_after_clear_s < 0:
             raise ValueError(f"bad HandoverConfig {self}")
         if self.mode_retry_s <= 0 or self.max_mode_requests < 1 or self.max_setpoint_hz <= 0 \
-                or self.idle_stream_hz <= 0 or self.stream_max_gap_s <= 0:
+                or self.idle_stream_hz <= 0 or self.stream_max_gap_s <= 0 \
+                or not _known_mode("ardupilot", self.ardupilot_hold_mode):
             raise ValueError(f"bad HandoverConfig {self}")
 
 
@@ -162,7 +170,7 @@ class Handover:
         # already in the offboard mode (someone else's guided flight), or in a mode we could
         # not ask for by name: give back to hold
         self.resume_mode = vehicle.mode if vehicle.mode != modes.offboard \
-            and _known_mode(self._ap, vehicle.mode) else modes.hold
+            and _known_mode(self._ap, vehicle.mode) else self._hold(modes)
         self._start_mode = vehicle.mode
         why = f": {command.reason}" if command.reason else ""
         out: list[Action] = [StatusText(f"avoidance: taking over from {self.resume_mode}{why}")]
@@ -213,7 +221,7 @@ class Handover:
             self.state = State.RELEASING
             out.append(StatusText(f"avoidance: clear, handing back to {self.resume_mode}",
                                   SEVERITY_NOTICE))
-            out += self._request(t_ns, self.resume_mode or modes.hold, first=True)
+            out += self._request(t_ns, self.resume_mode or self._hold(modes), first=True)
         return out
 
     def _releasing(self, t_ns: int, vehicle: VehicleState, command: VelocityCommand | None,
@@ -231,7 +239,7 @@ class Handover:
             out = self._setpoint(t_ns, command)
             return out + self._request(t_ns, modes.offboard, first=True)
         out = self._setpoint(t_ns, command)
-        return out + self._retry(t_ns, self.resume_mode or modes.hold,
+        return out + self._retry(t_ns, self.resume_mode or self._hold(modes),
                                  on_give_up=lambda: self._give_back_to_hold(t_ns, modes))
 
     def _overridden(self, t_ns: int, vehicle: VehicleState, command: VelocityCommand | None,
@@ -262,9 +270,10 @@ class Handover:
         return [StatusText("avoidance: autopilot did not enter offboard mode, giving up")]
 
     def _give_back_to_hold(self, t_ns: int, modes: ModeSet) -> list[Action]:
-        self.resume_mode = modes.hold
-        out: list[Action] = [StatusText(f"avoidance: hand-back refused, asking for {modes.hold}")]
-        return out + self._request(t_ns, modes.hold, first=True)
+        hold = self._hold(modes)
+        self.resume_mode = hold
+        out: list[Action] = [StatusText(f"avoidance: hand-back refused, asking for {hold}")]
+        return out + self._request(t_ns, hold, first=True)
 
     # ---- helpers -----------------------------------------------------------------------
     def _request(self, t_ns: int, mode: str, *, first: bool) -> list[Action]:
@@ -301,6 +310,10 @@ class Handover:
     def _clear_for_hold(self, t_ns: int) -> bool:
         return (self._clear_since_ns is not None
                 and t_ns - self._clear_since_ns >= _ns(self.config.hold_after_clear_s))
+
+    def _hold(self, modes: ModeSet) -> str:
+        """Where to leave the vehicle when there is no mode to give back."""
+        return self.config.ardupilot_hold_mode if self._ap == "ardupilot" else modes.hold
 
     def _fallback_autopilot(self) -> str:
         ap = self._autopilot

@@ -248,7 +248,16 @@ def test_unknown_mode_is_handed_back_as_hold():
     h = Handover()
     ap = FakeAutopilot("ardupilot", "MODE99", latency_s=0.3)  # a mode our table does not know
     log = run(h, ap, lambda t: t < 1.0, 3.0)
-    assert [a.name for _, a in of(log, SetMode)] == ["GUIDED", "LOITER"] and h.overrides == 0
+    # parked in BRAKE: ArduCopter's LOITER would follow SITL's idle throttle stick down
+    assert [a.name for _, a in of(log, SetMode)] == ["GUIDED", "BRAKE"] and h.overrides == 0
+
+
+def test_ardupilot_hold_mode_is_configurable_and_checked():
+    h = Handover(HandoverConfig(ardupilot_hold_mode="LOITER"))
+    log = run(h, FakeAutopilot("ardupilot", "MODE99", latency_s=0.3), lambda t: t < 1.0, 3.0)
+    assert [a.name for _, a in of(log, SetMode)] == ["GUIDED", "LOITER"]
+    with pytest.raises(ValueError):
+        HandoverConfig(ardupilot_hold_mode="NOT_A_MODE")
 
 
 def test_bad_config_raises():
