@@ -63,7 +63,7 @@ def envelope_check(spec: EncounterSpec, *, detection_range_m: float = DETECTION_
                    max_speed_m_s: float = 4.0, fov_margin_deg: float = FOV_MARGIN_DEG) -> dict:
     """Is every intruder of this encounter avoidable at all? (assumptions above)."""
     from avoidance.envelope import detectable_in_time
-    from sitl.encounters import host_nominal_n
+    from sitl.encounters import conflict_leg_start_s, host_nominal_n
 
     scenario = make_scenario(spec)
     h_half = max(CAMERA_HALF_FOV_DEG[0] - fov_margin_deg, 0.0)
@@ -72,8 +72,7 @@ def envelope_check(spec: EncounterSpec, *, detection_range_m: float = DETECTION_
     checks = []
     for path in scenario.intruders:
         # judge from the part of the path that leads into the conflict (turning: after the turn)
-        k = max(0, len(path.t_s) - 3)
-        t_k = path.t_s[k]
+        t_k = conflict_leg_start_s(path, spec.host_speed_m_s, scenario.takeoff_alt_m)
         p_h = np.array([host_nominal_n(t_k, spec.host_speed_m_s), 0.0, -scenario.takeoff_alt_m])
         chk = detectable_in_time(p_h, v_host, path.position(t_k), path.velocity(t_k + 1e-3),
                                  fov_deg_body=(-h_half, h_half) if h_half > 0 else (-1e-9, 1e-9),

@@ -1,6 +1,6 @@
 """Randomised encounter geometries for campaigns: plain-data Scenarios, one per (geometry, seed).
 
-The host flies a straight mission north at `host_speed` (0 = hovers at its start point).
+The host flies a straight mission north at `host_speed` (0.2-3 m/s, see MIN_HOST_SPEED_M_S).
 Each intruder is put on a collision course with the host's *nominal* path (the path it would
 fly without avoidance): it passes through the point where the host will be at its conflict
 time t_c, so an encounter without avoidance really is a threat. Intruders never avoid.
@@ -26,6 +26,12 @@ GEOMETRIES = ("head-on", "oblique", "crossing", "climbing", "descending", "turni
 _SINGLE = ("head-on", "oblique", "crossing", "climbing", "descending", "turning")
 MAX_ACCEL_M_S2 = 3.0  # host acceleration assumed for the nominal path (the autopilot's limit)
 _HOVER_M_S = 0.05  # host speeds below this: the host hovers at its start point
+# The slowest host drawn. A mission must outlast the autopilots' 2 m waypoint acceptance radius
+# (NAV_ACC_RAD / WPNAV_RADIUS): a hovering host's one waypoint, or a slower host's, is "reached" at
+# once, the mission ends before it is started and the run cannot be flown. At 0.2 m/s the mission
+# is >= 3.8 m (>= 19 s), and the host is all but hovering when the intruders arrive.
+MIN_HOST_SPEED_M_S = 0.2
+_MIN_HEIGHT_D_M = -1.0  # intruders stay at least 1 m above ground (local NED down)
 
 
 @dataclass(frozen=True)
@@ -75,20 +81,33 @@ def _intruder(kind: str, t_c: float, host_speed: float, speed: float, alt: float
     if speed <= 0.05 and v_z == 0.0:  # a hovering intruder: an obstacle on the path
         return IntruderPath(model, (0.0,), (tuple(p_c),))
     p0 = p_c - v * t_c
-    p0[2] = min(p0[2], -1.0)  # start no lower than 1 m above ground
+    p0[2] = min(p0[2], _MIN_HEIGHT_D_M)  # start no lower than 1 m above ground
     if kind == "turning" and speed > 0.05:
         # first leg: parallel to the final course but offset 8-15 m; turn at t_turn
         t_turn = float(rng.uniform(0.35, 0.6)) * t_c
         offset = float(rng.choice([-1, 1]) * rng.uniform(8, 15))
         perp = np.array([-u_from[1], u_from[0], 0.0]) * offset
         p_turn = p_c - v * (t_c - t_turn)
-        knots = [(0.0, p_turn + perp - v * t_turn), (t_turn, p_turn + perp * 0.2), (t_c, p_c),
-                 (t_end, p_c + v * (t_end - t_c))]
+        knots = [(0.0, p_turn + perp - v * t_turn), (t_turn, p_turn + perp * 0.2), (t_c, p_c)]
     else:
-        knots = [(0.0, p0), (t_c, p_c), (t_end, p_c + v * (t_end - t_c))]
+        knots = [(0.0, p0), (t_c, p_c)]
+    knots += _after_conflict(t_c, p_c, v, t_end)
     ts = tuple(float(k[0]) for k in knots)
     ps = tuple(tuple(float(x) for x in k[1]) for k in knots)
     return IntruderPath(model, ts, ps)
+
+
+def _after_conflict(t_c: float, p_c: np.ndarray, v: np.ndarray,
+                    t_end: float) -> list[tuple[float, np.ndarray]]:
+    """Knots past the conflict: the same velocity, levelling off at 1 m above ground instead of
+    descending through it."""
+    p_end = p_c + v * (t_end - t_c)
+    if p_end[2] <= _MIN_HEIGHT_D_M or v[2] <= 0.0:
+        return [(t_end, p_end)]
+    t_floor = t_c + (_MIN_HEIGHT_D_M - p_c[2]) / v[2]
+    p_floor = p_c + v * (t_floor - t_c)
+    v_level = np.array([v[0], v[1], 0.0])
+    return [(t_floor, p_floor), (t_end, p_floor + v_level * (t_end - t_floor))]
 
 
 def make_spec(geometry: str, seed: int) -> EncounterSpec:
@@ -96,7 +115,7 @@ def make_spec(geometry: str, seed: int) -> EncounterSpec:
         raise ValueError(f"unknown geometry {geometry!r}; known: {', '.join(GEOMETRIES)}")
     rng = np.random.default_rng([seed, GEOMETRIES.index(geometry)])
     n = {"two": 2, "three": 3}.get(geometry, 1)
-    host_speed = float(rng.uniform(0.0, 3.0))
+    host_speed = float(rng.uniform(MIN_HOST_SPEED_M_S, 3.0))
     speeds = tuple(float(rng.uniform(0.0, 3.0)) for _ in range(n))
     return EncounterSpec(geometry, seed, host_speed, speeds)
 
@@ -125,3 +144,14 @@ def make_scenario(spec: EncounterSpec, *, intruder_models: tuple[str, ...] = ("q
         name=f"{spec.geometry}-{spec.seed}", scene=default_scene(rng), takeoff_alt_m=alt,
         mission_ned_m=mission, cruise_speed_m_s=spec.host_speed_m_s if moving else 0.5,
         intruders=tuple(intruders), duration_s=t_c_last + 6.0)
+
+
+def conflict_leg_start_s(path: IntruderPath, host_speed_m_s: float, alt_m: float) -> float:
+    """Start time of the leg that leads into the conflict: the knot before the one that lies on the
+    host's nominal path (after a turn, the turn; otherwise the start). A hovering intruder: 0."""
+    for j in range(1, len(path.t_s)):
+        t = path.t_s[j]
+        host = np.array([host_nominal_n(t, host_speed_m_s), 0.0, -alt_m])
+        if np.linalg.norm(np.asarray(path.p_ned_m[j]) - host) < 1e-6:
+            return float(path.t_s[j - 1])
+    return float(path.t_s[0])
