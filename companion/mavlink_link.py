@@ -920,6 +920,7 @@ class MavlinkLink:
             self.streams.request_once(now, "HOME_POSITION")
         else:
             self.streams.tick(now)
+            self.streams.audit(now, self.received)
 
     def _send_data_stream(self, stream_id: int, rate_hz: int) -> None:
         """Legacy REQUEST_DATA_STREAM (ArduPilot's SRx_* rates; no acknowledgement)."""
@@ -1069,11 +1070,14 @@ class MavlinkLink:
         self._send(self._mav.command_long_encode(ts, tc, int(command), int(confirmation) & 0xFF, *p))
 
     def command_long(self, command: int, params: Sequence[float] = (), *, timeout_s: float = 1.0,
-                     retries: int = 3, wait: bool = True) -> int | None:
+                     retries: int = 3, wait: bool = True,
+                     in_progress_timeout_s: float = 10.0) -> int | None:
         """COMMAND_LONG, resent (confirmation+1) until a COMMAND_ACK for it arrives.
 
         Returns the MAV_RESULT (None when `wait` is False); raises CommandTimeout when no
-        ack came after `retries` sends. MAV_RESULT_IN_PROGRESS extends the wait.
+        ack came after `retries` sends. After MAV_RESULT_IN_PROGRESS the command is not resent
+        (the command protocol says the autopilot is working on it): the final ack is awaited
+        for up to `in_progress_timeout_s` after the last progress report.
         """
         if not wait:
             self.send_command_long(command, params)
@@ -1082,14 +1086,16 @@ class MavlinkLink:
         seen = before.serial if before is not None else 0
         for attempt in range(max(1, retries)):
             self.send_command_long(command, params, confirmation=attempt)
-            while True:
-                got = self.wait_for(self._ack_newer_than(command, seen), timeout_s)
-                if not got:
-                    break
+            wait_s = timeout_s
+            while self.wait_for(self._ack_newer_than(command, seen), wait_s):
                 ack = self._acks[int(command)]
                 seen = ack.serial
                 if ack.result != mavlink2.MAV_RESULT_IN_PROGRESS:
                     return ack.result
+                wait_s = max(timeout_s, in_progress_timeout_s)
+            if wait_s > timeout_s:
+                raise CommandTimeout(f"command {command} stayed IN_PROGRESS with no result for "
+                                     f"{wait_s} s on {self.url or 'link'}")
         raise CommandTimeout(f"no COMMAND_ACK for command {command} after {retries} tries "
                              f"on {self.url or 'link'}")
 

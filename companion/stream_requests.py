@@ -15,13 +15,17 @@ Assumptions (sources in the docstrings of the tables):
   REQUEST_DATA_STREAM group that carries it (REQUEST_DATA_STREAM has no acknowledgement).
 - Commands not acknowledged within `ack_timeout_ns` are resent with the confirmation
   counter increased, at most `tries` times.
+- Someone else may change a rate later (MAVProxy's REQUEST_DATA_STREAM on ArduPilot resets
+  every message of a stream group, e.g. LOCAL_POSITION_NED to its 4 Hz `streamrate`), so
+  `audit` re-asks for an accepted stream of >= 1 Hz that arrived at under half its rate over
+  the last `audit_period_ns`.
 - Pure state machine: the caller passes time in and sends what it is told to.
 """
 
 from __future__ import annotations
 
 import logging
-from collections import deque
+from collections import Counter, deque
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
@@ -84,7 +88,8 @@ class StreamRequester:
                  streams_hz: Mapping[str, float] | None = None,
                  alternatives: Mapping[str, str] | None = None,
                  one_shot: Sequence[str] = ONE_SHOT_MESSAGES,
-                 ack_timeout_ns: int = 1_000_000_000, tries: int = 3) -> None:
+                 ack_timeout_ns: int = 1_000_000_000, tries: int = 3,
+                 audit_period_ns: int = 5_000_000_000) -> None:
         self.streams_hz = dict(TELEMETRY_STREAMS_HZ if streams_hz is None else streams_hz)
         for name, hz in self.streams_hz.items():
             if name not in MESSAGE_IDS or not hz >= 0:
@@ -105,6 +110,10 @@ class StreamRequester:
         self.refused: dict[str, int | None] = {}  # message -> MAV_RESULT (None: no ack)
         self.data_streams: dict[int, int] = {}  # REQUEST_DATA_STREAM sent: stream id -> Hz
         self.rounds = 0  # how many times the whole set was (re)started
+        self.reasked: Counter[str] = Counter()  # streams asked for again by `audit`
+        self._audit_period_ns = int(audit_period_ns)
+        self._audit_t_ns: int | None = None
+        self._audit_counts: dict[str, int] = {}
 
     @property
     def busy(self) -> bool:
@@ -123,6 +132,7 @@ class StreamRequester:
         self.accepted.clear()
         self.refused.clear()
         self.data_streams.clear()
+        self._audit_t_ns = None
         self.rounds += 1
         for name, hz in self.streams_hz.items():
             self._queue.append(_interval(name, hz))
@@ -165,6 +175,28 @@ class StreamRequester:
             self._refused(req, None)
         if self._queue:
             self._send(self._queue.popleft(), t_ns, 0)
+
+    def audit(self, t_ns: int, received: Mapping[str, int]) -> None:
+        """Compare what arrived (`received`: running counts per message name) with what was
+        accepted, once per audit period; re-ask for streams arriving at under half rate."""
+        if self.busy:
+            return
+        if self._audit_t_ns is None:
+            self._audit_t_ns, self._audit_counts = t_ns, dict(received)
+            return
+        dt_s = (t_ns - self._audit_t_ns) * 1e-9
+        if dt_s * 1e9 < self._audit_period_ns:
+            return
+        for name, hz in self.accepted.items():
+            got = received.get(name, 0) - self._audit_counts.get(name, 0)
+            if hz >= 1.0 and got < 0.5 * hz * dt_s:
+                self.reasked[name] += 1
+                level = logging.INFO if self.reasked[name] == 1 else logging.DEBUG
+                log.log(level, "%s arrived at %.1f Hz, wanted %.1f Hz: asking again",
+                        name, got / dt_s, hz)
+                self._queue.append(_interval(name, hz))
+        self._audit_t_ns, self._audit_counts = t_ns, dict(received)
+        self.tick(t_ns)
 
     # ---- internals -------------------------------------------------------------------
     def _send(self, req: _Request, t_ns: int, attempt: int) -> None:

@@ -481,6 +481,50 @@ def test_command_long_retries_until_acked():
     assert cmds[0].command == mavlink2.MAV_CMD_COMPONENT_ARM_DISARM and cmds[0].param1 == 1
 
 
+class ProgressAutopilot(AckingAutopilot):
+    """Answers the first COMMAND_LONG with IN_PROGRESS `reports` times (one per pump call),
+    then with the final result (or never, `finish=False`)."""
+
+    def __init__(self, *a, reports: int = 3, finish: bool = True, **kw) -> None:
+        super().__init__(*a, **kw)
+        self.reports, self.finish = reports, finish
+
+    def pump(self, dt_s: float) -> None:
+        self.clock.advance(dt_s)
+        cmds = self.peer.of_type("COMMAND_LONG")
+        if not cmds:
+            return
+        if self.reports > 0:
+            self.reports -= 1
+            if self.reports % 50 == 0:  # one progress report every 0.5 s of 10 ms pumps
+                self.link.feed(self.peer.pack(self.peer.mav.command_ack_encode(cmds[0].command, 5)))
+        elif self.finish and self.answered == 0:
+            self.answered = 1
+            self.link.feed(self.peer.pack(self.peer.mav.command_ack_encode(cmds[0].command, 0)))
+
+
+def progress(**kw):
+    peer, clock = Peer(), FakeClock()
+    box = {}
+    link = MavlinkLink.from_transport(peer.receive, clock_ns=clock, pump=lambda dt: box["ap"].pump(dt))
+    box["ap"] = ProgressAutopilot(link, peer, clock, **kw)
+    link.feed(peer.heartbeat())
+    return link, peer
+
+
+def test_in_progress_is_waited_out_without_resending():
+    link, peer = progress(reports=300)  # 3 s of progress, longer than the 1 s ack timeout
+    assert link.arm(timeout_s=1.0, retries=3) == mavlink2.MAV_RESULT_ACCEPTED
+    assert len(peer.of_type("COMMAND_LONG")) == 1
+
+
+def test_in_progress_without_a_result_times_out_clearly():
+    link, peer = progress(reports=1, finish=False)
+    with pytest.raises(CommandTimeout, match="IN_PROGRESS"):
+        link.command_long(400, (1.0,), timeout_s=0.2, in_progress_timeout_s=2.0)
+    assert len(peer.of_type("COMMAND_LONG")) == 1
+
+
 def test_command_long_times_out_clearly():
     link, _ = acking(drop_first=10)
     with pytest.raises(CommandTimeout, match="400"):

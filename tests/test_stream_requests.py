@@ -111,6 +111,19 @@ def test_restart_forgets_the_old_round():
     assert req.rounds == 2 and req.busy and not req.accepted and len(rec.commands) == 2
 
 
+def test_audit_re_asks_for_a_stream_that_slowed_down_but_not_for_slow_ones():
+    req, rec = requester(streams_hz={"LOCAL_POSITION_NED": 30.0, "HOME_POSITION": 0.2}, one_shot=())
+    req.start(0, "px4")
+    t = answer_all(req, rec, lambda c, p: ACCEPTED)
+    n = len(rec.commands)
+    req.audit(t, {"LOCAL_POSITION_NED": 0})
+    req.audit(t + 5000 * MS, {"LOCAL_POSITION_NED": 150})  # 30 Hz: fine
+    assert len(rec.commands) == n
+    req.audit(t + 10_000 * MS, {"LOCAL_POSITION_NED": 170})  # 4 Hz: someone lowered it
+    assert len(rec.commands) == n + 1 and int(rec.commands[-1][1][0]) == 32
+    assert req.reasked == {"LOCAL_POSITION_NED": 1}  # HOME_POSITION at 0.2 Hz is not audited
+
+
 def test_bad_table_is_a_clear_error():
     with pytest.raises(ValueError, match="NOT_A_MESSAGE"):
         requester(streams_hz={"NOT_A_MESSAGE": 1.0})
@@ -258,3 +271,31 @@ def test_sim_autopilot_streams_at_the_requested_rates(flavour):
     assert counts["ATTITUDE_QUATERNION"] == pytest.approx(4 * 25, abs=2)
     assert counts["LOCAL_POSITION_NED"] == pytest.approx(4 * 10, abs=2)
     assert counts["EXTENDED_SYS_STATE"] == pytest.approx(4 * 2, abs=1)
+
+
+def test_sim_autopilot_rate_lowered_by_someone_else_is_restored():
+    """A ground station turns LOCAL_POSITION_NED down to 2 Hz (as MAVProxy's streamrate does
+    on ArduPilot): the link's audit notices and asks for 30 Hz again."""
+    from sitl.autopilot import SimAutopilot
+
+    clock = Clock()
+    ap = SimAutopilot(flavour="ardupilot", boot_t_ns=clock.t_ns)
+    link = MavlinkLink.from_transport(lambda b: ap.feed(b, clock.t_ns), clock_ns=clock)
+    gcs = mavlink2.MAVLink(None, srcSystem=255, srcComponent=190)
+    counts: dict[str, int] = {}
+    link.add_listener(lambda m: counts.__setitem__(m.get_type(), counts.get(m.get_type(), 0) + 1))
+
+    def run(seconds: float) -> None:
+        for _ in range(int(round(seconds / 0.01))):
+            clock.t_ns += 10 * MS
+            link.feed(b"".join(ap.step(clock.t_ns)))
+            link.tick()
+
+    run(2.0)
+    ap.feed(gcs.command_long_encode(1, 1, MAV_CMD_SET_MESSAGE_INTERVAL, 0, 32, 500_000, 0, 0, 0, 0, 0)
+            .pack(gcs), clock.t_ns)
+    run(12.0)  # at most two audit periods to notice
+    counts.clear()
+    run(2.0)
+    assert link.streams.reasked["LOCAL_POSITION_NED"] >= 1
+    assert counts["LOCAL_POSITION_NED"] == pytest.approx(2 * 30, abs=2)
