@@ -30,8 +30,10 @@ def main() -> None:
     from sitl.lockstep import LockstepOptions, run_encounter
 
     rows = []
+    # one, two and three intruders: the rendering, detection and tracking load grows with them
+    geometries = ("head-on", "two", "three", *(g for g in GEOMETRIES if g not in ("head-on", "two", "three")))
     for i in range(args.runs):
-        spec = make_spec(GEOMETRIES[i % len(GEOMETRIES)], 424_242 + i)
+        spec = make_spec(geometries[i % len(geometries)], 424_242 + i)
         scenario = make_scenario(spec)
         opts = LockstepOptions(output="velocity", detector=args.detector, camera_hz=args.camera_hz)
         t0, c0 = time.perf_counter(), time.process_time()

@@ -21,6 +21,7 @@ import json
 import logging
 import os
 import sys
+from collections.abc import Iterator
 from dataclasses import asdict
 from pathlib import Path
 
@@ -131,14 +132,14 @@ def make_jobs(args: argparse.Namespace) -> list[dict]:
     geoms = args.geometry or list(GEOMETRIES)
     modes = parse_modes(args.mode)
     jobs = []
-    for i in range(args.runs):
+    for i in range(args.start, args.start + args.runs):
         g = geoms[i % len(geoms)]
         seed = args.seed * 100_000 + i
         for m in modes:
             jobs.append({"geometry": g, "seed": seed, "mode": m, "flavour": args.flavour,
                          "detector": args.detector, "camera_hz": args.camera_hz,
                          "detection_range_m": args.detection_range, "latency_s": args.latency,
-                         "record_trajectory": bool(args.plots) and i < 6})
+                         "record_trajectory": bool(args.plots) and i - args.start < 6})
     return jobs
 
 
@@ -261,6 +262,11 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     ap = argparse.ArgumentParser(prog="companion campaign", description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=24, help="encounters (each flown in every --mode)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--start", type=int, default=0,
+                    help="index of the first encounter: --start 150 --runs 150 is the second half of a "
+                         "300-run campaign of the same seed (run the parts anywhere, then --summarize)")
+    ap.add_argument("--summarize", nargs="+", default=None, metavar="RESULTS",
+                    help="fly nothing: summarize (and plot) the records of earlier --results files")
     ap.add_argument("--geometry", action="append", choices=GEOMETRIES,
                     help="restrict to these geometries (repeatable); default: all, round-robin")
     ap.add_argument("--mode", default="all",
@@ -294,12 +300,20 @@ def main(argv: list[str]) -> int:
         from sitl.campaign_external import run_external
 
         return run_external(args)
-    jobs = make_jobs(args)
-    results = run_jobs(jobs, args.workers)
-    if args.results:
-        with open(args.results, "w") as f:
-            for r in results:
-                f.write(json.dumps(r, default=float) + "\n")
+    if args.summarize:
+        results = read_results(args.summarize)
+    else:
+        results = []
+        out = open(args.results, "w") if args.results else None  # noqa: SIM115 - written as runs end
+        try:
+            for r in run_jobs(make_jobs(args), args.workers):
+                results.append(r)
+                if out is not None:  # one line per finished run: a cut-off campaign keeps its runs
+                    out.write(json.dumps(r, default=float) + "\n")
+                    out.flush()
+        finally:
+            if out is not None:
+                out.close()
     summary = aggregate(results)
     if args.plots:
         summary["plots"] = write_plots(results, args.plots)
@@ -307,17 +321,35 @@ def main(argv: list[str]) -> int:
     return 0
 
 
-def run_jobs(jobs: list[dict], workers: int) -> list[dict]:
+def run_jobs(jobs: list[dict], workers: int) -> Iterator[dict]:
+    """Run records in job order, each as soon as it (and those before it) have finished."""
     from tqdm import tqdm
 
     if workers <= 1:
-        return [run_spec(j) for j in tqdm(jobs, desc="campaign", file=sys.stderr)]
+        yield from (run_spec(j) for j in tqdm(jobs, desc="campaign", file=sys.stderr))
+        return
     import multiprocessing as mp
 
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     with mp.get_context("spawn").Pool(workers) as pool:
-        return list(tqdm(pool.imap(run_spec, jobs), total=len(jobs), desc="campaign",
-                         file=sys.stderr))
+        yield from tqdm(pool.imap(run_spec, jobs), total=len(jobs), desc="campaign", file=sys.stderr)
+
+
+def read_results(paths: list[str]) -> list[dict]:
+    """Run records from --results files (JSON lines); a later record of the same (seed, mode) wins,
+    so parts of a campaign can be re-run and merged."""
+    by_key: dict[tuple, dict] = {}
+    for path in paths:
+        with open(path) as f:
+            for n, line in enumerate(f, 1):
+                if not line.strip():
+                    continue
+                try:
+                    r = json.loads(line)
+                    by_key[(r["seed"], r["mode"])] = r
+                except (json.JSONDecodeError, KeyError, TypeError) as e:
+                    log.warning("%s:%d: skipped a bad record (%s)", path, n, e)
+    return list(by_key.values())
 
 
 def _table(summary: dict) -> str:

@@ -39,6 +39,21 @@ def test_jobs_fly_every_encounter_in_every_mode():
                                                       for m in ("none", "velocity")}
 
 
+def test_start_picks_a_later_part_of_the_same_campaign():
+    whole = campaign.make_jobs(campaign.parse_args(["--runs", "4", "--seed", "2", "--mode", "none"]))
+    part = campaign.make_jobs(campaign.parse_args(["--runs", "2", "--start", "2", "--seed", "2",
+                                                   "--mode", "none"]))
+    assert part == whole[2:]
+
+
+def test_read_results_merges_parts_and_skips_bad_lines(tmp_path):
+    a, b = tmp_path / "a.jsonl", tmp_path / "b.jsonl"
+    a.write_text(json.dumps(_record("none", 1, 0.2)) + "\n" + "{not json\n")
+    b.write_text(json.dumps(_record("none", 2, 0.3)) + "\n" + json.dumps(_record("none", 1, 0.4)) + "\n")
+    rs = campaign.read_results([str(a), str(b)])
+    assert sorted((r["seed"], r["min_separation_m"]) for r in rs) == [(1, 0.4), (2, 0.3)]
+
+
 def test_aggregate_counts_in_and_out_of_envelope_and_delay():
     rs = [_record("none", 1, 0.2, finished_t=20.0), _record("none", 2, 0.3, finished_t=18.0),
           _record("velocity", 1, 2.5, finished_t=23.0),
@@ -84,3 +99,8 @@ def test_two_run_campaign_without_perception(tmp_path, capsys):
     assert len(records) == 2 and all(r["mission_finished"] for r in records)
     # without avoidance the generated encounters are real threats
     assert all(r["min_separation_m"] < 1.0 for r in records)
+    assert all(r["first_confirmed"] == [None] for r in records)  # perception was off
+    # the same summary again from the records alone
+    assert campaign.main(["--summarize", str(out), "--json"]) == 0
+    again = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert again == summary
