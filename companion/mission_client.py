@@ -54,17 +54,24 @@ def ned_from_global(home: GeoPoint, lat_deg: float, lon_deg: float, alt_above_ho
 
 
 # ---- home -------------------------------------------------------------------------------
-def wait_home(link: MavlinkLink, timeout_s: float = 5.0) -> GeoPoint:
-    """Home from HOME_POSITION (asked for with MAV_CMD_REQUEST_MESSAGE), else the EKF origin."""
+def wait_home(link: MavlinkLink, timeout_s: float = 30.0, *, retry_s: float = 2.0) -> GeoPoint:
+    """Home from HOME_POSITION, else (after `timeout_s`) the EKF origin.
+
+    Both autopilots set home only once they have a position (GPS lock and EKF origin, tens of
+    seconds after a SITL starts) and answer MAV_CMD_REQUEST_MESSAGE with nothing before
+    that, so the request is repeated every `retry_s` until home arrives.
+    """
+    t_end = link.clock_ns() + int(timeout_s * 1e9)
+    while link.home is None:
+        remaining_s = (t_end - link.clock_ns()) * 1e-9
+        if remaining_s <= 0:
+            break
+        for msg_id in (mavlink2.MAVLINK_MSG_ID_HOME_POSITION, mavlink2.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN):
+            link.command_long(mavlink2.MAV_CMD_REQUEST_MESSAGE, (msg_id,), wait=False)
+        link.wait_for(lambda: link.home is not None, min(retry_s, remaining_s))
     if link.home is not None:
         return link.home
-    link.command_long(mavlink2.MAV_CMD_REQUEST_MESSAGE, (mavlink2.MAVLINK_MSG_ID_HOME_POSITION,),
-                      wait=False)
-    if link.wait_for(lambda: link.home is not None, timeout_s):
-        return link.home
-    link.command_long(mavlink2.MAV_CMD_REQUEST_MESSAGE,
-                      (mavlink2.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN,), wait=False)
-    if link.wait_for(lambda: link.gps_origin is not None, 1.0):
+    if link.gps_origin is not None:
         log.warning("no HOME_POSITION; using GPS_GLOBAL_ORIGIN as home")
         return link.gps_origin
     raise MissionError(f"no HOME_POSITION or GPS_GLOBAL_ORIGIN within {timeout_s} s{_last_text(link)}")

@@ -279,3 +279,33 @@ def test_px4_in_a_manual_mode_is_put_in_hold_before_arming():
     i_hold = next(i for i, t in enumerate(events) if "-> AUTO.LOITER" in t)
     i_arm = next(i for i, t in enumerate(events) if t.startswith("armed"))
     assert i_hold < i_arm and ap.armed
+
+
+# ---- home: asked for again until the autopilot has one ----------------------------------
+class HomeLaterAutopilot(PreArmAutopilot):
+    """Answers REQUEST_MESSAGE(HOME_POSITION) with nothing until `home_after_s` (no GPS yet)."""
+
+    def __init__(self, home_after_s: float) -> None:
+        self.home_ns = int(home_after_s * 1e9)
+        self.home_requests = 0
+        super().__init__(ready_after_s=0.0)
+
+    def pump(self, dt_s: float) -> None:
+        self.clock.t_ns += int(dt_s * 1e9)
+        todo, self.inbox = self.inbox, []
+        for m in todo:
+            if m.get_type() == "COMMAND_LONG" and m.command == 512 and int(m.param1) == 242:
+                self.home_requests += 1
+                if self.clock.t_ns >= self.home_ns:
+                    self._send(self.mav.home_position_encode(
+                        473977420, 85455940, 488000, 0, 0, 0, [1, 0, 0, 0], 0, 0, 0))
+        self._hb()
+
+
+def test_home_is_requested_again_until_the_autopilot_has_one():
+    from companion.mission_client import wait_home
+
+    ap = HomeLaterAutopilot(home_after_s=7.0)
+    home = wait_home(ap.link, timeout_s=30.0)
+    assert home.lat_deg == pytest.approx(47.397742) and 7.0 <= ap.clock.t_ns / 1e9 < 9.5
+    assert 4 <= ap.home_requests <= 6  # every 2 s, not a flood
