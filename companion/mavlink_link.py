@@ -11,6 +11,11 @@ Two ways to drive it, one class:
 - lockstep: `MavlinkLink.from_transport(send_bytes, clock_ns=sim_clock)`; the caller hands
   received bytes to `feed(data)` and calls `poll()` once per step (heartbeat, link loss).
 
+Telemetry is asked for, not assumed: on the autopilot's first HEARTBEAT, after a reboot (its
+boot time going back) or a reconnect (a HEARTBEAT gap of 2.5 s or more) the link requests the
+rates of `companion.stream_requests.TELEMETRY_STREAMS_HZ` (or the `streams_hz` given), and
+home again when the vehicle arms; see that module for the fallbacks.
+
 Assumptions: one autopilot per link (the first HEARTBEAT from a component whose `autopilot`
 field is not MAV_AUTOPILOT_INVALID and whose type is neither GCS nor onboard controller);
 messages from other systems or components are counted but not used.
