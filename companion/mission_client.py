@@ -178,7 +178,7 @@ def arm_and_takeoff(link: MavlinkLink, alt_m: float, *, arm_timeout_s: float = 6
         raise ValueError(f"take-off altitude must be > 0 m, got {alt_m!r}")
     ap = _require_autopilot(link)
     if ap == "ardupilot":
-        set_mode_and_wait(link, "GUIDED")
+        _mode_with_retries(link, "GUIDED", arm_timeout_s)  # refused until it has a position
     elif not link.mode.startswith("AUTO.") and not link.armed:
         try:
             set_mode_and_wait(link, "AUTO.LOITER")
@@ -229,6 +229,20 @@ def set_mode_and_wait(link: MavlinkLink, name: str, *, timeout_s: float = 5.0) -
         raise MissionError(f"mode {name} refused: {_enum_name('MAV_RESULT', result)}{_last_text(link)}")
     if not link.wait_for(lambda: link.mode == name, timeout_s):
         raise MissionError(f"mode {name} accepted but HEARTBEAT still says {link.mode}")
+
+
+def _mode_with_retries(link: MavlinkLink, name: str, timeout_s: float) -> None:
+    """`set_mode_and_wait`, retried once a second while refused (ArduCopter refuses GUIDED
+    until its EKF has a position: "Flight mode change failed") for up to `timeout_s`."""
+    t_end = link.clock_ns() + int(timeout_s * 1e9)
+    while True:
+        try:
+            set_mode_and_wait(link, name)
+            return
+        except MissionError:
+            if link.clock_ns() >= t_end:
+                raise
+        link.wait_for(lambda: False, 1.0)
 
 
 _ARMING_TEXT = ("PreArm", "Arm", "Arming", "Preflight", "Disarm")

@@ -309,3 +309,20 @@ def test_home_is_requested_again_until_the_autopilot_has_one():
     home = wait_home(ap.link, timeout_s=30.0)
     assert home.lat_deg == pytest.approx(47.397742) and 7.0 <= ap.clock.t_ns / 1e9 < 9.5
     assert 4 <= ap.home_requests <= 6  # every 2 s, not a flood
+
+
+def test_ardupilot_guided_is_retried_until_the_autopilot_takes_it():
+    link, ap = sim_link("ardupilot")
+    assert link.wait_heartbeat(5.0)
+    real_request = ap._request_mode
+    calls = []
+
+    def refuse_for_3_s(name, t_ns):
+        calls.append(t_ns)
+        if t_ns < 3_000_000_000:  # no position yet
+            return 4  # MAV_RESULT_FAILED
+        return real_request(name, t_ns)
+
+    ap._request_mode = refuse_for_3_s
+    arm_and_takeoff(link, 3.0)
+    assert link.mode == "GUIDED" and ap.armed and len(calls) >= 3
