@@ -2,7 +2,8 @@
 
 Assumes a model exported by models.train: one input (1 x C x H x W float32, H and W free),
 outputs ``heat`` (1 x 1 x H/s x W/s, already a probability) and ``reg`` (1 x 4 x H/s x W/s),
-and metadata naming the input encoding and the output stride (see models.encoding). The
+and metadata naming the input encoding and the output stride (see models.encoding), plus
+optionally a confidence calibration fitted on validation frames (models.train.calibrate). The
 depth map is reduced by an integer factor chosen from the camera's focal length, so the model
 sees drones at the scale it was trained at on any camera; boxes come back in the frame's own
 pixels. No state between frames, no clock, no I/O after construction.
@@ -10,6 +11,7 @@ pixels. No state between frames, no clock, no I/O after construction.
 
 from __future__ import annotations
 
+import json
 import logging
 from collections.abc import Sequence
 from pathlib import Path
@@ -60,7 +62,8 @@ class OnnxDetector:
 
     def __init__(self, model_path: str | Path = DEFAULT_MODEL, *, confidence: float = 0.7,
                  nms_iou: float = 0.5, intra_op_threads: int = 2,
-                 providers: Sequence[str] = ("CPUExecutionProvider",), max_boxes: int = 50):
+                 providers: Sequence[str] = ("CPUExecutionProvider",), max_boxes: int = 50,
+                 calibrated: bool = True):
         self.model_path = Path(model_path)
         self.confidence = float(confidence)
         self.nms_iou = float(nms_iou)
@@ -81,6 +84,28 @@ class OnnxDetector:
             raise ModelError(f"{self.model_path}: expected 1 input and 2 outputs (heat, reg)")
         self._input = inputs[0].name
         self.metadata = dict(meta)
+        self._cal = self._calibration(meta) if calibrated else None
+
+    def _calibration(self, meta: dict) -> tuple[float, float] | None:
+        if "calibration" not in meta:
+            return None
+        try:
+            c = json.loads(meta["calibration"])
+            a, b = float(c["a"]), float(c["b"])
+        except (ValueError, KeyError, TypeError) as e:
+            raise ModelError(f"{self.model_path}: bad calibration metadata ({e})") from e
+        if not (np.isfinite(a) and np.isfinite(b) and a > 0):
+            raise ModelError(f"{self.model_path}: calibration must be increasing, got a={a}")
+        return a, b
+
+    def calibrate(self, p: np.ndarray) -> np.ndarray:
+        """Heat peak -> confidence: sigmoid(a logit(p) + b) from the model's metadata
+        (identity when it has none). Monotonic, so ranking and NMS are unchanged."""
+        if self._cal is None:
+            return p
+        a, b = self._cal
+        q = np.clip(p, 1e-6, 1 - 1e-6)
+        return 1.0 / (1.0 + np.exp(-(a * np.log(q / (1 - q)) + b)))
 
     def pool_for(self, fx_px: float) -> int:
         return max(1, int(round(fx_px / self.reference_fx_px)))
@@ -90,7 +115,7 @@ class OnnxDetector:
         pool = self.pool_for(frame.camera.fx)
         x = enc.encode(frame.depth_m, self.encoding, pool, self.multiple)[None]
         heat, reg = self._sess.run(None, {self._input: x})
-        grid = enc.GridSpec(pool=enc.effective_pool(self.encoding, pool), stride=self.stride)
+        grid = enc.GridSpec(pool=enc.input_pool(self.encoding, pool), stride=self.stride)
         return heat[0, 0], reg[0], grid
 
     def detect_all(self, frame: DepthFrame, floor: float) -> list[Detection]:
@@ -100,6 +125,7 @@ class OnnxDetector:
             log.warning("onnx detector skipped frame %d: %s", frame.seq, why)
             return []
         heat, reg, grid = self.raw(frame)
+        heat = self.calibrate(heat) if self._cal is not None else heat
         boxes = enc.decode_heatmap(heat, reg, grid, floor, (frame.camera.width, frame.camera.height),
                                    self.max_boxes)
         dets = [Detection(bbox=b, confidence=c) for b, c in boxes]

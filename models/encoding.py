@@ -13,11 +13,12 @@ Encodings (compared in models/MODEL_CARD.md):
   depth are marked ``INVALID_VALUE`` (below every real value). The reduction is a max-pool
   of this value, so a near object a few pixels wide (a drone at 20 m) survives and isolated
   stereo holes are filled by their valid neighbours.
-- ``invs2d``: the same inverse depth at full resolution, rearranged space-to-depth: each
-  2 x 2 block becomes 4 channels of one input pixel (after a max-pool by ``pool // 2`` on
-  cameras with more pixels per radian). Nothing is lost to the reduction, so edges of a box
-  2-3 pixels tall (a level quad at 20 m) stay where they are; the input is 4 channels at
-  half resolution, so it costs about what ``inv1`` costs.
+- ``invs2d``: the same inverse depth kept at full resolution (after a max-pool by
+  ``pool // 2`` on cameras with more pixels per radian); the network's first operation folds
+  each 2 x 2 block into 4 channels (space-to-depth, `fold` = 2). Nothing is lost to the
+  reduction, so the edges of a box 2-3 pixels tall (a level quad at 20 m) stay where they
+  are, while the convolutions run at half resolution and cost about what ``inv1`` costs.
+  The fold runs inside the ONNX graph, where it is cheaper than a numpy transpose.
 - ``u8x3``: the paper's encoding: depth linearly to 8 bits over [0, ``U8_RANGE_M``] m
   (0 = no depth), three identical channels, reduced by area averaging like an image
   pipeline would, then scaled to [0, 1].
@@ -43,11 +44,9 @@ ENCODINGS = ("inv1", "invs2d", "u8x3")
 
 
 def channels(encoding: str) -> int:
-    """Number of input channels of `encoding`."""
-    if encoding == "inv1":
+    """Channels of the encoded tensor (before any fold inside the network)."""
+    if encoding in ("inv1", "invs2d"):
         return 1
-    if encoding == "invs2d":
-        return 4
     if encoding == "u8x3":
         return 3
     raise ValueError(f"unknown encoding {encoding!r}; known: {', '.join(ENCODINGS)}")
@@ -60,12 +59,16 @@ def pool_for(fx_px: float) -> int:
     return max(1, int(round(fx_px / REFERENCE_FX_PX)))
 
 
-def effective_pool(encoding: str, pool: int) -> int:
-    """Full-resolution pixels per input pixel: `pool`, except that ``invs2d`` always folds a
-    2 x 2 block (so it needs an even reduction; 1 becomes 2)."""
-    if encoding == "invs2d":
-        return 2 * max(1, pool // 2)
-    return pool
+def fold(encoding: str) -> int:
+    """Space-to-depth factor the network applies first to this encoding's tensor."""
+    channels(encoding)
+    return 2 if encoding == "invs2d" else 1
+
+
+def input_pool(encoding: str, pool: int) -> int:
+    """Full-resolution pixels per pixel of the encoded tensor, for a total reduction `pool`
+    (``invs2d`` leaves a factor 2 to the network's fold; a total of 1 becomes 2)."""
+    return max(1, pool // fold(encoding))
 
 
 def input_shape(height: int, width: int, pool: int, multiple: int) -> tuple[int, int]:
@@ -112,17 +115,16 @@ def max_pool(a: np.ndarray, pool: int, fill: float) -> np.ndarray:
 
 
 def encode(depth_m: np.ndarray, encoding: str, pool: int, multiple: int) -> np.ndarray:
-    """Full-resolution depth (H x W metres) -> network input (C x H' x W' float32)."""
+    """Full-resolution depth (H x W metres) -> network input (C x H' x W' float32).
+
+    `pool` is the total reduction (see `pool_for`), `multiple` what H' and W' are padded to.
+    """
     d = np.asarray(depth_m)
     if d.ndim != 2 or d.size == 0:
         raise ValueError(f"depth must be a non-empty 2-D array, got shape {d.shape}")
-    pool = effective_pool(encoding, pool)
+    pool = input_pool(encoding, pool)
     hin, win = input_shape(d.shape[0], d.shape[1], pool, multiple)
-    if encoding == "invs2d":
-        x = max_pool(inverse_depth(d), pool // 2, INVALID_VALUE)
-        x = _pad_to(x, 2 * hin, 2 * win, INVALID_VALUE)
-        return np.ascontiguousarray(x.reshape(hin, 2, win, 2).transpose(1, 3, 0, 2).reshape(4, hin, win))
-    if encoding == "inv1":
+    if encoding in ("inv1", "invs2d"):
         x = max_pool(inverse_depth(d), pool, INVALID_VALUE)
         return _pad_to(x, hin, win, INVALID_VALUE)[None]
     if encoding == "u8x3":
@@ -139,7 +141,8 @@ def encode(depth_m: np.ndarray, encoding: str, pool: int, multiple: int) -> np.n
 
 @dataclass(frozen=True)
 class GridSpec:
-    """Output grid of a network: `stride` input pixels per cell, input reduced by `pool`.
+    """Output grid of a network: `stride` pixels of its input tensor per cell, that tensor
+    being the image reduced by `pool` (see `input_pool`).
 
     Boxes are in full-resolution pixels (x0, y0 inclusive, x1, y1 exclusive). A box's cell
     is the one holding its centre; the regression channels are the centre's sub-cell offset
@@ -158,8 +161,14 @@ class GridSpec:
 
 
 def gaussian_sigma_cells(w_in: float, h_in: float, stride: int) -> float:
-    """Spread of a box's heat peak: about a sixth of its smaller side, at least half a cell."""
-    return max(0.5, min(w_in, h_in) / stride / 6.0)
+    """Spread of a box's heat peak: about a sixth of its smaller side, at least 0.8 cell.
+
+    The floor matters for drones about a cell wide: their centre often lies near a cell
+    border, and a narrow peak would punish the neighbour cell as a negative, teaching the
+    network to split its confidence between the two (peaks near 0.5). At 0.8 the neighbour
+    target is ~0.46 and nearly unpunished; decoding keeps one of the two (local maximum, NMS).
+    """
+    return max(0.8, min(w_in, h_in) / stride / 6.0)
 
 
 def encode_targets(boxes: list[tuple[float, float, float, float]], grid: GridSpec,

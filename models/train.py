@@ -59,6 +59,10 @@ class TrainConfig:
     crop_h: int = 192
     crop_w: int = 320
     crop_on_drone_p: float = 0.7
+    full_frame_p: float = 0.25
+    positive_weight: float = 2.0
+    aniso_p: float = 0.5
+    aniso_max: float = 1.5
     world_scale_min: float = 0.8
     world_scale_max: float = 1.25
     extra: dict = field(default_factory=dict)
@@ -126,9 +130,34 @@ def _holes(depth_m: np.ndarray, rng: np.random.Generator) -> None:
         depth_m[y:y + hh, x:x + hw] = 0.0
 
 
+def _stretch(d: np.ndarray, boxes: list, ignore: list, cfg: TrainConfig, rng: np.random.Generator
+             ) -> tuple[np.ndarray, list, list]:
+    """Stretch the image along x or y by up to `aniso_max` (depth unchanged): objects wider or
+    taller than they were modelled, so the network cannot lean on the training quad's exact
+    aspect ratio (other airframes are rounder, flatter or winged)."""
+    h, w = d.shape
+    k = float(np.exp(rng.uniform(-np.log(cfg.aniso_max), np.log(cfg.aniso_max))))
+    sx, sy = (k, 1.0) if rng.random() < 0.5 else (1.0, k)
+    nw, nh = max(8, int(round(w * sx))), max(8, int(round(h * sy)))
+    big = cv2.resize(d, (nw, nh), interpolation=cv2.INTER_NEAREST)
+    out = np.zeros_like(d)
+    # Centre crop or centre pad back to (h, w).
+    ox, oy = (nw - w) // 2, (nh - h) // 2
+    src = big[max(0, oy):max(0, oy) + min(h, nh), max(0, ox):max(0, ox) + min(w, nw)]
+    ty, tx = max(0, -oy), max(0, -ox)
+    out[ty:ty + src.shape[0], tx:tx + src.shape[1]] = src
+    fx, fy = nw / w, nh / h
+
+    def move(b):
+        return (b[0] * fx - ox, b[1] * fy - oy, b[2] * fx - ox, b[3] * fy - oy)
+    kept, cut = _clip_boxes([move(b) for b in boxes], w, h)
+    ign, _ = _clip_boxes([move(b) for b in ignore], w, h)
+    return out, kept, ign + cut
+
+
 def augment(s: Sample, cfg: TrainConfig, rng: np.random.Generator) -> tuple[np.ndarray, list, list]:
-    """Random flip, consistent zoom, world scale and holes. Returns depth (m), boxes and
-    ignore boxes."""
+    """Random flip, consistent zoom, stretch, world scale and holes. Returns depth (m), boxes
+    and ignore boxes."""
     d = s.depth_u16.astype(np.float32) * np.float32(s.unit_m)
     boxes, ignore = list(s.boxes), list(s.ignore)
     h, w = d.shape
@@ -142,6 +171,8 @@ def augment(s: Sample, cfg: TrainConfig, rng: np.random.Generator) -> tuple[np.n
         d, move = _zoom(d, k, rng)
         boxes, cut = _clip_boxes([move(b) for b in boxes], w, h)
         ignore, _ = _clip_boxes([move(b) for b in ignore], w, h)
+    if rng.random() < cfg.aniso_p:
+        d, boxes, ignore = _stretch(d, boxes, ignore, cfg, rng)
     if rng.random() < 0.5:
         # A world scaled by s: every depth times s at the same pixels, i.e. drones (and
         # everything else) 1/s times their modelled size. Varies the training quad's size.
@@ -178,12 +209,15 @@ def crop(d: np.ndarray, boxes: list, ignore: list, cfg: TrainConfig, rng: np.ran
 
 
 def make_batch(samples: list[Sample], idx: np.ndarray, cfg: TrainConfig, pool: int, stride: int,
-               multiple: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
-    """Augmented, encoded inputs and CenterNet targets for the samples at `idx`."""
+               multiple: int, rng: np.random.Generator, full: bool = False) -> dict[str, np.ndarray]:
+    """Augmented, encoded inputs and CenterNet targets for the samples at `idx` (whole
+    frames when `full`, else crops)."""
     grid = enc.GridSpec(pool=enc.input_pool(cfg.encoding, pool), stride=stride)
     xs, heats, regs, masks, weights = [], [], [], [], []
     for i in idx:
-        d, boxes, ignore = crop(*augment(samples[int(i)], cfg, rng), cfg, rng)
+        d, boxes, ignore = augment(samples[int(i)], cfg, rng)
+        if not full:
+            d, boxes, ignore = crop(d, boxes, ignore, cfg, rng)
         x = enc.encode(d, cfg.encoding, pool, multiple)
         hg, wg = x.shape[1] // stride, x.shape[2] // stride  # exact: shapes are padded to multiple
         heat, reg, mask, weight = enc.encode_targets(boxes, grid, (hg, wg), ignore)
@@ -242,14 +276,21 @@ def train(samples: list[Sample], cfg: TrainConfig, pool: int, checkpoint: Path |
                     "rng": rng.bit_generator.state, "step": step}, tmp)
         tmp.replace(checkpoint)
 
+    # Frames with a drone are drawn `positive_weight` times as often as frames without.
+    has = np.array([bool(s.boxes) for s in samples], dtype=np.float64)
+    p_draw = 1.0 + (cfg.positive_weight - 1.0) * has
+    p_draw /= p_draw.sum()
     t_start = time.monotonic()
     net.train()
     bar = tqdm(total=cfg.steps, initial=step, disable=not progress, mininterval=5.0,
                file=sys.stderr, desc=f"train {cfg.arch}/{cfg.encoding}")
     finished = True
     while step < cfg.steps:
-        idx = rng.integers(0, len(samples), cfg.batch)
-        b = make_batch(samples, idx, cfg, pool, net.stride, net.multiple, rng)
+        # Some batches are whole frames (a quarter as many): drones near enough to overflow a
+        # crop are then seen whole, with all their context.
+        full = bool(rng.random() < cfg.full_frame_p)
+        idx = rng.choice(len(samples), size=max(1, cfg.batch // 4) if full else cfg.batch, p=p_draw)
+        b = make_batch(samples, idx, cfg, pool, net.stride, net.multiple, rng, full)
         for g in opt.param_groups:
             g["lr"] = _lr_at(step, cfg)
         out = net(torch.from_numpy(b["x"]))
@@ -298,6 +339,62 @@ def export_onnx(net, cfg: TrainConfig, path: Path, metadata: dict) -> None:
     onnx.save(model, str(path))
 
 
+def fit_logistic(x: np.ndarray, y: np.ndarray, iters: int = 50, l2: float = 1e-3) -> tuple[float, float]:
+    """(a, b) maximising the likelihood of P(y = 1 | x) = sigmoid(a x + b) (Newton steps)."""
+    w = np.array([1.0, 0.0])
+    X = np.column_stack([x, np.ones_like(x)])
+    for _ in range(iters):
+        p = 1.0 / (1.0 + np.exp(-(X @ w)))
+        g = X.T @ (p - y) + l2 * w
+        H = (X * (p * (1 - p))[:, None]).T @ X + l2 * np.eye(2)
+        step = np.linalg.solve(H, g)
+        w -= step
+        if np.abs(step).max() < 1e-8:
+            break
+    return float(w[0]), float(w[1])
+
+
+def calibrate(model_path: Path, val_dir: Path, threads: int) -> dict:
+    """Fit confidence calibration on a validation frame-set and store it in the model.
+
+    The heat peak is a ranking score, not a probability (the focal loss leaves it low on
+    wide boxes whose centre falls between cells). A logistic map of its logit, fitted to
+    whether each box is a true positive by the FRAMESET.md rules, makes "confidence 0.7"
+    mean what it says. Monotonic, so AP and the ranking are unchanged.
+    """
+    import onnx
+
+    from companion.detector_onnx import OnnxDetector
+    from companion.eval_detector import score_frame
+    from companion.frameset import iter_frames, read_camera
+    from companion.types import DepthFrame
+
+    det = OnnxDetector(model_path, intra_op_threads=threads, calibrated=False)
+    camera, _ = read_camera(val_dir)
+    xs, ys = [], []
+    for k, f in enumerate(iter_frames(val_dir)):
+        dets = det.detect_all(DepthFrame(t_ns=k, depth_m=f.depth_m, camera=camera, seq=k), 0.02)
+        preds = [(d.bbox, d.confidence) for d in dets]
+        r = score_frame(f.name, f.depth_m, [(d.bbox, d.center_m[2], d.model) for d in f.drones], preds,
+                        [tuple(b) for b in f.extra.get("ignore", [])], False)
+        for (_, c), j, ign in zip(preds, r.pred_match, r.pred_ignored, strict=True):
+            if not ign:
+                xs.append(np.log(c / (1.0 - c)))
+                ys.append(1.0 if j is not None else 0.0)
+    if not xs or min(ys) == max(ys):
+        raise ValueError(f"{val_dir}: calibration needs both true and false positives")
+    a, b = fit_logistic(np.asarray(xs), np.asarray(ys))
+    cal = {"a": a, "b": b, "boxes": len(xs), "true_positives": int(sum(ys)), "fitted_on": str(val_dir)}
+    model = onnx.load(str(model_path))
+    props = [p for p in model.metadata_props if p.key != "calibration"]
+    del model.metadata_props[:]
+    model.metadata_props.extend(props)
+    p = model.metadata_props.add()
+    p.key, p.value = "calibration", json.dumps(cal)
+    onnx.save(model, str(model_path))
+    return cal
+
+
 def ensure_frameset(dir_: Path, frames: int, seed: int, models: list[str] | None, camera: str) -> None:
     """Generate the frame-set unless `dir_` already holds frames (a rerun reuses them)."""
     from companion.frameset import frame_names
@@ -337,6 +434,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--results", type=Path, default=None, help="append a JSON line of results here")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-calibrate", action="store_true", help="skip the confidence calibration on --val")
+    p.add_argument("--calibrate-only", action="store_true",
+                   help="only fit the calibration of --out on --val (no training)")
     return p
 
 
@@ -349,6 +449,12 @@ def main(argv: list[str] | None = None) -> int:
         print("companion train needs the train extra: pip install -e '.[train]'", file=sys.stderr)
         return 2
     torch.set_num_threads(args.threads)
+    if args.calibrate_only:
+        if args.val is None:
+            print("--calibrate-only needs --val", file=sys.stderr)
+            return 2
+        print(json.dumps(calibrate(args.out, args.val, args.threads)))
+        return 0
     ensure_frameset(args.data, args.frames, args.data_seed, args.models, args.camera)
     samples, fx = load_frameset(args.data, args.limit)
     pool = enc.pool_for(fx)
@@ -373,6 +479,9 @@ def main(argv: list[str] | None = None) -> int:
               "train_s_this_run": round(train_s, 1), "steps_done": steps_done, "finished": finished}
     if args.val is not None:
         ensure_frameset(args.val, args.val_frames, args.val_seed, args.models, args.camera)
+        if not args.no_calibrate:
+            result["calibration"] = calibrate(args.out, args.val, args.threads)
+            log.info("calibration %s", result["calibration"])
         from companion.detector_onnx import OnnxDetector
         from companion.eval_detector import evaluate
 
