@@ -1,0 +1,79 @@
+"""Torch-free parts of models.train: augmentation keeps labels on their objects, crops,
+batches and the calibration fit. (Training itself needs torch and is not run in CI.)"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from models import train as tr
+
+
+def _sample(box=(300, 100, 330, 110), z=5.0):
+    d = np.full((376, 672), 40.0, np.float32)
+    x0, y0, x1, y1 = box
+    d[y0:y1, x0:x1] = z
+    return tr.Sample(np.rint(d / 0.001).astype(np.uint16), 0.001, [tuple(map(float, box))], [])
+
+
+def _near_pixels_box(d, z_max):
+    ys, xs = np.nonzero((d > 0) & (d < z_max))
+    return (xs.min(), ys.min(), xs.max() + 1, ys.max() + 1) if len(xs) else None
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 10_000), x0=st.integers(40, 560), y0=st.integers(30, 300))
+def test_augment_moves_labels_with_the_object(seed, x0, y0):
+    """After flip/zoom/stretch/scale the label still frames the near object's pixels (to the
+    rounding of nearest-neighbour resampling), and depth is never negative."""
+    cfg = tr.TrainConfig(holes_p=0.0)
+    s = _sample((x0, y0, x0 + 30, y0 + 12))
+    d, boxes, ignore = tr.augment(s, cfg, np.random.default_rng(seed))
+    assert d.shape == (376, 672) and d.min() >= 0.0
+    seen = _near_pixels_box(d, 20.0)
+    if boxes:
+        assert seen is not None
+        assert all(abs(a - b) <= 2.0 for a, b in zip(boxes[0], seen, strict=True))
+    elif not ignore:  # neither labelled nor ignored: the object must have left the view
+        assert seen is None
+
+
+def test_zoom_divides_depth_by_the_zoom():
+    d = np.full((376, 672), 10.0, np.float32)
+    out, move = tr._zoom(d, 2.0, np.random.default_rng(0))
+    assert np.allclose(out, 5.0)
+    b = move((0.0, 0.0, 10.0, 10.0))
+    assert b[2] - b[0] == pytest.approx(20.0, rel=0.01)
+
+
+def test_crop_keeps_a_drone_most_of_the_time_and_clips_boxes():
+    cfg = tr.TrainConfig(crop_h=192, crop_w=320, crop_on_drone_p=1.0)
+    d = np.zeros((376, 672), np.float32)
+    boxes = [(500.0, 300.0, 530.0, 310.0)]
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        c, kept, ign = tr.crop(d, boxes, [], cfg, rng)
+        assert c.shape == (192, 320)
+        for b in kept:
+            assert 0 <= b[0] < b[2] <= 320 and 0 <= b[1] < b[3] <= 192
+        assert kept or ign
+
+
+def test_make_batch_shapes_and_targets():
+    samples = [_sample(), tr.Sample(np.zeros((376, 672), np.uint16), 0.001, [], [])]
+    cfg = tr.TrainConfig(encoding="inv1", crop_on_drone_p=1.0)
+    b = tr.make_batch(samples, np.array([0, 0, 1]), cfg, 2, 4, 16, np.random.default_rng(0))
+    assert b["x"].shape == (3, 1, 96, 160) and b["heat"].shape == (3, 24, 40)
+    assert b["reg"].shape == (3, 4, 24, 40)
+    full = tr.make_batch(samples, np.array([0]), cfg, 2, 4, 16, np.random.default_rng(0), full=True)
+    assert full["x"].shape == (1, 1, 192, 336)
+
+
+def test_fit_logistic_recovers_known_parameters():
+    rng = np.random.default_rng(0)
+    x = rng.normal(0, 2, 20_000)
+    y = (rng.random(x.size) < 1 / (1 + np.exp(-(1.5 * x - 0.5)))).astype(float)
+    a, b = tr.fit_logistic(x, y)
+    assert a == pytest.approx(1.5, abs=0.1) and b == pytest.approx(-0.5, abs=0.1)
