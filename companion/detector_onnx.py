@@ -18,13 +18,38 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.detector import non_max_suppression, validate_frame
+from companion.detector import validate_frame
 from companion.types import DepthFrame, Detection
 from models import encoding as enc
 
 log = logging.getLogger(__name__)
 
 DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "depthnet.onnx"
+
+
+def nms_boxes(boxes: list[tuple[tuple[int, int, int, int], float]], iou_threshold: float
+              ) -> list[tuple[tuple[int, int, int, int], float]]:
+    """Greedy NMS with the semantics of `companion.detector.non_max_suppression` (keep the
+    most confident, drop boxes overlapping a kept one by IoU >= threshold), vectorised: at
+    the low floor an evaluation asks for (tens of boxes a frame) the pure-Python pairwise
+    loop costs more than the network."""
+    if len(boxes) <= 1:
+        return list(boxes)
+    order = sorted(range(len(boxes)), key=lambda i: -boxes[i][1])
+    b = np.array([boxes[i][0] for i in order], dtype=np.float64)
+    area = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
+    iw = np.clip(np.minimum(b[:, None, 2], b[None, :, 2]) - np.maximum(b[:, None, 0], b[None, :, 0]), 0, None)
+    ih = np.clip(np.minimum(b[:, None, 3], b[None, :, 3]) - np.maximum(b[:, None, 1], b[None, :, 1]), 0, None)
+    inter = iw * ih
+    union = area[:, None] + area[None, :] - inter
+    iou = np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
+    alive = np.ones(len(order), bool)
+    kept = []
+    for i in range(len(order)):
+        if alive[i]:
+            kept.append(boxes[order[i]])
+            alive &= iou[i] < iou_threshold
+    return kept
 
 
 class ModelError(RuntimeError):
@@ -128,8 +153,7 @@ class OnnxDetector:
         heat = self.calibrate(heat) if self._cal is not None else heat
         boxes = enc.decode_heatmap(heat, reg, grid, floor, (frame.camera.width, frame.camera.height),
                                    self.max_boxes)
-        dets = [Detection(bbox=b, confidence=c) for b, c in boxes]
-        return non_max_suppression(dets, self.nms_iou)
+        return [Detection(bbox=b, confidence=c) for b, c in nms_boxes(boxes, self.nms_iou)]
 
     def detect(self, frame: DepthFrame) -> list[Detection]:
         return self.detect_all(frame, self.confidence)

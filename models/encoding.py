@@ -105,13 +105,22 @@ def inverse_depth(depth_m: np.ndarray) -> np.ndarray:
 
 
 def max_pool(a: np.ndarray, pool: int, fill: float) -> np.ndarray:
-    """Max over `pool` x `pool` blocks (ceil: a partial last block is padded with `fill`)."""
+    """Max over `pool` x `pool` blocks (ceil: a partial last block is padded with `fill`).
+
+    Written as an elementwise maximum of the pool^2 strided sub-images: a numpy reduction
+    over the block axes of a reshaped array is about 20x slower on a 672 x 376 frame.
+    """
     if pool == 1:
         return a
     h, w = a.shape
     hp, wp = -(-h // pool) * pool, -(-w // pool) * pool
     a = _pad_to(a, hp, wp, fill)
-    return a.reshape(hp // pool, pool, wp // pool, pool).max(axis=(1, 3))
+    out = a[0::pool, 0::pool].copy()
+    for dy in range(pool):
+        for dx in range(pool):
+            if dy or dx:
+                np.maximum(out, a[dy::pool, dx::pool], out=out)
+    return out
 
 
 def encode(depth_m: np.ndarray, encoding: str, pool: int, multiple: int) -> np.ndarray:
@@ -225,17 +234,17 @@ def decode_heatmap(heat: np.ndarray, reg: np.ndarray, grid: GridSpec, floor: flo
     rows, cols = local_peaks(heat, floor)
     conf = heat[rows, cols]
     order = np.argsort(-conf, kind="stable")[:max_boxes]
-    out = []
-    width, height = image_wh
+    rows, cols, conf = rows[order], cols[order], conf[order]
     s = grid.pool * grid.stride
-    for k in order:
-        r, c = rows[k], cols[k]
-        dx, dy, lw, lh = (float(v) for v in reg[:, r, c])
-        cx, cy = (c + dx) * s, (r + dy) * s
-        w, h = np.exp(np.clip(lw, -5, 8)) * grid.pool, np.exp(np.clip(lh, -5, 8)) * grid.pool
-        x0, y0 = int(round(cx - w / 2)), int(round(cy - h / 2))
-        x1, y1 = int(round(cx + w / 2)), int(round(cy + h / 2))
-        x0, y0, x1, y1 = max(0, x0), max(0, y0), min(width, x1), min(height, y1)
-        if x1 > x0 and y1 > y0:
-            out.append(((x0, y0, x1, y1), float(conf[k])))
-    return out
+    r = reg[:, rows, cols].astype(np.float64)
+    cx, cy = (cols + r[0]) * s, (rows + r[1]) * s
+    w = np.exp(np.clip(r[2], -5, 8)) * grid.pool
+    h = np.exp(np.clip(r[3], -5, 8)) * grid.pool
+    width, height = image_wh
+    x0 = np.clip(np.rint(cx - w / 2), 0, width).astype(int)
+    y0 = np.clip(np.rint(cy - h / 2), 0, height).astype(int)
+    x1 = np.clip(np.rint(cx + w / 2), 0, width).astype(int)
+    y1 = np.clip(np.rint(cy + h / 2), 0, height).astype(int)
+    keep = (x1 > x0) & (y1 > y0)
+    return [((int(a), int(b), int(c), int(d)), float(p))
+            for a, b, c, d, p, k in zip(x0, y0, x1, y1, conf, keep, strict=True) if k]
