@@ -54,7 +54,7 @@ class LockstepOptions:
     # mission to finish and the companion to hand control back
     # Streams the companion turns off (SET_MESSAGE_INTERVAL -1), as an onboard link would: ATTITUDE
     # repeats ATTITUDE_QUATERNION (same stamp, same attitude) and the autopilot's own OBSTACLE_DISTANCE
-    # is not read; parsing them cost ~5 % of a run's CPU time.
+    # is not read: 60 of the ~184 messages a second (PX4 flavour's default streams) left unparsed.
     quiet_streams: tuple[int, ...] = (30, 330)
 
 
