@@ -189,6 +189,7 @@ class Handover:
 
     def _prestream(self, t_ns: int, vehicle: VehicleState, command: VelocityCommand | None,
                    modes: ModeSet) -> list[Action]:
+        self._follow_mission_end(vehicle, modes)
         if vehicle.mode not in (self._start_mode, modes.offboard):
             return self._override(vehicle)
         if self._clear_for_hold(t_ns):
@@ -205,6 +206,7 @@ class Handover:
         if vehicle.mode == modes.offboard and t_ns >= self._engage_after_ns:
             self.state = State.ACTIVE
             return self._active(t_ns, vehicle, command, modes)
+        self._follow_mission_end(vehicle, modes)
         if vehicle.mode not in (self._start_mode, self.resume_mode, modes.offboard):
             return self._override(vehicle)
         retry = self._retry(t_ns, modes.offboard, on_give_up=self._refused)
@@ -249,6 +251,18 @@ class Handover:
             self._threat_steps = 0
             return [StatusText("avoidance: threat over, ready to take over again", SEVERITY_NOTICE)]
         return []
+
+    def _follow_mission_end(self, vehicle: VehicleState, modes: ModeSet) -> None:
+        """PX4 leaves AUTO.MISSION for AUTO.LOITER by itself when the mission's last waypoint is
+        reached, and that can happen while we are still streaming or asking for OFFBOARD. That is
+        not a pilot taking over: take over from the hold mode instead (and give back to it), or the
+        vehicle would be left in the intruder's path for the whole threat. (ArduPilot stays in
+        AUTO at the end of a mission.)"""
+        if (self._ap == "px4" and self._start_mode == modes.mission and vehicle.mode == modes.hold):
+            log.info("mission ended during the take-over: taking over from %s instead", modes.hold)
+            self._start_mode = modes.hold
+            if self.resume_mode == modes.mission:
+                self.resume_mode = modes.hold
 
     # ---- transitions -------------------------------------------------------------------
     def _grounded(self, vehicle: VehicleState) -> list[Action]:

@@ -164,6 +164,23 @@ def test_pilot_override_wins_and_blocks_take_over_until_threat_ends():
     assert of(log2, SendVelocity) and h.state in (State.PRESTREAM, State.ENGAGING, State.ACTIVE)
 
 
+def test_px4_mission_ending_during_take_over_is_not_an_override():
+    """PX4 switches AUTO.MISSION -> AUTO.LOITER by itself at the last waypoint; when that lands
+    between our OFFBOARD request and its effect, the take-over goes on and gives back to LOITER."""
+    h = Handover()
+    ap = FakeAutopilot("px4", "AUTO.MISSION", latency_s=0.2)
+
+    def mission_end(t_s: float, a: FakeAutopilot) -> None:
+        if abs(t_s - 1.1) < 0.01:
+            a.mode = "AUTO.LOITER"
+
+    log = run(h, ap, lambda t: 1.0 <= t < 4.0, 7.0, on_step=mission_end)
+    assert h.overrides == 0
+    assert [a.name for _, a in of(log, SetMode)] == ["OFFBOARD", "AUTO.LOITER"]
+    assert ap.mode == "AUTO.LOITER" and h.state is State.IDLE
+    assert any(t > 3.0 for t, _ in of(log, SendVelocity))  # it really avoided
+
+
 def test_ardupilot_pilot_override_to_loiter():
     h = Handover()
     ap = FakeAutopilot("ardupilot", "AUTO")
