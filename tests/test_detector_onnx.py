@@ -1,0 +1,133 @@
+"""The runtime ONNX detector with the shipped model (companion.detector_onnx)."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from companion.detector import Detector, iou, non_max_suppression
+from companion.detector_onnx import DEFAULT_MODEL, ModelError, OnnxDetector, nms_boxes
+from companion.frames import R_from_euler
+from companion.types import DepthFrame, Detection, Pose, camera_preset
+from sitl.drones import DroneInstance
+from sitl.render import DepthRenderer
+from sitl.scene import Ground
+from sitl.stereo import StereoNoiseModel
+
+
+@pytest.fixture(scope="module")
+def detector():
+    return OnnxDetector(DEFAULT_MODEL, intra_op_threads=1)
+
+
+def _render(camera, model="hex", p_ned=(8.0, 0.5, -5.0), seed=0):
+    """A host level at 5 m looking north over open ground; one drone of `model` (not trained on)."""
+    r = DepthRenderer(camera)
+    pose = Pose(0, np.array([0.0, 0.0, -5.0]), np.eye(3))
+    drones = [DroneInstance(model, np.array(p_ned), R_from_euler(0.1, -0.1, 0.7))] if model else []
+    f = r.render((Ground(0.0),), pose, drones)
+    depth = StereoNoiseModel().apply(f, camera, np.random.default_rng(seed))
+    return DepthFrame(t_ns=0, depth_m=depth, camera=camera), (f.drones[0].bbox if model else None)
+
+
+def test_missing_model_names_the_path(tmp_path):
+    with pytest.raises(ModelError, match=str(tmp_path / "none.onnx")):
+        OnnxDetector(tmp_path / "none.onnx")
+
+
+def test_corrupt_model_names_the_path(tmp_path):
+    bad = tmp_path / "bad.onnx"
+    bad.write_bytes(b"\x08\x01garbage" * 10)
+    with pytest.raises(ModelError, match="bad.onnx"):
+        OnnxDetector(bad)
+
+
+def test_unavailable_providers_are_a_clear_error():
+    with pytest.raises(ModelError, match="execution providers"):
+        OnnxDetector(DEFAULT_MODEL, providers=("NoSuchExecutionProvider",))
+
+
+def test_implements_the_detector_interface_and_reads_metadata(detector):
+    assert isinstance(detector, Detector)
+    assert detector.encoding in ("inv1", "invs2d", "u8x3")
+    assert detector.stride > 0 and detector.multiple % detector.stride == 0
+
+
+def test_finds_the_training_model_against_the_sky(detector):
+    frame, truth = _render(camera_preset("zed-vga"), model="quad")
+    dets = detector.detect(frame)
+    assert dets, "no detection of a quad at 8 m against the sky"
+    best = max(dets, key=lambda d: iou(d.bbox, truth))
+    assert iou(best.bbox, truth) >= 0.5 and best.confidence >= detector.confidence
+
+
+def test_finds_a_held_out_model_at_a_lower_threshold(detector):
+    # Held-out airframes score lower than the quad (see MODEL_CARD.md): a hex at 12 m.
+    frame, truth = _render(camera_preset("zed-vga"), model="hex", p_ned=(12.0, 0.5, -5.5))
+    dets = detector.detect_all(frame, 0.3)
+    assert dets and max(iou(d.bbox, truth) for d in dets) >= 0.5
+
+
+def test_no_drone_no_detection(detector):
+    frame, _ = _render(camera_preset("zed-vga"), model=None)
+    assert detector.detect(frame) == []
+
+
+def test_other_camera_boxes_are_in_its_pixels(detector):
+    cam = camera_preset("zed-hd720")
+    frame, truth = _render(cam, model="quad", p_ned=(10.0, -1.0, -5.5))
+    dets = detector.detect(frame)
+    assert dets and max(iou(d.bbox, truth) for d in dets) >= 0.5
+    assert all(0 <= d.bbox[0] < d.bbox[2] <= cam.width and 0 <= d.bbox[1] < d.bbox[3] <= cam.height
+               for d in dets)
+
+
+def test_floor_gives_a_superset_sorted_after_nms(detector):
+    frame, _ = _render(camera_preset("zed-vga"))
+    low = detector.detect_all(frame, 0.05)
+    high = detector.detect(frame)
+    assert {d.bbox for d in high} <= {d.bbox for d in low}
+    assert all(d.confidence >= 0.05 for d in low)
+
+
+@pytest.mark.parametrize("depth", [
+    np.zeros((376, 672), np.float32),
+    np.full((376, 672), np.nan, np.float32),
+    np.zeros((10, 10), np.float32),
+    np.ones((376, 672, 3), np.float32),
+    np.full((376, 672), "x"),
+])
+def test_bad_frames_are_skipped_with_a_log(detector, depth, caplog):
+    cam = camera_preset("zed-vga")
+    with caplog.at_level(logging.WARNING, logger="companion.detector_onnx"):
+        assert detector.detect(DepthFrame(t_ns=0, depth_m=depth, camera=cam)) == []
+    assert "skipped" in caplog.text
+
+
+def test_same_frame_same_boxes(detector):
+    frame, _ = _render(camera_preset("zed-vga"), seed=3)
+    assert detector.detect(frame) == detector.detect(frame)
+
+
+def test_calibration_is_monotonic_and_optional(detector):
+    p = np.linspace(0.01, 0.99, 50)
+    q = detector.calibrate(p)
+    assert np.all(np.diff(q) > 0) and np.all((q > 0) & (q < 1))
+    raw = OnnxDetector(DEFAULT_MODEL, intra_op_threads=1, calibrated=False)
+    np.testing.assert_array_equal(raw.calibrate(p), p)
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 60), st.integers(0, 60), st.integers(1, 30), st.integers(1, 30),
+                          st.floats(0.01, 1.0)), max_size=25),
+       st.sampled_from([0.3, 0.5, 0.7]))
+def test_vectorised_nms_matches_the_shared_one(raw, thr):
+    # Distinct confidences: ties may be broken differently, both answers being right.
+    boxes = [((x, y, x + w, y + h), c + 1e-6 * i) for i, (x, y, w, h, c) in enumerate(raw)]
+    ours = nms_boxes(boxes, thr)
+    ref = non_max_suppression([Detection(b, c) for b, c in boxes], thr)
+    assert [(d.bbox, d.confidence) for d in ref] == ours
