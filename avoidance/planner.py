@@ -69,6 +69,11 @@ class AvoidanceConfig:
     plan_margin_m: float = 0.25          # chosen velocities keep this much beyond the bubble
     hold_s: float = 1.0                  # clear must last this long before the override ends
     confirmed_only: bool = True
+    # A confirmed track that disappears is still avoided (predicted at constant velocity, its bubble
+    # grown by its covariance) for this long after its last stamp: mid-manoeuvre the intruder most
+    # often leaves the camera's field of view, not the sky, and forgetting it handed the vehicle back
+    # to a mission that flew straight into it (campaign seed 100009: 0.87 m).
+    memory_s: float = 6.0
     n_headings: int = 24                 # directions sampled in the reach disc
     n_speeds: int = 4                    # radii sampled in the reach disc
     n_vertical: int = 2                  # vertical rates per direction besides level
@@ -86,6 +91,7 @@ class AvoidanceConfig:
                 raise ValueError(f"AvoidanceConfig.{name} must be > 0")
         non_negative = ("k_sigma", "max_inflation_m", "intruder_accel_sigma_m_s2", "max_climb_m_s",
                         "max_descent_m_s", "latency_s", "threat_on_margin_m", "plan_margin_m", "hold_s",
+                        "memory_s",
                         "vertical_weight", "side_weight_m_s", "side_lock_weight_m_s", "smooth_weight")
         for name in non_negative:
             if not getattr(self, name) >= 0:
@@ -133,6 +139,7 @@ class Avoider:
         self._episode: _Episode | None = None
         self._last_t_ns: int | None = None
         self._in_flight = SetpointsInFlight(int(round(self.config.latency_s * 1e9)))
+        self._memory: dict[int, Track] = {}  # track id -> its latest state (see memory_s)
 
     @property
     def threat(self) -> bool:
@@ -142,6 +149,18 @@ class Avoider:
         self._episode = None
         self._last_t_ns = None
         self._in_flight.clear()
+        self._memory.clear()
+
+    def _remember(self, t_ns: int, tracks: Iterable[Track]) -> list[Track]:
+        """The tracks given, plus those seen in the last `memory_s` that are no longer given."""
+        cfg = self.config
+        given = [tr for tr in tracks if tr.confirmed or not cfg.confirmed_only]
+        for tr in given:
+            self._memory[tr.track_id] = tr
+        keep_ns = int(round(cfg.memory_s * 1e9))
+        self._memory = {i: tr for i, tr in self._memory.items() if t_ns - tr.t_ns <= keep_ns}
+        ids = {tr.track_id for tr in given}
+        return given + [tr for i, tr in self._memory.items() if i not in ids]
 
     def decide(self, t_ns: int, tracks: Iterable[Track], vehicle: VehicleState,
                v_desired_ned: np.ndarray | None = None) -> VelocityCommand:
@@ -162,6 +181,7 @@ class Avoider:
         if not (vehicle.armed and not vehicle.landed):
             self._episode = None
             self._in_flight.clear()
+            self._memory.clear()
             return VelocityCommand(t_ns, None, False, "not airborne")
         p_now = np.asarray(vehicle.p_ned_m, dtype=np.float64)
         v_now = np.asarray(vehicle.v_ned_m_s, dtype=np.float64)
@@ -175,7 +195,8 @@ class Avoider:
         # Until the new command acts, the autopilot keeps following the setpoints already in flight.
         p_act, v_act = self._in_flight.host_at(p_now, v_now, vehicle.t_ns, t_act_ns, cfg.max_accel_m_s2,
                                                v_des)
-        pred = predict_tracks(tracks, t_act_ns, accel_sigma_m_s2=cfg.intruder_accel_sigma_m_s2,
+        pred = predict_tracks(self._remember(t_ns, tracks), t_act_ns,
+                              accel_sigma_m_s2=cfg.intruder_accel_sigma_m_s2,
                               confirmed_only=cfg.confirmed_only)
         radius = cfg.safety_radius_m + uncertainty_inflation_m(pred.cov_p_ned_m2, cfg.k_sigma,
                                                                cfg.max_inflation_m)

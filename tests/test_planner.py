@@ -136,7 +136,9 @@ def test_far_or_receding_track_gives_no_override():
     away = av.decide(1, [track((10.0, 0.0, -10.0), (6.0, 0, 0))], vehicle(), np.array([4.0, 0, 0]))
     assert away.v_ned_m_s is None and not away.threat
     assert away.min_separation_m == pytest.approx(10.0 + 2.0 * CFG.latency_s, abs=1e-6)
-    none = av.decide(2, [], vehicle(), np.array([4.0, 0, 0]))
+    remembered = av.decide(2, [], vehicle(), np.array([4.0, 0, 0]))  # gone, remembered: still receding
+    assert remembered.v_ned_m_s is None and remembered.reason == "clear"
+    none = Avoider().decide(2, [], vehicle(), np.array([4.0, 0, 0]))
     assert none.v_ned_m_s is None and none.reason == "no tracks"
 
 
@@ -192,7 +194,7 @@ def test_noise_does_not_flip_side():
 
 
 def test_threat_ends_after_hold_time():
-    cfg = replace(CFG, hold_s=1.0)
+    cfg = replace(CFG, hold_s=1.0, memory_s=0.0)
     av = Avoider(cfg)
     v_des = np.array([4.0, 0.0, 0.0])
     threat = [track((20.0, 0.0, -10.0), (-2.0, 0.0, 0.0))]
@@ -204,6 +206,21 @@ def test_threat_ends_after_hold_time():
     first_off = next(k for k, c in enumerate(states, start=1) if not c.threat)
     assert (first_off - 1) * DT_NS * 1e-9 >= cfg.hold_s - 1e-9
     assert all(c.v_ned_m_s is None for c in states[first_off - 1:])
+
+
+def test_vanished_threat_is_avoided_for_memory_s_then_forgotten():
+    """A confirmed intruder that leaves the camera's view mid-manoeuvre (its track deleted) is still
+    on its way: it stays a threat, predicted from its last state, until memory_s has passed."""
+    cfg = replace(CFG, hold_s=0.5, memory_s=3.0)
+    av = Avoider(cfg)
+    v_des = np.array([2.0, 0.0, 0.0])
+    threat = [track((25.0, 0.0, -10.0), (-2.0, 0.0, 0.0))]
+    assert av.decide(0, threat, vehicle(v=(2.0, 0, 0)), v_des).threat
+    states = [(k * DT_NS * 1e-9, av.decide(k * DT_NS, [], vehicle(v=(2.0, 0, 0), t_ns=k * DT_NS), v_des))
+              for k in range(1, 100)]
+    assert all(c.threat and c.v_ned_m_s is not None for t, c in states if t <= cfg.memory_s)
+    assert all(not c.threat and c.reason == "no tracks" for t, c in states
+               if t > cfg.memory_s + cfg.hold_s + 0.1)
 
 
 def test_two_intruders_head_on_and_from_the_right():
