@@ -18,7 +18,7 @@ def _scene(h: int = 376, w: int = 672) -> np.ndarray:
 
 
 def test_channels_and_unknown_encoding():
-    assert [enc.channels(e) for e in enc.ENCODINGS] == [1, 4, 3]
+    assert [enc.channels(e) for e in enc.ENCODINGS] == [1, 1, 3]
     with pytest.raises(ValueError, match="unknown encoding"):
         enc.channels("rgb")
     with pytest.raises(ValueError, match="unknown encoding"):
@@ -37,7 +37,8 @@ def test_pool_follows_focal_length():
 def test_encode_shape_is_padded_to_the_multiple(encoding):
     x = enc.encode(_scene(), encoding, 2, 16)
     assert x.dtype == np.float32
-    assert x.shape == (enc.channels(encoding), 192, 336)
+    f = enc.fold(encoding)
+    assert x.shape == (enc.channels(encoding), 192 * f, 336 * f)
     assert np.all(np.isfinite(x))
 
 
@@ -57,22 +58,21 @@ def test_inv1_max_pool_keeps_a_small_near_object():
     assert np.all(x[:, :25] == enc.INVALID_VALUE)
 
 
-def test_invs2d_is_lossless_rearrangement():
+def test_invs2d_keeps_full_resolution_for_the_network_fold():
     d = _scene()
-    x = enc.encode(d, "invs2d", 2, 16)
-    inv = enc.inverse_depth(d)
-    # Channel (a, b) holds pixel (2i + a, 2j + b).
-    for a in (0, 1):
-        for b in (0, 1):
-            np.testing.assert_array_equal(x[2 * a + b, :188, :336], inv[a::2, b::2])
-    assert np.all(x[:, 188:, :] == enc.INVALID_VALUE)
+    assert enc.fold("invs2d") == 2 and enc.fold("inv1") == 1
+    x = enc.encode(d, "invs2d", 2, 32)
+    assert x.shape == (1, 384, 672)
+    np.testing.assert_array_equal(x[0, :376], enc.inverse_depth(d))
+    assert np.all(x[0, 376:] == enc.INVALID_VALUE)
 
 
 def test_invs2d_pools_first_on_finer_cameras():
     d = np.full((720, 1280), 10.0, np.float32)
-    assert enc.effective_pool("invs2d", 4) == 4
-    assert enc.effective_pool("invs2d", 1) == 2
-    assert enc.encode(d, "invs2d", 4, 16).shape == (4, 192, 320)
+    assert enc.input_pool("invs2d", 4) == 2
+    assert enc.input_pool("invs2d", 1) == 1
+    assert enc.input_pool("inv1", 4) == 4
+    assert enc.encode(d, "invs2d", 4, 32).shape == (1, 384, 640)
 
 
 def test_u8x3_encodes_linear_depth_with_zero_for_no_depth():
