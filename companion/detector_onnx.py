@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from companion.box_refine import refine_box
 from companion.detector import validate_frame
 from companion.types import DepthFrame, Detection
 from models import encoding as enc
@@ -88,11 +89,15 @@ class OnnxDetector:
     def __init__(self, model_path: str | Path = DEFAULT_MODEL, *, confidence: float = 0.7,
                  nms_iou: float = 0.5, intra_op_threads: int = 2,
                  providers: Sequence[str] = ("CPUExecutionProvider",), max_boxes: int = 50,
-                 calibrated: bool = True):
+                 calibrated: bool = True, scales: Sequence[int] = (1, 2), refine_boxes: bool = True):
         self.model_path = Path(model_path)
         self.confidence = float(confidence)
         self.nms_iou = float(nms_iou)
         self.max_boxes = int(max_boxes)
+        if not scales or any(int(k) < 1 for k in scales):
+            raise ValueError(f"scales must be positive integers, got {scales!r}")
+        self.scales = tuple(int(k) for k in scales)
+        self.refine_boxes = bool(refine_boxes)
         self._sess = _session(self.model_path, intra_op_threads, providers)
         meta = self._sess.get_modelmeta().custom_metadata_map
         try:
@@ -135,9 +140,11 @@ class OnnxDetector:
     def pool_for(self, fx_px: float) -> int:
         return max(1, int(round(fx_px / self.reference_fx_px)))
 
-    def raw(self, frame: DepthFrame) -> tuple[np.ndarray, np.ndarray, enc.GridSpec]:
-        """Network outputs for a frame already validated: heat (Hg x Wg), reg (4 x Hg x Wg)."""
-        pool = self.pool_for(frame.camera.fx)
+    def raw(self, frame: DepthFrame, scale: int = 1) -> tuple[np.ndarray, np.ndarray, enc.GridSpec]:
+        """Network outputs for a frame already validated: heat (Hg x Wg), reg (4 x Hg x Wg).
+        `scale` > 1 reduces the input that much more, so a drone too near (too many pixels)
+        for the trained scale looks like one at `scale` times the range."""
+        pool = self.pool_for(frame.camera.fx) * int(scale)
         x = enc.encode(frame.depth_m, self.encoding, pool, self.multiple)[None]
         heat, reg = self._sess.run(None, {self._input: x})
         grid = enc.GridSpec(pool=enc.input_pool(self.encoding, pool), stride=self.stride)
@@ -149,10 +156,14 @@ class OnnxDetector:
         if why is not None:
             log.warning("onnx detector skipped frame %d: %s", frame.seq, why)
             return []
-        heat, reg, grid = self.raw(frame)
-        heat = self.calibrate(heat) if self._cal is not None else heat
-        boxes = enc.decode_heatmap(heat, reg, grid, floor, (frame.camera.width, frame.camera.height),
-                                   self.max_boxes)
+        boxes = []
+        for scale in self.scales:
+            heat, reg, grid = self.raw(frame, scale)
+            heat = self.calibrate(heat) if self._cal is not None else heat
+            boxes += enc.decode_heatmap(heat, reg, grid, floor,
+                                        (frame.camera.width, frame.camera.height), self.max_boxes)
+        if self.refine_boxes:
+            boxes = [(refine_box(frame.depth_m, b, frame.camera), c) for b, c in boxes]
         return [Detection(bbox=b, confidence=c) for b, c in nms_boxes(boxes, self.nms_iou)]
 
     def detect(self, frame: DepthFrame) -> list[Detection]:

@@ -1,0 +1,70 @@
+"""Depth-based box refinement: fit a detection's box to the object's own depth silhouette.
+
+The network was trained on one airframe, so its box regression keeps that airframe's flat
+shape; on a hexarotor with legs, an octocopter or a VTOL at close range the box is far too
+small. Depth itself says where the object ends: around the detection's nearest dense depth
+(the localizer's `cluster` idea) the object's pixels lie within its own depth extent plus the
+stereo error, and they are connected. The refined box is the bounding box of the connected
+pixels within that depth band, searched in a window a few times the original box, and it is
+used only when it is a plausible growth of the original (it contains most of it and does not
+run into the window's edge, which would mean it merged with a wall or the ground).
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from companion.types import CameraModel
+
+DEPTH_EXTENT_M = 0.6  # half of the largest airframe's depth extent we expect (~1.2 m octo/VTOL)
+
+
+def _nearest_dense_depth(z: np.ndarray, min_count: int) -> float | None:
+    """Smallest depth that has at least `min_count` valid pixels within ±0.15 m of it."""
+    zs = np.sort(z)
+    if zs.size < min_count:
+        return None
+    hi = np.searchsorted(zs, zs + 0.3, side="right")
+    dense = np.nonzero(hi - np.arange(zs.size) >= min_count)[0]
+    if dense.size == 0:
+        return None
+    i = int(dense[0])
+    return float(np.median(zs[i:hi[i]]))
+
+
+def refine_box(depth_m: np.ndarray, bbox: tuple[int, int, int, int], camera: CameraModel,
+               *, grow: float = 1.5) -> tuple[int, int, int, int]:
+    """The box of the depth silhouette around `bbox`, or `bbox` itself when none is plausible."""
+    height, width = depth_m.shape
+    x0, y0, x1, y1 = bbox
+    bw, bh = max(1, x1 - x0), max(1, y1 - y0)
+    inner = depth_m[y0:y1, x0:x1]
+    valid_inner = inner[camera.valid_depth(inner)]
+    z_ref = _nearest_dense_depth(valid_inner, max(3, valid_inner.size // 20))
+    if z_ref is None:
+        return bbox
+    tol = DEPTH_EXTENT_M + 3.0 * float(camera.depth_sigma_m(z_ref))
+    wx0, wy0 = max(0, int(x0 - grow * bw)), max(0, int(y0 - grow * bh))
+    wx1, wy1 = min(width, int(x1 + grow * bw)), min(height, int(y1 + grow * bh))
+    win = depth_m[wy0:wy1, wx0:wx1]
+    with np.errstate(invalid="ignore"):
+        mask = (camera.valid_depth(win) & (np.abs(win - z_ref) <= tol)).astype(np.uint8)
+    if not mask.any():
+        return bbox
+    # close the small gaps stereo leaves in a thin airframe (arms, rotor discs)
+    mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    sub = labels[y0 - wy0:y1 - wy0, x0 - wx0:x1 - wx0]
+    ids, counts = np.unique(sub[sub > 0], return_counts=True)
+    if ids.size == 0:
+        return bbox
+    k = int(ids[np.argmax(counts)])
+    sx, sy, sw, sh = (int(v) for v in stats[k, :4])
+    nx0, ny0, nx1, ny1 = wx0 + sx, wy0 + sy, wx0 + sx + sw, wy0 + sy + sh
+    touches = ((nx0 <= wx0 and wx0 > 0) or (ny0 <= wy0 and wy0 > 0)
+               or (nx1 >= wx1 and wx1 < width) or (ny1 >= wy1 and wy1 < height))
+    if touches:
+        return bbox  # merged with something larger than a drone: keep the network's box
+    # the union keeps what the network saw even where stereo left holes
+    return (min(x0, nx0), min(y0, ny0), max(x1, nx1), max(y1, ny1))
