@@ -17,7 +17,7 @@ def segment_min_distance(d0: np.ndarray, d1: np.ndarray) -> tuple[float, float]:
     """Minimum of |d0 + a (d1 - d0)| over a in [0, 1]; returns (distance, a)."""
     dd = d1 - d0
     den = float(dd @ dd)
-    a = 0.0 if den < 1e-12 else float(np.clip(-(d0 @ dd) / den, 0.0, 1.0))
+    a = 0.0 if den <= 0.0 else float(np.clip(-(d0 @ dd) / den, 0.0, 1.0))
     return float(np.linalg.norm(d0 + a * dd)), a
 
 
