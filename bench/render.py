@@ -21,38 +21,12 @@ import time  # noqa: E402
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
+from frame_cases import random_cases, timing_stats  # noqa: E402
 
-from companion.frames import R_from_euler  # noqa: E402
-from companion.types import CAMERA_PRESETS, Pose, camera_preset  # noqa: E402
-from sitl.drones import DRONE_MODELS, DroneInstance  # noqa: E402
+from companion.types import CAMERA_PRESETS, camera_preset  # noqa: E402
 from sitl.render import DepthRenderer  # noqa: E402
 from sitl.scenario import default_scene  # noqa: E402
 from sitl.stereo import StereoNoiseModel  # noqa: E402
-
-
-def _cases(rng: np.random.Generator, n: int) -> list[tuple[Pose, list[DroneInstance]]]:
-    cases = []
-    for _ in range(n):
-        host = np.array([rng.uniform(0, 40), rng.uniform(-2, 2), -6.0 + rng.uniform(-1, 1)])
-        R = R_from_euler(*rng.uniform([-0.2, -0.2, -0.3], [0.2, 0.2, 0.3]))
-        drones = []
-        for _ in range(2):
-            ahead = R @ np.array([rng.uniform(3, 25), rng.uniform(-3, 3), rng.uniform(-1.5, 1.5)])
-            drones.append(DroneInstance(str(rng.choice(DRONE_MODELS)), host + ahead,
-                                        R_from_euler(*rng.uniform(-0.3, 0.3, 3))))
-        cases.append((Pose(0, host, R), drones))
-    return cases
-
-
-def _stats(wall_ms: list[float], cpu_ms: list[float]) -> dict:
-    """Wall-clock figures, and this thread's CPU time (what one idle core would take; the
-    wall figures grow when other processes share the cores)."""
-    a, c = np.asarray(wall_ms), np.asarray(cpu_ms)
-    return {"median_ms": round(float(np.median(a)), 2), "p90_ms": round(float(np.percentile(a, 90)), 2),
-            "fps": round(1000.0 / float(np.median(a)), 1),
-            "cpu_median_ms": round(float(np.median(c)), 2),
-            "cpu_p90_ms": round(float(np.percentile(c, 90)), 2),
-            "cpu_fps": round(1000.0 / float(np.median(c)), 1)}
 
 
 def bench_camera(name: str, frames: int, seed: int = 0) -> dict:
@@ -61,7 +35,7 @@ def bench_camera(name: str, frames: int, seed: int = 0) -> dict:
     noise = StereoNoiseModel()
     scene = default_scene()
     rng = np.random.default_rng(seed)
-    cases = _cases(rng, frames)
+    cases = random_cases(rng, frames)
     renderer.render(scene, *cases[0])  # compile the scene and drone models once
     noise.apply(renderer.render(scene, *cases[0]), cam, rng)  # and the noise tables
     wall: dict[str, list[float]] = {"render": [], "noise": [], "render_plus_noise": []}
@@ -77,7 +51,7 @@ def bench_camera(name: str, frames: int, seed: int = 0) -> dict:
             wall[key].append(w * 1e3)
             cpu[key].append(c * 1e3)
     out = {"width": cam.width, "height": cam.height, "frames": frames}
-    out.update({k: _stats(wall[k], cpu[k]) for k in wall})
+    out.update({k: timing_stats(wall[k], cpu[k], digits=2) for k in wall})
     return out
 
 

@@ -27,34 +27,13 @@ import time  # noqa: E402
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
+from frame_cases import random_cases, timing_stats  # noqa: E402
 
 from companion.frames import R_from_euler  # noqa: E402
 from companion.types import CAMERA_PRESETS, Pose, camera_preset  # noqa: E402
-from sitl.drones import DRONE_MODELS, DroneInstance  # noqa: E402
 from sitl.scenario import default_scene  # noqa: E402
 from sitl.scene import Box, Ground  # noqa: E402
 from sitl.stereo_sgbm import SgbmStereo  # noqa: E402
-
-
-def _cases(rng: np.random.Generator, n: int) -> list[tuple[Pose, list[DroneInstance]]]:
-    cases = []
-    for _ in range(n):
-        host = np.array([rng.uniform(0, 40), rng.uniform(-2, 2), -6.0 + rng.uniform(-1, 1)])
-        R = R_from_euler(*rng.uniform([-0.2, -0.2, -0.3], [0.2, 0.2, 0.3]))
-        drones = []
-        for _ in range(2):
-            ahead = R @ np.array([rng.uniform(3, 25), rng.uniform(-3, 3), rng.uniform(-1.5, 1.5)])
-            drones.append(DroneInstance(str(rng.choice(DRONE_MODELS)), host + ahead,
-                                        R_from_euler(*rng.uniform(-0.3, 0.3, 3))))
-        cases.append((Pose(0, host, R), drones))
-    return cases
-
-
-def _stats(wall_ms: list[float], cpu_ms: list[float]) -> dict:
-    a, c = np.asarray(wall_ms), np.asarray(cpu_ms)
-    return {"median_ms": round(float(np.median(a)), 1), "p90_ms": round(float(np.percentile(a, 90)), 1),
-            "cpu_median_ms": round(float(np.median(c)), 1),
-            "cpu_p90_ms": round(float(np.percentile(c, 90)), 1)}
 
 
 def _timed(fn, wall: list[float], cpu: list[float]):
@@ -70,7 +49,7 @@ def bench(camera: str, frames: int, seed: int = 0) -> dict:
     stereo = SgbmStereo(cam)
     scene = default_scene()
     rng = np.random.default_rng(seed)
-    cases = _cases(rng, frames)
+    cases = random_cases(rng, frames)
     stereo.depth(scene, *cases[0], rng=rng)  # compile the scene, drone models, texture tile
     keys = ("render_pair", "shading", "sgbm", "total")
     wall: dict[str, list[float]] = {k: [] for k in keys}
@@ -88,7 +67,7 @@ def bench(camera: str, frames: int, seed: int = 0) -> dict:
         valid.append(float(np.count_nonzero(depth)) / depth.size)
     out = {"camera": camera, "width": cam.width, "height": cam.height, "frames": frames,
            "valid_fraction_median": round(float(np.median(valid)), 3)}
-    out.update({k: _stats(wall[k], cpu[k]) for k in keys})
+    out.update({k: timing_stats(wall[k], cpu[k], digits=1) for k in keys})
     modes = {}
     for mode in ("3way", "sgbm", "hh4"):
         matcher = SgbmStereo(cam, mode=mode)
@@ -96,7 +75,7 @@ def bench(camera: str, frames: int, seed: int = 0) -> dict:
         c: list[float] = []
         for imgs in pairs[: max(3, frames // 3)]:
             _timed(lambda imgs=imgs, m=matcher: m.match(*imgs), w, c)
-        modes[mode] = _stats(w, c)
+        modes[mode] = timing_stats(w, c, digits=1)
     out["sgbm_by_mode"] = modes
     return out
 
