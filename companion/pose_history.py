@@ -183,17 +183,11 @@ class PoseHistory:
                     return s.x[-1].copy()
                 v = (s.x[-1] - s.x[-2]) / ((s.t[-1] - s.t[-2]) * 1e-9)
             return s.x[-1] + v * (dt_ns * 1e-9)
-        b = s.bracket(t_ns)
-        if b is None:
+        f = self._fraction(s, t_ns)
+        if f is None:
             return None
-        i0, i1 = b
-        if i0 == i1:
-            return s.x[i0].copy()
-        span = s.t[i1] - s.t[i0]
-        if span > self.max_gap_ns:
-            return None
-        a = (t_ns - s.t[i0]) / span
-        return (1.0 - a) * s.x[i0] + a * s.x[i1]
+        i0, i1, a = f
+        return s.x[i0].copy() if i0 == i1 else (1.0 - a) * s.x[i0] + a * s.x[i1]
 
     def _attitude_at(self, t_ns: int) -> np.ndarray | None:
         s = self._att
@@ -209,16 +203,25 @@ class PoseHistory:
             a = 1.0 + dt_ns / (s.t[-1] - s.t[-2])
             q = slerp(s.x[-2], s.x[-1], a)
             return q / np.linalg.norm(q)
+        f = self._fraction(s, t_ns)
+        if f is None:
+            return None
+        i0, i1, a = f
+        return s.x[i0].copy() if i0 == i1 else slerp(s.x[i0], s.x[i1], a)
+
+    def _fraction(self, s: _Stream, t_ns: int) -> tuple[int, int, float] | None:
+        """The samples around t_ns and how far between them it lies; None outside the data
+        or across a gap longer than max_gap_ns (no interpolation over a telemetry drop-out)."""
         b = s.bracket(t_ns)
         if b is None:
             return None
         i0, i1 = b
         if i0 == i1:
-            return s.x[i0].copy()
+            return i0, i1, 0.0
         span = s.t[i1] - s.t[i0]
         if span > self.max_gap_ns:
             return None
-        return slerp(s.x[i0], s.x[i1], (t_ns - s.t[i0]) / span)
+        return i0, i1, (t_ns - s.t[i0]) / span
 
 
 def _finite_vec(x: Sequence[float] | np.ndarray, n: int, name: str) -> np.ndarray:
