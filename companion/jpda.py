@@ -76,10 +76,14 @@ def clusters(valid: np.ndarray) -> list[np.ndarray]:
             i = parent[i]
         return i
 
-    for j in shared.tolist():
-        first, *rest = np.flatnonzero(valid[:, j]).tolist()
-        r0 = root(first)
-        for i in rest:
+    # one nonzero call for all shared columns: (column, track) pairs, column-major
+    cols, tracks = np.nonzero(valid[:, shared].T)
+    r0 = -1
+    prev_col = -1
+    for c, i in zip(cols.tolist(), tracks.tolist(), strict=True):
+        if c != prev_col:  # first track of this measurement's column
+            prev_col, r0 = c, root(i)
+        else:
             parent[root(i)] = r0
     groups: dict[int, list[int]] = {}
     for i in sorted(parent):

@@ -65,6 +65,7 @@ class TrainConfig:
     aniso_max: float = 1.5
     world_scale_min: float = 0.8
     world_scale_max: float = 1.25
+    appendage_p: float = 0.0
     extra: dict = field(default_factory=dict)
 
 
@@ -155,6 +156,59 @@ def _stretch(d: np.ndarray, boxes: list, ignore: list, cfg: TrainConfig, rng: np
     return out, kept, ign + cut
 
 
+def _appendages(d: np.ndarray, boxes: list, rng: np.random.Generator) -> list:
+    """Grow each drone (probability `appendage_p` per box, applied by the caller) by 1-3 bars
+    at its own near depth -- wings, legs, extra arms, a mast -- and widen its box to the union.
+    Airframes the network never saw differ from the training quad mostly in such parts, so
+    this teaches "a compact object standing out of the background" rather than one outline.
+    Works on `d` in place; returns the new boxes."""
+    h, w = d.shape
+    out = []
+    for b in boxes:
+        x0, y0, x1, y1 = (int(round(v)) for v in b)
+        x0, y0, x1, y1 = max(0, x0), max(0, y0), min(w, x1), min(h, y1)
+        patch = d[y0:y1, x0:x1]
+        valid = patch[patch > 0]
+        if x1 - x0 < 3 or y1 - y0 < 3 or valid.size < 4:
+            out.append(b)
+            continue
+        z = float(np.percentile(valid, 10))
+        bw, bh = x1 - x0, y1 - y0
+        nx0, ny0, nx1, ny1 = x0, y0, x1, y1
+        for _ in range(int(rng.integers(1, 4))):
+            kind = rng.random()
+            t = max(1, int(round(rng.uniform(0.08, 0.25) * min(bw, bh))))  # bar thickness
+            if kind < 0.45:  # horizontal: wing or arm through the body
+                cy = int(rng.integers(y0, y1))
+                ext = int(round(rng.uniform(0.1, 0.6) * bw))
+                ax0, ax1 = x0 - ext, x1 + ext
+                ay0, ay1 = cy - t // 2, cy - t // 2 + t
+            elif kind < 0.8:  # vertical, downwards: legs, landing gear, payload
+                cx = int(rng.integers(x0, x1))
+                ext = int(round(rng.uniform(0.2, 0.8) * bh))
+                ax0, ax1 = cx - t // 2, cx - t // 2 + t
+                ay0, ay1 = y1 - t, y1 + ext
+            else:  # vertical, upwards: mast, GPS, tail
+                cx = int(rng.integers(x0, x1))
+                ext = int(round(rng.uniform(0.1, 0.5) * bh))
+                ax0, ax1 = cx - t // 2, cx - t // 2 + t
+                ay0, ay1 = y0 - ext, y0 + t
+            ax0, ay0, ax1, ay1 = max(0, ax0), max(0, ay0), min(w, ax1), min(h, ay1)
+            if ax1 <= ax0 or ay1 <= ay0:
+                continue
+            region = d[ay0:ay1, ax0:ax1]
+            # Per-pixel matching noise and dropouts, like the rest of the frame: a clean bar
+            # would be a shortcut the network could learn.
+            bar = (z * rng.uniform(0.98, 1.02)
+                   * (1.0 + rng.normal(0.0, rng.uniform(0.003, 0.03), region.shape))).astype(np.float32)
+            bar[rng.random(region.shape) < rng.uniform(0.0, 0.2)] = np.inf
+            # The bar hides what is behind it, not what is in front of it.
+            np.copyto(region, bar, where=np.isfinite(bar) & ((region <= 0) | (region > bar)))
+            nx0, ny0, nx1, ny1 = min(nx0, ax0), min(ny0, ay0), max(nx1, ax1), max(ny1, ay1)
+        out.append((float(nx0), float(ny0), float(nx1), float(ny1)))
+    return out
+
+
 def augment(s: Sample, cfg: TrainConfig, rng: np.random.Generator) -> tuple[np.ndarray, list, list]:
     """Random flip, consistent zoom, stretch, world scale and holes. Returns depth (m), boxes
     and ignore boxes."""
@@ -165,6 +219,8 @@ def augment(s: Sample, cfg: TrainConfig, rng: np.random.Generator) -> tuple[np.n
         d = d[:, ::-1].copy()
         boxes = [(w - b[2], b[1], w - b[0], b[3]) for b in boxes]
         ignore = [(w - b[2], b[1], w - b[0], b[3]) for b in ignore]
+    if cfg.appendage_p > 0 and boxes and rng.random() < cfg.appendage_p:
+        boxes = _appendages(d, boxes, rng)
     cut: list = []
     if rng.random() < 0.6:
         k = float(np.exp(rng.uniform(np.log(cfg.zoom_min), np.log(cfg.zoom_max))))
@@ -257,6 +313,10 @@ def train(samples: list[Sample], cfg: TrainConfig, pool: int, checkpoint: Path |
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     rng = np.random.default_rng(cfg.seed)
     step = 0
+    init = cfg.extra.get("init")
+    if init and not (checkpoint is not None and checkpoint.is_file()):
+        net.load_state_dict(torch.load(init, weights_only=False)["net"])
+        log.info("initialised from the weights in %s", init)
     if checkpoint is not None and checkpoint.is_file():
         state = torch.load(checkpoint, weights_only=False)
         if state["config"] != asdict(cfg):
@@ -425,6 +485,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=3000)
     p.add_argument("--batch", type=int, default=16)
     p.add_argument("--lr", type=float, default=3e-3)
+    p.add_argument("--appendage-p", type=float, default=0.0,
+                   help="probability per frame of growing bars (wings, legs, masts) on its drones")
+    p.add_argument("--zoom-max", type=float, default=1.5, help="largest consistent zoom (nearer drones)")
+    p.add_argument("--full-frame-p", type=float, default=0.25, help="share of whole-frame steps")
+    p.add_argument("--init", type=Path, default=None,
+                   help="start from the weights of this checkpoint (fresh optimiser and schedule)")
     p.add_argument("--seed", type=int, default=0, help="training seed (init, sampling, augmentation)")
     p.add_argument("--checkpoint", type=Path, default=None, help="default: checkpoints/<out stem>.ckpt")
     p.add_argument("--checkpoint-every", type=int, default=100)
@@ -459,7 +525,10 @@ def main(argv: list[str] | None = None) -> int:
     samples, fx = load_frameset(args.data, args.limit)
     pool = enc.pool_for(fx)
     cfg = TrainConfig(arch=args.arch, encoding=args.encoding, width=args.width, steps=args.steps,
-                      batch=args.batch, lr=args.lr, seed=args.seed)
+                      batch=args.batch, lr=args.lr, seed=args.seed, appendage_p=args.appendage_p,
+                      zoom_max=args.zoom_max, full_frame_p=args.full_frame_p)
+    if args.init is not None:
+        cfg.extra["init"] = str(args.init)
     ckpt = args.checkpoint or Path("checkpoints") / f"{args.out.stem}.ckpt"
     ckpt.parent.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
