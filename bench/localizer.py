@@ -83,9 +83,15 @@ def make_frameset(out_dir: Path, n_frames: int, rng: np.random.Generator,
 
 def _verdict(report: dict) -> dict:
     """The targets: cluster's RMS depth error below min's in every bin, and below 2 % of
-    range (RMS of dZ / Z) in each bin of [0, 10) m."""
+    range (RMS of dZ / Z) in [0, 10) m, both as one pooled bin and in each of its two bins."""
     ours, paper1 = report["methods"]["cluster"]["bins"], report["methods"]["min"]["bins"]
-    return {"cluster_beats_min_every_bin": all(
+    near = [b for b in ours[:2] if b["rms_z_rel"] is not None and b["count"]]
+    # the whole [0, 10) m range as one bin: the count-weighted mean of the squared errors
+    n_near = sum(b["count"] for b in near)
+    pooled = float(np.sqrt(sum(b["count"] * b["rms_z_rel"] ** 2 for b in near) / n_near)) if near else None
+    return {"cluster_rms_z_rel_0_10m_pooled": pooled,
+            "cluster_rms_z_rel_below_2pct_0_10m_pooled": pooled is not None and pooled < 0.02,
+            "cluster_beats_min_every_bin": all(
                 o["rms_z_m"] is not None and p["rms_z_m"] is not None and o["rms_z_m"] < p["rms_z_m"]
                 for o, p in zip(ours, paper1, strict=True)),
             "cluster_rms_z_rel_below_2pct_0_10m": all(

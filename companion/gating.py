@@ -33,9 +33,11 @@ class Gating:
     """Gate of n tracks against m measurements.
 
     Dense over all pairs: `d2` (n, m) squared Mahalanobis distance, `log_pdf` (n, m)
-    log N(z_j; H x_i, S_ij) (-inf for a degenerate S), `valid` (n, m) inside the gate.
-    Only for the p pairs inside the gate (row-major order of `valid`): `track` and `meas`
-    (p,) indices, `innov` (p, 3) = z_j - H x_i, `S_inv` (p, 3, 3).
+    log N(z_j; H x_i, S_ij), `valid` (n, m) inside the gate. `d2` and `log_pdf` are exact for
+    every pair that passed the coarse test (see `gate`); pairs it proved to lie outside the
+    gate, and pairs with a degenerate S, hold +inf and -inf. Only for the p pairs inside the
+    gate (row-major order of `valid`): `track` and `meas` (p,) indices, `innov` (p, 3) =
+    z_j - H x_i, `S_inv` (p, 3, 3).
     """
 
     d2: np.ndarray
@@ -49,27 +51,44 @@ class Gating:
 
 def gate(x: np.ndarray, P: np.ndarray, z: np.ndarray, R: np.ndarray, threshold: float) -> Gating:
     """Innovations, likelihoods and the gate of tracks ``x (n,6), P (n,6,6)`` against
-    measurements ``z (m,3), R (m,3,3)``. Pass ``threshold=np.inf`` to keep every pair."""
-    # the six distinct entries of each S_ij = P_i + R_j as contiguous (n, m) arrays: far
-    # cheaper than slicing a (n, m, 3, 3) stack, which matters at hundreds of pairs
-    Pu, Ru = P[:, _ROWS, _COLS].T, R[:, _ROWS, _COLS].T  # (6, n), (6, m)
-    S6 = [Pu[k][:, None] + Ru[k][None, :] for k in range(6)]
+    measurements ``z (m,3), R (m,3,3)``. Pass ``threshold=np.inf`` to keep every pair.
+
+    A coarse test first drops pairs that cannot be inside the gate: the largest eigenvalue
+    of S is at most its trace, so ``d2 >= |nu|^2 / tr(S)`` and ``|nu|^2 > threshold tr(S)``
+    means outside. The exact test then runs on the few pairs left (most pairs of a scene
+    are far apart), which is what keeps a 16-target update cheap.
+    """
+    n, m = len(x), len(z)
+    nu = z[None, :, :] - x[:, None, :MEAS_DIM]  # (n, m, 3)
+    if np.isfinite(threshold):
+        tr = (np.trace(P[:, :MEAS_DIM, :MEAS_DIM], axis1=1, axis2=2)[:, None]
+              + np.trace(R, axis1=1, axis2=2)[None, :])
+        cand = np.einsum("nmk,nmk->nm", nu, nu) <= threshold * tr
+    else:
+        cand = np.ones((n, m), dtype=bool)
+    ci, cj = np.nonzero(cand)
+    # the six distinct entries of each candidate S_ij = P_i + R_j, one column per entry:
+    # entry-wise cofactors are far cheaper than batched LAPACK for 3x3 blocks
+    S6 = (P[ci[:, None], _ROWS, _COLS] + R[cj[:, None], _ROWS, _COLS]).T  # (6, c)
     cof, det = _cofactors_sym3(*S6)
-    u, v, w = (z[None, :, k] - x[:, None, k] for k in range(MEAS_DIM))
+    u, v, w = nu[ci, cj].T
     A, B, C, D, E, F = cof
     ok = det > 0.0
     safe_det = np.where(ok, det, 1.0)
     # nu^T adj(S) nu / det(S), with adj(S) = [[A B C] [B D E] [C E F]]
     q = A * u * u + D * v * v + F * w * w + 2.0 * (B * u * v + C * u * w + E * v * w)
-    d2 = np.where(ok, q / safe_det, np.inf)
-    log_pdf = np.where(ok, -0.5 * (d2 + np.log(safe_det) + MEAS_DIM * _LOG_2PI), -np.inf)
-    valid = ok & (d2 <= threshold)
-    track, meas = np.nonzero(valid)
-    # one gather per quantity for the gated pairs only
-    cof_p = np.stack([A, B, C, D, E, F, det])[:, track, meas]  # (7, p)
+    d2_c = np.where(ok, q / safe_det, np.inf)
+    log_pdf_c = np.where(ok, -0.5 * (d2_c + np.log(safe_det) + MEAS_DIM * _LOG_2PI), -np.inf)
+    inside = ok & (d2_c <= threshold)
+    d2 = np.full((n, m), np.inf)
+    log_pdf = np.full((n, m), -np.inf)
+    valid = np.zeros((n, m), dtype=bool)
+    d2[ci, cj], log_pdf[ci, cj], valid[ci, cj] = d2_c, log_pdf_c, inside
+    # candidates are in row-major order, so the gated pairs are too
+    cof_p = np.stack([A, B, C, D, E, F, det])[:, inside]  # (7, p)
     adj = cof_p[_ADJ_FROM_COF].T.reshape(-1, MEAS_DIM, MEAS_DIM)
-    innov = np.stack([u, v, w])[:, track, meas].T
-    return Gating(d2, log_pdf, valid, track, meas, innov, adj / cof_p[6][:, None, None])
+    innov = np.stack([u, v, w])[:, inside].T
+    return Gating(d2, log_pdf, valid, ci[inside], cj[inside], innov, adj / cof_p[6][:, None, None])
 
 
 _ROWS = np.array([0, 0, 0, 1, 1, 2])  # upper triangle a b c / d e / f

@@ -54,13 +54,30 @@ def test_gate_threshold_is_the_chi_square_quantile():
 def test_gate_likelihoods_match_scipy():
     rng = np.random.default_rng(0)
     x, P, z, R = random_scene(rng, 3, 4)
-    g = gate(x, P, z, R, gate_threshold(0.99))
+    g = gate(x, P, z, R, np.inf)  # every pair exact
     for i, j in itertools.product(range(3), range(4)):
         S = P[i, :3, :3] + R[j]
         assert g.log_pdf[i, j] == pytest.approx(multivariate_normal(x[i, :3], S).logpdf(z[j]), rel=1e-10)
         d2 = (z[j] - x[i, :3]) @ np.linalg.solve(S, z[j] - x[i, :3])
         assert g.d2[i, j] == pytest.approx(d2, rel=1e-10)
-        assert g.valid[i, j] == (d2 <= chi2.ppf(0.99, 3))
+        assert g.valid[i, j]
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.integers(1, 6), st.integers(0, 6), st.integers(0, 2**31 - 1), st.floats(0.5, 0.9999),
+       st.floats(0.5, 30.0))
+def test_coarse_gate_keeps_exactly_the_pairs_inside(n, m, seed, p_gate, spread):
+    """The trace bound only drops pairs outside the gate: `valid`, and d2 / log_pdf of the
+    gated pairs, equal the exact all-pairs computation."""
+    x, P, z, R = random_scene(np.random.default_rng(seed), n, m, spread)
+    thr = gate_threshold(p_gate)
+    g, exact = gate(x, P, z, R, thr), gate(x, P, z, R, np.inf)
+    np.testing.assert_array_equal(g.valid, exact.d2 <= thr)
+    np.testing.assert_allclose(g.d2[g.valid], exact.d2[g.valid], rtol=1e-12)
+    np.testing.assert_allclose(g.log_pdf[g.valid], exact.log_pdf[g.valid], rtol=1e-12)
+    assert np.all(g.d2[~g.valid] > thr)
+    sel = exact.valid & (exact.d2 <= thr)
+    np.testing.assert_allclose(g.S_inv, exact.S_inv[sel[exact.valid]], rtol=1e-12)
 
 
 def test_hypothesis_weights_follow_pda_convention():
