@@ -74,6 +74,20 @@ class AvoidanceConfig:
     # often leaves the camera's field of view, not the sky, and forgetting it handed the vehicle back
     # to a mission that flew straight into it (campaign seed 100009: 0.87 m).
     memory_s: float = 6.0
+    # A track slower than this is an obstacle, not traffic: waiting for it to pass never ends the threat,
+    # so the vehicle goes around it (see go_weight) and remembers it out of view (see static_memory_m).
+    static_speed_m_s: float = 0.5
+    # While every threatening track is an obstacle, each candidate also pays go_weight x the squared
+    # shortfall of its progress along the mission's direction below go_speed_m_s, and of its horizontal
+    # speed below it: without this, stopping in front of the obstacle is always the velocity closest to
+    # a slow mission's, and the episode never ends.
+    go_weight: float = 3.0
+    go_speed_m_s: float = 1.0
+    # An obstacle that left the camera's view is still there: it is remembered past memory_s while it
+    # is within static_memory_m of the host (the camera looks ahead, so an obstacle being passed is
+    # out of view exactly when it is nearest), for at most static_memory_max_s.
+    static_memory_m: float = 8.0
+    static_memory_max_s: float = 60.0
     n_headings: int = 24                 # directions sampled in the reach disc
     n_speeds: int = 4                    # radii sampled in the reach disc
     n_vertical: int = 2                  # vertical rates per direction besides level
@@ -91,7 +105,8 @@ class AvoidanceConfig:
                 raise ValueError(f"AvoidanceConfig.{name} must be > 0")
         non_negative = ("k_sigma", "max_inflation_m", "intruder_accel_sigma_m_s2", "max_climb_m_s",
                         "max_descent_m_s", "latency_s", "threat_on_margin_m", "plan_margin_m", "hold_s",
-                        "memory_s",
+                        "memory_s", "static_speed_m_s", "go_weight", "go_speed_m_s", "static_memory_m",
+                        "static_memory_max_s",
                         "vertical_weight", "side_weight_m_s", "side_lock_weight_m_s", "smooth_weight")
         for name in non_negative:
             if not getattr(self, name) >= 0:
@@ -151,16 +166,25 @@ class Avoider:
         self._in_flight.clear()
         self._memory.clear()
 
-    def _remember(self, t_ns: int, tracks: Iterable[Track]) -> list[Track]:
-        """The tracks given, plus those seen in the last `memory_s` that are no longer given."""
+    def _remember(self, t_ns: int, tracks: Iterable[Track], p_host_ned: np.ndarray) -> list[Track]:
+        """The tracks given, plus those seen in the last `memory_s` that are no longer given, plus
+        obstacles (slow tracks) still near the host (`static_memory_m`, `static_memory_max_s`)."""
         cfg = self.config
         given = [tr for tr in tracks if tr.confirmed or not cfg.confirmed_only]
         for tr in given:
             self._memory[tr.track_id] = tr
-        keep_ns = int(round(cfg.memory_s * 1e9))
-        self._memory = {i: tr for i, tr in self._memory.items() if t_ns - tr.t_ns <= keep_ns}
+        self._memory = {i: tr for i, tr in self._memory.items() if self._keep(t_ns, tr, p_host_ned)}
         ids = {tr.track_id for tr in given}
         return given + [tr for i, tr in self._memory.items() if i not in ids]
+
+    def _keep(self, t_ns: int, tr: Track, p_host_ned: np.ndarray) -> bool:
+        cfg = self.config
+        age_s = (t_ns - tr.t_ns) * 1e-9
+        if age_s <= cfg.memory_s:
+            return True
+        if age_s > cfg.static_memory_max_s or np.linalg.norm(tr.v_ned_m_s) >= cfg.static_speed_m_s:
+            return False
+        return bool(np.linalg.norm(tr.p_ned_m - p_host_ned) <= cfg.static_memory_m)
 
     def decide(self, t_ns: int, tracks: Iterable[Track], vehicle: VehicleState,
                v_desired_ned: np.ndarray | None = None) -> VelocityCommand:
@@ -195,7 +219,7 @@ class Avoider:
         # Until the new command acts, the autopilot keeps following the setpoints already in flight.
         p_act, v_act = self._in_flight.host_at(p_now, v_now, vehicle.t_ns, t_act_ns, cfg.max_accel_m_s2,
                                                v_des)
-        pred = predict_tracks(self._remember(t_ns, tracks), t_act_ns,
+        pred = predict_tracks(self._remember(t_ns, tracks, p_now), t_act_ns,
                               accel_sigma_m_s2=cfg.intruder_accel_sigma_m_s2,
                               confirmed_only=cfg.confirmed_only)
         radius = cfg.safety_radius_m + uncertainty_inflation_m(pred.cov_p_ned_m2, cfg.k_sigma,
@@ -246,6 +270,7 @@ class Avoider:
         extra = [self._limit(v_des, alt_m), v_act, np.zeros(3)] + ([ep.last_cmd] if ep.last_cmd is not None
                                                                   else [])
         cand = self._candidates(v_act, np.array([v_des[2]]), np.stack(extra), alt_m)
+        i_des = len(cand) - len(extra)  # the mission's (limited) velocity among the candidates
         d, t, d_end = ramped_closest_approach(p_rel, pred.v_ned_m_s, v_act, cand, cfg.max_accel_m_s2,
                                               cfg.horizon_s)
         ok = np.all(d - radius >= required, axis=1)
@@ -265,6 +290,8 @@ class Avoider:
         lateral = (cand[:, :2] - v_des[:2]) @ ep.right_ned
         if np.any(ok):
             cost = self._cost(cand, v_des, lateral, ep)
+            if self._blocked_by_obstacles(pred, margin[i_des]):
+                cost += self._go_cost(cand, v_des)
             i = int(np.argmin(np.where(ok, cost, np.inf)))
             reason = _describe(lateral[i], cand[i, 2] - v_des[2], cand[i], v_des)
         else:
@@ -312,6 +339,25 @@ class Avoider:
         descent_max = float(np.clip((alt_m - cfg.min_alt_m) / cfg.horizon_s, 0.0, cfg.max_descent_m_s))
         out[:, 2] = np.clip(out[:, 2], -cfg.max_climb_m_s, descent_max)
         return out
+
+    def _blocked_by_obstacles(self, pred: PredictedTracks, margin_des: np.ndarray) -> bool:
+        """Every track that the mission's velocity would bring inside its bubble is an obstacle."""
+        threatening = margin_des < self.config.threat_off_margin_m
+        speeds = np.linalg.norm(pred.v_ned_m_s[threatening], axis=1)
+        return bool(np.any(threatening) and np.all(speeds < self.config.static_speed_m_s))
+
+    def _go_cost(self, cand: np.ndarray, v_des: np.ndarray) -> np.ndarray:
+        """Squared shortfall of progress along the mission's horizontal direction, and of horizontal
+        speed, below `go_speed_m_s` (or the mission's speed, when faster), times `go_weight`. Zero for a
+        hovering mission: there is no direction to make progress in."""
+        cfg = self.config
+        speed_des = float(np.linalg.norm(v_des[:2]))
+        if speed_des < 0.05:
+            return np.zeros(len(cand))
+        go = max(cfg.go_speed_m_s, speed_des)
+        progress = cand[:, :2] @ (v_des[:2] / speed_des)
+        speed = np.linalg.norm(cand[:, :2], axis=1)
+        return cfg.go_weight * (np.maximum(0.0, go - progress) ** 2 + np.maximum(0.0, go - speed) ** 2)
 
     def _cost(self, cand: np.ndarray, v_des: np.ndarray, lateral: np.ndarray, ep: _Episode) -> np.ndarray:
         cfg = self.config

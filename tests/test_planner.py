@@ -223,6 +223,42 @@ def test_vanished_threat_is_avoided_for_memory_s_then_forgotten():
                if t > cfg.memory_s + cfg.hold_s + 0.1)
 
 
+def test_obstacle_ahead_of_a_slow_mission_is_flown_around():
+    """A hovering drone 3 m ahead of a mission at 0.3 m/s: stopping in front of it is the velocity
+    closest to the mission's, but it never ends the threat. The vehicle goes around it instead, never
+    inside the safety radius, hands back, and the mission goes on past it."""
+    v_des = np.array([0.3, 0.0, 0.0])
+    obstacle = track((3.0, 0.0, -10.0), (0.0, 0.0, 0.0))
+    log = fly(Avoider(), lambda t: [replace(obstacle, t_ns=t)], v_des, steps=800, v0=(0.0, 0.0, 0.0))
+    dist = [np.linalg.norm(p - obstacle.p_ned_m) for _, p, _, _ in log]
+    assert min(dist) >= CFG.safety_radius_m
+    assert any(c.threat for *_, c in log)
+    assert log[-1][1][0] > 3.0 + CFG.safety_radius_m, "got past the obstacle"
+    assert not log[-1][3].threat and log[-1][3].v_ned_m_s is None, "handed back"
+
+
+def test_obstacle_out_of_view_is_remembered_while_near():
+    """A slow track no longer seen is kept past memory_s while the host is within static_memory_m of
+    it (being passed, it is beside or behind the camera); far away, or too old, it is forgotten."""
+    cfg = replace(CFG, memory_s=1.0, static_memory_m=8.0, static_memory_max_s=20.0)
+    av = Avoider(cfg)
+    v_des = np.array([1.0, 0.0, 0.0])
+    obstacle = [track((4.0, 0.0, -10.0), (0.05, 0.0, 0.0), tid=7)]
+    assert av.decide(0, obstacle, vehicle(v=(1.0, 0, 0)), v_des).threat
+    near = av.decide(5 * 10**9, [], vehicle(v=(1.0, 0, 0), t_ns=5 * 10**9), v_des)
+    assert near.threat, "remembered past memory_s while near"
+    # moved 20 m away: forgotten
+    far = [av.decide(k * DT_NS, [], vehicle(p=(-20.0, 0, -10.0), v=(1.0, 0, 0), t_ns=k * DT_NS), v_des)
+           for k in range(101, 200)]
+    assert far[-1].reason == "no tracks"
+    # a moving track is not an obstacle: forgotten after memory_s even when near
+    av = Avoider(cfg)
+    mover = [track((6.0, 0.0, -10.0), (-1.0, 0.0, 0.0), tid=8)]
+    av.decide(0, mover, vehicle(v=(1.0, 0, 0)), v_des)
+    later = [av.decide(k * DT_NS, [], vehicle(v=(1.0, 0, 0), t_ns=k * DT_NS), v_des) for k in range(1, 80)]
+    assert later[-1].reason == "no tracks"
+
+
 def test_two_intruders_head_on_and_from_the_right():
     v_des = np.array([3.0, 0.0, 0.0])
     a = dict(start=(30.0, 0.0, -10.0), v=(-2.0, 0.0, 0.0), tid=1)
