@@ -61,9 +61,9 @@ def gate(x: np.ndarray, P: np.ndarray, z: np.ndarray, R: np.ndarray, threshold: 
     n, m = len(x), len(z)
     nu = z[None, :, :] - x[:, None, :MEAS_DIM]  # (n, m, 3)
     if np.isfinite(threshold):
-        tr = (np.trace(P[:, :MEAS_DIM, :MEAS_DIM], axis1=1, axis2=2)[:, None]
-              + np.trace(R, axis1=1, axis2=2)[None, :])
-        cand = np.einsum("nmk,nmk->nm", nu, nu) <= threshold * tr
+        tr_p = P[:, _DIAG, _DIAG].sum(axis=1)
+        tr_r = R[:, _DIAG, _DIAG].sum(axis=1)
+        cand = (nu * nu).sum(axis=2) <= threshold * (tr_p[:, None] + tr_r[None, :])
     else:
         cand = np.ones((n, m), dtype=bool)
     ci, cj = np.nonzero(cand)
@@ -91,6 +91,7 @@ def gate(x: np.ndarray, P: np.ndarray, z: np.ndarray, R: np.ndarray, threshold: 
     return Gating(d2, log_pdf, valid, ci[inside], cj[inside], innov, adj / cof_p[6][:, None, None])
 
 
+_DIAG = np.arange(MEAS_DIM)
 _ROWS = np.array([0, 0, 0, 1, 1, 2])  # upper triangle a b c / d e / f
 _COLS = np.array([0, 1, 2, 1, 2, 2])
 _ADJ_FROM_COF = np.array([0, 1, 2, 1, 3, 4, 2, 4, 5])  # [[A B C] [B D E] [C E F]] row-major

@@ -37,6 +37,7 @@ import numpy as np
 from companion.gating import MEAS_DIM, Gating, gate, gate_threshold
 
 _MAX_BITMASK_MEAS = 62
+STATE = 6  # [pN pE pD vN vE vD]
 
 
 def hypothesis_log_weights(gating: Gating, p_detect: float, p_gate: float,
@@ -269,17 +270,20 @@ def mixture_update(x: np.ndarray, P: np.ndarray, gating: Gating,
     ti, mj = gating.track, gating.meas
     if n == 0 or len(ti) == 0:
         return x.copy(), P.copy()
+    p = len(ti)
     PHt = P[:, :, :MEAS_DIM]  # P H^T for H = [I 0]
     K = PHt[ti] @ gating.S_inv  # (p, 6, 3)
-    dx = np.einsum("pij,pj->pi", K, gating.innov)  # x_ij - x_i
-    W = np.zeros((n, len(ti)))
-    W[ti, np.arange(len(ti))] = beta[ti, mj + 1]  # each track's weights over its gated pairs
+    dx = (K @ gating.innov[:, :, None])[:, :, 0]  # x_ij - x_i
+    W = np.zeros((n, p))
+    W[ti, np.arange(p)] = beta[ti, mj + 1]  # each track's weights over its gated pairs
     mean_shift = W @ dx
     # sum_j b_j K_j S_j K_j^T == (sum_j b_j K_j) H P, because K_j S_j = P H^T
-    gain_term = np.einsum("np,pij->nij", W, K) @ np.swapaxes(PHt, 1, 2)
+    # (weighted sums over pairs as one matrix product each: cheaper than einsum at these sizes)
+    gain_term = (W @ K.reshape(p, -1)).reshape(n, STATE, MEAS_DIM) @ np.swapaxes(PHt, 1, 2)
     # spread of the components about the mean; the missed component has dx = 0 and
     # sum_h b_h = 1, so sum_h b_h dx_h dx_h^T - mean_shift mean_shift^T
-    spread = np.einsum("np,pi,pj->nij", W, dx, dx) - mean_shift[:, :, None] * mean_shift[:, None, :]
+    outer = (dx[:, :, None] * dx[:, None, :]).reshape(p, -1)
+    spread = (W @ outer).reshape(n, STATE, STATE) - mean_shift[:, :, None] * mean_shift[:, None, :]
     P_post = P - gain_term + spread
     return x + mean_shift, 0.5 * (P_post + np.swapaxes(P_post, 1, 2))
 
