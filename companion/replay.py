@@ -65,10 +65,11 @@ MAX_REPORTED_DIFFS = 50
 
 
 def session_info(*, detector: str, model_path: str | None, output: str, camera_hz: float,
+                 confidence: float | None = None,
                  avoidance: AvoidanceConfig, mission_ned_m: list, cruise_speed_m_s: float,
                  **extra: Any) -> dict:
     """What a replay needs to rebuild the companion, for `FlightLogWriter(session=...)`."""
-    return {"detector": detector, "model_path": model_path, "output": output,
+    return {"detector": detector, "model_path": model_path, "confidence": confidence, "output": output,
             "camera_hz": float(camera_hz), "avoidance": asdict(avoidance),
             "mission_ned_m": [[float(x) for x in w] for w in mission_ned_m],
             "cruise_speed_m_s": float(cruise_speed_m_s), **extra}
@@ -91,8 +92,9 @@ def build_replay_companion(session: dict, *, detector: Detector | None = None,
 
     if detector is None:
         name = detector_name or session.get("detector", "onnx")
-        path = session.get("model_path") if name == session.get("detector") else None
-        detector = make_detector(name, model_path=path)
+        same = name == session.get("detector")
+        detector = make_detector(name, model_path=session.get("model_path") if same else None,
+                                 confidence=session.get("confidence") if same else None)
     avoidance = AvoidanceConfig(**session.get("avoidance", {}))
     current: dict[str, VehicleState | None] = {"vehicle": None}
 

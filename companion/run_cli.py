@@ -35,6 +35,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--mode", default="velocity", choices=("velocity", "obstacle-distance", "none"))
     ap.add_argument("--detector", default="onnx", choices=("onnx", "classical"))
     ap.add_argument("--model", default=None)
+    ap.add_argument("--confidence", type=float, default=None,
+                    help="ONNX detector threshold in the loop (default: session.TRACKING_CONFIDENCE)")
     ap.add_argument("--fly-mission", action="store_true",
                     help="upload the scenario's mission, arm, take off and start it")
     ap.add_argument("--start-timeout", type=float, default=300.0,
@@ -67,6 +69,7 @@ def main(argv: list[str]) -> int:
             return 1
         clock, monitor = ScenarioClock(), SeparationMonitor()
         opts = SessionOptions(output=args.mode, detector=args.detector, model_path=args.model,
+                              confidence=args.confidence,
                               seed=args.seed, log_dir=args.log)
         comp = build_companion(link, scenario, opts, clock, monitor)
         comp.start()

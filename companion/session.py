@@ -28,8 +28,17 @@ from sitl.scenario import Scenario
 log = logging.getLogger(__name__)
 
 
-def make_detector(name: str, *, model_path: str | None = None, threads: int = 1) -> Detector:
-    """`onnx` (the shipped model, default) or `classical` (depth discontinuities)."""
+# Operating point of the ONNX detector inside the companion (calibrated confidence). Lower than the
+# 0.7 at which detectors are scored (FRAMESET.md): a box is not yet a decision, the tracker's M-of-N
+# confirmation and clutter model stand between it and avoidance, and a missed intruder costs more
+# than a false tentative track. Chosen by campaign (README, "Detector operating point").
+TRACKING_CONFIDENCE = 0.4
+
+
+def make_detector(name: str, *, model_path: str | None = None, threads: int = 1,
+                  confidence: float | None = None) -> Detector:
+    """`onnx` (the shipped model, default) or `classical` (depth discontinuities). `confidence`:
+    the ONNX detector's threshold (default TRACKING_CONFIDENCE); the classical one has its own."""
     if name == "classical":
         from companion.detector_classical import ClassicalDetector
 
@@ -37,8 +46,9 @@ def make_detector(name: str, *, model_path: str | None = None, threads: int = 1)
     if name == "onnx":
         from companion.detector_onnx import OnnxDetector
 
-        return OnnxDetector(model_path=model_path, intra_op_threads=threads) if model_path \
-            else OnnxDetector(intra_op_threads=threads)
+        conf = TRACKING_CONFIDENCE if confidence is None else float(confidence)
+        return OnnxDetector(model_path=model_path, intra_op_threads=threads, confidence=conf) if model_path \
+            else OnnxDetector(intra_op_threads=threads, confidence=conf)
     raise ValueError(f"unknown detector {name!r} (onnx | classical)")
 
 
@@ -47,6 +57,7 @@ class SessionOptions:
     output: str = "velocity"
     detector: str = "onnx"
     model_path: str | None = None
+    confidence: float | None = None  # ONNX detector threshold; None = TRACKING_CONFIDENCE
     seed: int = 1
     camera_hz: float = 15.0
     avoidance: AvoidanceConfig = field(default_factory=AvoidanceConfig)
@@ -61,7 +72,8 @@ def make_recorder(link, scenario: Scenario, opts: SessionOptions):
     from companion.flightlog import FlightLogWriter
     from companion.replay import session_info
 
-    info = session_info(detector=opts.detector, model_path=opts.model_path, output=opts.output,
+    info = session_info(detector=opts.detector, model_path=opts.model_path, confidence=opts.confidence,
+                        output=opts.output,
                         camera_hz=opts.camera_hz, avoidance=opts.avoidance,
                         mission_ned_m=list(scenario.mission_ned_m),
                         cruise_speed_m_s=scenario.cruise_speed_m_s, scenario=scenario.name,
@@ -89,7 +101,7 @@ def build_companion(link, scenario: Scenario, opts: SessionOptions, clock: Scena
 
     comp = Companion(
         link=link, capture=source.capture,
-        detector=make_detector(opts.detector, model_path=opts.model_path),
+        detector=make_detector(opts.detector, model_path=opts.model_path, confidence=opts.confidence),
         localizer=Localizer(), tracker=Tracker(), avoider=Avoider(opts.avoidance),
         handover=Handover(autopilot=lambda: (link.vehicle.autopilot if link.vehicle else "px4")),
         intent=MissionIntent(list(scenario.mission_ned_m), cruise_speed_m_s=scenario.cruise_speed_m_s),

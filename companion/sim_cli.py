@@ -44,6 +44,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--no-avoidance", action="store_true", help="same as --mode none")
     ap.add_argument("--detector", default="onnx", choices=("onnx", "classical"))
     ap.add_argument("--model", default=None, help="ONNX model path (default: the shipped one)")
+    ap.add_argument("--confidence", type=float, default=None,
+                    help="ONNX detector threshold in the loop (default: session.TRACKING_CONFIDENCE)")
     ap.add_argument("--cp-dist", type=float, default=None,
                     help="collision-prevention distance of the simulated autopilot "
                          "(default: 3 m in obstacle-distance mode, off otherwise)")
@@ -93,6 +95,7 @@ def main(argv: list[str]) -> int:
             raise RuntimeError(f"no HEARTBEAT from the simulated autopilot on {url}")
         clock, monitor = ScenarioClock(), SeparationMonitor()
         opts = SessionOptions(output=mode, detector=args.detector, model_path=args.model,
+                              confidence=args.confidence,
                               seed=args.seed, log_dir=args.log)
         comp = build_companion(link, scenario, opts, clock, monitor)
         comp.start()  # stream OBSTACLE_DISTANCE from the start (ArduPilot needs proximity data)

@@ -101,6 +101,7 @@ def run_spec(job: dict) -> dict:
     scenario = make_scenario(spec)
     opts = LockstepOptions(output=job["mode"], flavour=job.get("flavour", "px4"),
                            detector=job.get("detector", "onnx"), model_path=job.get("model_path"),
+                           confidence=job.get("confidence"),
                            camera_hz=job.get("camera_hz", 10.0),
                            perception=job["mode"] != "none")
     try:
@@ -137,7 +138,8 @@ def make_jobs(args: argparse.Namespace) -> list[dict]:
         seed = args.seed * 100_000 + i
         for m in modes:
             jobs.append({"geometry": g, "seed": seed, "mode": m, "flavour": args.flavour,
-                         "detector": args.detector, "model_path": args.model, "camera_hz": args.camera_hz,
+                         "detector": args.detector, "model_path": args.model,
+                         "confidence": args.confidence, "camera_hz": args.camera_hz,
                          "detection_range_m": args.detection_range, "latency_s": args.latency,
                          "record_trajectory": bool(args.plots) and i - args.start < 6})
     return jobs
@@ -275,6 +277,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--flavour", default="px4", choices=("px4", "ardupilot"))
     ap.add_argument("--detector", default="onnx", choices=("onnx", "classical"))
     ap.add_argument("--model", default=None, help="ONNX detector model (default: the shipped one)")
+    ap.add_argument("--confidence", type=float, default=None,
+                    help="ONNX detector threshold in the loop (default: session.TRACKING_CONFIDENCE)")
     ap.add_argument("--camera-hz", type=float, default=10.0)
     ap.add_argument("--detection-range", type=float, default=DETECTION_RANGE_M,
                     help="detection range assumed by the envelope [m]")

@@ -48,9 +48,9 @@ def run_one_external(url: str, job: dict) -> dict:
         if not link.wait_heartbeat(timeout_s=30.0):
             return {**job, "error": f"no HEARTBEAT on {url}"}
         clock, monitor = ScenarioClock(), SeparationMonitor()
-        comp = build_companion(link, scenario, SessionOptions(output=job["mode"],
-                                                              detector=job["detector"],
-                                                              seed=job["seed"]), clock, monitor)
+        opts = SessionOptions(output=job["mode"], detector=job["detector"], model_path=job.get("model_path"),
+                              confidence=job.get("confidence"), seed=job["seed"])
+        comp = build_companion(link, scenario, opts, clock, monitor)
         comp.start()
         upload_mission(link, list(scenario.mission_ned_m), speed_m_s=scenario.cruise_speed_m_s)
         arm_and_takeoff(link, scenario.takeoff_alt_m)

@@ -1,0 +1,17 @@
+"""Session wiring: the detector's operating point in the loop, and that replays rebuild it."""
+
+from avoidance.planner import AvoidanceConfig
+from companion.replay import build_replay_companion, session_info
+from companion.session import TRACKING_CONFIDENCE, make_detector
+
+
+def test_onnx_detector_in_the_loop_runs_at_the_tracking_confidence():
+    assert make_detector("onnx").confidence == TRACKING_CONFIDENCE
+    assert make_detector("onnx", confidence=0.55).confidence == 0.55
+
+
+def test_replay_rebuilds_the_recorded_confidence():
+    info = session_info(detector="onnx", model_path=None, confidence=0.33, output="velocity", camera_hz=10.0,
+                        avoidance=AvoidanceConfig(), mission_ned_m=[[10.0, 0.0, -5.0]], cruise_speed_m_s=2.0)
+    comp, _ = build_replay_companion(info)
+    assert comp.detector.confidence == 0.33
