@@ -185,6 +185,10 @@ def _mode_stats(rs: list[dict], nominal_finish: dict, safety_radius_m: float) ->
         "mission_finished": sum(1 for r in rs if r.get("mission_finished")),
         "handed_back": sum(1 for r in rs if r.get("handed_back", True)),
         "took_over": sum(1 for r in rs if r.get("took_over")),
+        # false alarms in the loop: more confirmed tracks at once than there are intruders (a false
+        # track, or one intruder tracked twice)
+        "runs_with_more_tracks_than_intruders": sum(
+            1 for r in rs if r.get("max_confirmed_tracks", 0) > len(r.get("intruder_speeds_m_s", ()))),
         "mission_delay_s": {"median": _pct(delays, 50), "p95": _pct(delays, 95)},
         "path_deviation_m": {"median": _pct([r.get("path_deviation_m", np.nan) for r in rs], 50),
                              "max": _pct([r.get("path_deviation_m", np.nan) for r in rs], 100)},
@@ -359,10 +363,11 @@ def read_results(paths: list[str]) -> list[dict]:
 
 def _table(summary: dict) -> str:
     rows = ["mode                runs  coll  coll_in_env  near_in_env  outside  "
-            "min_sep(min/p5/med)  delay_med"]
+            "min_sep(min/p5/med)  delay_med  extra_tracks"]
     for m, s in summary["per_mode"].items():
         ms = s["min_separation_m"]
         rows.append(f"{m:<18} {s['runs']:>5} {s['collisions']:>5} {s['collisions_in_envelope']:>12} "
                     f"{s['near_misses_in_envelope']:>12} {s['runs_outside_envelope']:>8}  "
-                    f"{ms['min']}/{ms['p5']}/{ms['median']}  {s['mission_delay_s']['median']}")
+                    f"{ms['min']}/{ms['p5']}/{ms['median']}  {s['mission_delay_s']['median']}  "
+                    f"{s['runs_with_more_tracks_than_intruders']}")
     return "\n".join(rows)
