@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -75,7 +75,7 @@ class AvoidanceConfig:
     # to a mission that flew straight into it (campaign seed 100009: 0.87 m).
     memory_s: float = 6.0
     # A track slower than this is an obstacle, not traffic: waiting for it to pass never ends the threat,
-    # so the vehicle goes around it (see go_weight) and remembers it out of view (see static_memory_m).
+    # so the vehicle goes around it (see go_weight).
     static_speed_m_s: float = 0.5
     # While every threatening track is an obstacle, each candidate also pays go_weight x the squared
     # shortfall of its progress along the mission's direction below go_speed_m_s, and of its horizontal
@@ -83,11 +83,14 @@ class AvoidanceConfig:
     # a slow mission's, and the episode never ends.
     go_weight: float = 3.0
     go_speed_m_s: float = 1.0
-    # An obstacle that left the camera's view is still there: it is remembered past memory_s while it
-    # is within static_memory_m of the host (the camera looks ahead, so an obstacle being passed is
-    # out of view exactly when it is nearest), for at most static_memory_max_s.
-    static_memory_m: float = 8.0
-    static_memory_max_s: float = 60.0
+    # An intruder that left the camera's view is still there: it is remembered past memory_s while its
+    # predicted position is within near_memory_m of the host (the camera looks ahead, so an intruder
+    # being passed is out of view exactly when it is nearest), for at most near_memory_max_s. A slow
+    # one's velocity estimate is the noisiest (0.5 m/s for a 0.12 m/s crosser: campaign seed 700050),
+    # so no speed test decides what is kept.
+    near_memory_m: float = 8.0
+    near_memory_max_s: float = 60.0
+    slow_memory_m_s: float = 1.0  # ... and one slower than this is held where it was last seen
     n_headings: int = 24                 # directions sampled in the reach disc
     n_speeds: int = 4                    # radii sampled in the reach disc
     n_vertical: int = 2                  # vertical rates per direction besides level
@@ -105,8 +108,8 @@ class AvoidanceConfig:
                 raise ValueError(f"AvoidanceConfig.{name} must be > 0")
         non_negative = ("k_sigma", "max_inflation_m", "intruder_accel_sigma_m_s2", "max_climb_m_s",
                         "max_descent_m_s", "latency_s", "threat_on_margin_m", "plan_margin_m", "hold_s",
-                        "memory_s", "static_speed_m_s", "go_weight", "go_speed_m_s", "static_memory_m",
-                        "static_memory_max_s",
+                        "memory_s", "static_speed_m_s", "go_weight", "go_speed_m_s", "near_memory_m",
+                        "near_memory_max_s", "slow_memory_m_s",
                         "vertical_weight", "side_weight_m_s", "side_lock_weight_m_s", "smooth_weight")
         for name in non_negative:
             if not getattr(self, name) >= 0:
@@ -168,23 +171,35 @@ class Avoider:
 
     def _remember(self, t_ns: int, tracks: Iterable[Track], p_host_ned: np.ndarray) -> list[Track]:
         """The tracks given, plus those seen in the last `memory_s` that are no longer given, plus
-        obstacles (slow tracks) still near the host (`static_memory_m`, `static_memory_max_s`)."""
+        older ones predicted near the host (`near_memory_m`, `near_memory_max_s`)."""
         cfg = self.config
         given = [tr for tr in tracks if tr.confirmed or not cfg.confirmed_only]
         for tr in given:
             self._memory[tr.track_id] = tr
         self._memory = {i: tr for i, tr in self._memory.items() if self._keep(t_ns, tr, p_host_ned)}
         ids = {tr.track_id for tr in given}
-        return given + [tr for i, tr in self._memory.items() if i not in ids]
+        return given + [self._recalled(t_ns, tr) for i, tr in self._memory.items() if i not in ids]
+
+    def _recalled(self, t_ns: int, tr: Track) -> Track:
+        """A remembered track as the planner should see it: past memory_s, a slow one is held where it
+        was last seen (its velocity is mostly noise, and a wrong one moves it away from where it is)."""
+        cfg = self.config
+        if (t_ns - tr.t_ns) * 1e-9 <= cfg.memory_s or np.linalg.norm(tr.v_ned_m_s) >= cfg.slow_memory_m_s:
+            return tr
+        x = tr.x_ned.copy()
+        x[3:6] = 0.0
+        return replace(tr, x_ned=x)
 
     def _keep(self, t_ns: int, tr: Track, p_host_ned: np.ndarray) -> bool:
         cfg = self.config
         age_s = (t_ns - tr.t_ns) * 1e-9
         if age_s <= cfg.memory_s:
             return True
-        if age_s > cfg.static_memory_max_s or np.linalg.norm(tr.v_ned_m_s) >= cfg.static_speed_m_s:
+        if age_s > cfg.near_memory_max_s:
             return False
-        return bool(np.linalg.norm(tr.p_ned_m - p_host_ned) <= cfg.static_memory_m)
+        seen = self._recalled(t_ns, tr)
+        p_now = seen.p_ned_m + seen.v_ned_m_s * age_s  # constant velocity, as predict_tracks assumes
+        return bool(np.linalg.norm(p_now - p_host_ned) <= cfg.near_memory_m)
 
     def decide(self, t_ns: int, tracks: Iterable[Track], vehicle: VehicleState,
                v_desired_ned: np.ndarray | None = None) -> VelocityCommand:

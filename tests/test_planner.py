@@ -237,10 +237,11 @@ def test_obstacle_ahead_of_a_slow_mission_is_flown_around():
     assert not log[-1][3].threat and log[-1][3].v_ned_m_s is None, "handed back"
 
 
-def test_obstacle_out_of_view_is_remembered_while_near():
-    """A slow track no longer seen is kept past memory_s while the host is within static_memory_m of
-    it (being passed, it is beside or behind the camera); far away, or too old, it is forgotten."""
-    cfg = replace(CFG, memory_s=1.0, static_memory_m=8.0, static_memory_max_s=20.0)
+def test_intruder_out_of_view_is_remembered_while_predicted_near():
+    """A track no longer seen is kept past memory_s while its predicted position is within
+    near_memory_m of the host (being passed, it is beside or behind the camera); far away, it is
+    forgotten."""
+    cfg = replace(CFG, memory_s=1.0, near_memory_m=8.0, near_memory_max_s=20.0)
     av = Avoider(cfg)
     v_des = np.array([1.0, 0.0, 0.0])
     obstacle = [track((4.0, 0.0, -10.0), (0.05, 0.0, 0.0), tid=7)]
@@ -251,12 +252,25 @@ def test_obstacle_out_of_view_is_remembered_while_near():
     far = [av.decide(k * DT_NS, [], vehicle(p=(-20.0, 0, -10.0), v=(1.0, 0, 0), t_ns=k * DT_NS), v_des)
            for k in range(101, 200)]
     assert far[-1].reason == "no tracks"
-    # a moving track is not an obstacle: forgotten after memory_s even when near
+    # a track predicted to have flown away is forgotten after memory_s, though it was near when seen
     av = Avoider(cfg)
-    mover = [track((6.0, 0.0, -10.0), (-1.0, 0.0, 0.0), tid=8)]
+    mover = [track((6.0, 3.0, -10.0), (0.0, 3.0, 0.0), tid=8)]
     av.decide(0, mover, vehicle(v=(1.0, 0, 0)), v_des)
     later = [av.decide(k * DT_NS, [], vehicle(v=(1.0, 0, 0), t_ns=k * DT_NS), v_des) for k in range(1, 80)]
     assert later[-1].reason == "no tracks"
+
+
+def test_slow_intruder_out_of_view_is_held_where_it_was_last_seen():
+    """Past memory_s a slow track's velocity is not trusted (mostly noise): the planner keeps avoiding
+    the place it was last seen, instead of a place its noisy velocity would have carried it to."""
+    cfg = replace(CFG, memory_s=1.0)
+    av = Avoider(cfg)
+    v_des = np.array([0.5, 0.0, 0.0])
+    drifting = [track((5.0, 0.0, -10.0), (0.0, 0.6, 0.0), tid=3)]
+    av.decide(0, drifting, vehicle(v=(0.5, 0, 0)), v_des)
+    t_ns = 10 * 10**9  # CV would put it 6 m east, off the path; held, it blocks the path
+    cmd = av.decide(t_ns, [], vehicle(v=(0.5, 0, 0), t_ns=t_ns), v_des)
+    assert cmd.threat and cmd.v_ned_m_s is not None
 
 
 def test_two_intruders_head_on_and_from_the_right():
