@@ -85,11 +85,13 @@ class AvoidanceConfig:
     go_speed_m_s: float = 1.0
     # An intruder that left the camera's view is still there: it is remembered past memory_s while its
     # predicted position is within near_memory_m of the host (the camera looks ahead, so an intruder
-    # being passed is out of view exactly when it is nearest), for at most near_memory_max_s. A slow
+    # being passed is out of view exactly when it is nearest), for at most near_memory_max_s (the
+    # camera cannot confirm that an intruder behind it has left; a phantom held longer kept a 0.24 m/s
+    # mission from a waypoint 0.6 m from where it was last seen, seed 700241). A slow
     # one's velocity estimate is the noisiest (0.5 m/s for a 0.12 m/s crosser: campaign seed 700050),
     # so no speed test decides what is kept.
     near_memory_m: float = 8.0
-    near_memory_max_s: float = 60.0
+    near_memory_max_s: float = 20.0
     slow_memory_m_s: float = 1.0  # ... and one slower than this is held where it was last seen
     n_headings: int = 24                 # directions sampled in the reach disc
     n_speeds: int = 4                    # radii sampled in the reach disc
