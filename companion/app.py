@@ -25,7 +25,7 @@ from companion.gcs_notify import Collision, Notice, ThreatNotifier
 from companion.handover import Handover, SendVelocity, SetMode, StatusText
 from companion.intent import MissionIntent
 from companion.localizer import Localizer
-from companion.pipeline import LatencyStats, LatestSlot, RateLimiter, StageThread
+from companion.pipeline import LatencyStats, LatestSlot, NewsOrTick, RateLimiter, StageThread
 from companion.tracker import Tracker
 from companion.types import CameraModel, DepthFrame, Target, Track, VehicleState, VelocityCommand
 
@@ -115,8 +115,10 @@ class Companion:
         self.decisions: LatestSlot[Decision] = LatestSlot("decisions")
         self._threads: list[StageThread] = []
         self._camera_rate = RateLimiter(config.camera_hz, self._stop)
-        self._avoid_rate = RateLimiter(config.avoid_hz, self._stop)
-        self._out_rate = RateLimiter(config.out_hz, self._stop)
+        # avoidance runs on each new track set, output on each new decision, both at least at their
+        # rate: a track reaches the autopilot without waiting for two timers
+        self._avoid_rate = NewsOrTick(self.tracksets, config.avoid_hz, self._stop)
+        self._out_rate = NewsOrTick(self.decisions, config.out_hz, self._stop)
         self.events: list[str] = []
         self.notifier = ThreatNotifier(safety_radius_m=config.avoidance.safety_radius_m,
                                        acting=config.output != "none")

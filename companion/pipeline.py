@@ -116,6 +116,27 @@ class StageThread(threading.Thread):
                 log.exception("stage %s failed on one input; continuing", self.name)
 
 
+class NewsOrTick:
+    """Wakes as soon as `slot` holds a value newer than the last read, and otherwise on a fixed
+    tick every 1 / rate_hz (so a stage still runs when its input stalls). Waking on news takes
+    the tick's wait out of the latency: a stage that only ticked added half a period on average."""
+
+    def __init__(self, slot: LatestSlot, rate_hz: float, stop: threading.Event) -> None:
+        self.period_s = 1.0 / rate_hz
+        self._slot = slot
+        self._next = time.monotonic() + self.period_s
+        self._stop = stop
+
+    def wait(self) -> bool:
+        """True to run the stage now; False once stopped."""
+        delay = self._next - time.monotonic()
+        if delay > 0 and self._slot.get(timeout_s=delay) is not None:
+            return not self._stop.is_set()  # news: run now, keep the tick schedule
+        now = time.monotonic()
+        self._next = self._next + self.period_s if now - self._next < self.period_s else now + self.period_s
+        return not self._stop.is_set()
+
+
 class RateLimiter:
     """Sleeps so that successive `wait()` calls are `period_s` apart (no drift build-up)."""
 

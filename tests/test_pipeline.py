@@ -60,3 +60,23 @@ def test_rate_limiter_paces_calls():
     for _ in range(10):
         rl.wait()
     assert 0.07 < time.monotonic() - t0 < 0.5
+
+
+def test_news_or_tick_wakes_on_news_at_once_and_ticks_without_it():
+    import threading
+    import time
+
+    from companion.pipeline import LatestSlot, NewsOrTick
+
+    slot: LatestSlot[int] = LatestSlot("x")
+    stop = threading.Event()
+    waiter = NewsOrTick(slot, rate_hz=5.0, stop=stop)  # 200 ms tick
+    threading.Timer(0.03, slot.put, args=(1,)).start()
+    t0 = time.monotonic()
+    assert waiter.wait()
+    assert time.monotonic() - t0 < 0.15, "woke on the news, not on the tick"
+    t0 = time.monotonic()
+    assert waiter.wait()  # nothing new: the tick
+    assert 0.1 < time.monotonic() - t0 < 0.5
+    stop.set()
+    assert not waiter.wait()
