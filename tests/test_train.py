@@ -35,7 +35,9 @@ def test_augment_moves_labels_with_the_object(seed, x0, y0):
     seen = _near_pixels_box(d, 20.0)
     if boxes:
         assert seen is not None
-        assert all(abs(a - b) <= 2.0 for a, b in zip(boxes[0], seen, strict=True))
+        # nearest-neighbour resampling moves an edge by up to one source pixel times the zoom and
+        # stretch (<= 1.5 x 1.5 by default), plus half a pixel of rounding
+        assert all(abs(a - b) <= 2.75 for a, b in zip(boxes[0], seen, strict=True))
     elif not ignore:  # neither labelled nor ignored: the object must have left the view
         assert seen is None
 
@@ -77,3 +79,21 @@ def test_fit_logistic_recovers_known_parameters():
     y = (rng.random(x.size) < 1 / (1 + np.exp(-(1.5 * x - 0.5)))).astype(float)
     a, b = tr.fit_logistic(x, y)
     assert a == pytest.approx(1.5, abs=0.1) and b == pytest.approx(-0.5, abs=0.1)
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 10_000), x0=st.integers(60, 540), y0=st.integers(60, 280))
+def test_appendages_grow_the_drone_and_its_box_at_its_own_depth(seed, x0, y0):
+    """Bars drawn at the drone's near depth; the new box is the union, so it still frames every
+    near pixel; nothing nearer than the bar (an occluder) is overwritten."""
+    d = np.full((376, 672), 40.0, np.float32)
+    box = (float(x0), float(y0), float(x0 + 40), float(y0 + 16))
+    d[y0:y0 + 16, x0:x0 + 40] = 5.0
+    d[y0 + 16:y0 + 40, x0:x0 + 8] = 2.0  # an occluder just below-left, nearer than the drone
+    occluder = d[y0 + 16:y0 + 40, x0:x0 + 8].copy()
+    out = tr._appendages(d, [box], np.random.default_rng(seed))
+    nb = out[0]
+    assert nb[0] <= box[0] and nb[1] <= box[1] and nb[2] >= box[2] and nb[3] >= box[3]
+    ys, xs = np.nonzero((d > 4.0) & (d < 6.0))
+    assert xs.min() >= nb[0] and xs.max() < nb[2] and ys.min() >= nb[1] and ys.max() < nb[3]
+    np.testing.assert_array_equal(d[y0 + 16:y0 + 40, x0:x0 + 8], occluder)
