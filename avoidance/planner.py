@@ -23,6 +23,10 @@ it is kept for the whole episode so noise cannot make the vehicle chatter left a
 sampled velocity is safe, the one that maximises the smallest miss margin is flown and the
 command's reason says so. The threat ends once `v_desired_ned` has stayed safe with
 `threat_off_margin_m` to spare for `hold_s`; then the command is None (leave the autopilot alone).
+When every threatening track is an obstacle (slower than `static_speed_m_s`), candidates also pay
+for lost progress (`go_weight`), so the vehicle goes around it instead of stopping in front of it.
+Tracks no longer given are remembered: `memory_s` as predicted, then up to `near_memory_max_s`
+while predicted within `near_memory_m` (a forward camera cannot see what it is passing).
 """
 
 from __future__ import annotations
