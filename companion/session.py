@@ -31,7 +31,9 @@ log = logging.getLogger(__name__)
 # Operating point of the ONNX detector inside the companion (calibrated confidence). Lower than the
 # 0.7 at which detectors are scored (FRAMESET.md): a box is not yet a decision, the tracker's M-of-N
 # confirmation and clutter model stand between it and avoidance, and a missed intruder costs more
-# than a false tentative track. Chosen by campaign (README, "Detector operating point").
+# than a false tentative track. Chosen by campaign: 0.4 against 0.3 on 48 development encounters
+# (seed 7), both with no failure inside the envelope, 6 against 17 runs with a spurious track
+# (README, "Encounter campaign"); at 0.7 the previous model missed intruders the loop needed.
 TRACKING_CONFIDENCE = 0.4
 
 
