@@ -18,7 +18,13 @@ from pathlib import Path
 
 from companion.camera_sim import ScenarioClock
 from companion.separation import SeparationMonitor, plot_top_down
-from companion.session import SessionOptions, build_companion, run_until_done, separation_summary
+from companion.session import (
+    SessionOptions,
+    add_detector_arguments,
+    build_companion,
+    run_until_done,
+    separation_summary,
+)
 from sitl.scenario import SCENARIOS, get_scenario
 
 log = logging.getLogger("companion.run")
@@ -33,10 +39,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--scenario", default="head-on", choices=sorted(SCENARIOS))
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--mode", default="velocity", choices=("velocity", "obstacle-distance", "none"))
-    ap.add_argument("--detector", default="onnx", choices=("onnx", "classical"))
-    ap.add_argument("--model", default=None)
-    ap.add_argument("--confidence", type=float, default=None,
-                    help="ONNX detector threshold in the loop (default: session.TRACKING_CONFIDENCE)")
+    add_detector_arguments(ap)
     ap.add_argument("--fly-mission", action="store_true",
                     help="upload the scenario's mission, arm, take off and start it")
     ap.add_argument("--start-timeout", type=float, default=300.0,

@@ -54,6 +54,14 @@ def make_detector(name: str, *, model_path: str | None = None, threads: int = 1,
     raise ValueError(f"unknown detector {name!r} (onnx | classical)")
 
 
+def add_detector_arguments(ap) -> None:
+    """`--detector`, `--model` and `--confidence`, as `companion sim`, `run` and `campaign` take them."""
+    ap.add_argument("--detector", default="onnx", choices=("onnx", "classical"))
+    ap.add_argument("--model", default=None, help="ONNX model path (default: the shipped one)")
+    ap.add_argument("--confidence", type=float, default=None,
+                    help=f"ONNX detector threshold in the loop (default: {TRACKING_CONFIDENCE})")
+
+
 @dataclass
 class SessionOptions:
     output: str = "velocity"

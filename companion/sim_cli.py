@@ -21,7 +21,13 @@ from pathlib import Path
 
 from companion.camera_sim import ScenarioClock
 from companion.separation import SeparationMonitor, plot_top_down
-from companion.session import SessionOptions, build_companion, run_until_done, separation_summary
+from companion.session import (
+    SessionOptions,
+    add_detector_arguments,
+    build_companion,
+    run_until_done,
+    separation_summary,
+)
 from sitl.scenario import SCENARIOS, get_scenario
 
 log = logging.getLogger("companion.sim")
@@ -42,10 +48,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--mode", default="velocity", choices=("velocity", "obstacle-distance", "none"),
                     help="avoidance output (none = no avoidance)")
     ap.add_argument("--no-avoidance", action="store_true", help="same as --mode none")
-    ap.add_argument("--detector", default="onnx", choices=("onnx", "classical"))
-    ap.add_argument("--model", default=None, help="ONNX model path (default: the shipped one)")
-    ap.add_argument("--confidence", type=float, default=None,
-                    help="ONNX detector threshold in the loop (default: session.TRACKING_CONFIDENCE)")
+    add_detector_arguments(ap)
     ap.add_argument("--cp-dist", type=float, default=None,
                     help="collision-prevention distance of the simulated autopilot "
                          "(default: 3 m in obstacle-distance mode, off otherwise)")

@@ -265,6 +265,8 @@ def write_plots(results: list[dict], out_dir: str, safety_radius_m: float = 2.0)
 
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
+    from companion.session import add_detector_arguments
+
     ap = argparse.ArgumentParser(prog="companion campaign", description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=24, help="encounters (each flown in every --mode)")
     ap.add_argument("--seed", type=int, default=0)
@@ -279,10 +281,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                     help="none | obstacle-distance | velocity | all, or a comma list (e.g. none,velocity); "
                          "mission delay needs the none runs")
     ap.add_argument("--flavour", default="px4", choices=("px4", "ardupilot"))
-    ap.add_argument("--detector", default="onnx", choices=("onnx", "classical"))
-    ap.add_argument("--model", default=None, help="ONNX detector model (default: the shipped one)")
-    ap.add_argument("--confidence", type=float, default=None,
-                    help="ONNX detector threshold in the loop (default: session.TRACKING_CONFIDENCE)")
+    add_detector_arguments(ap)
     ap.add_argument("--camera-hz", type=float, default=10.0)
     ap.add_argument("--detection-range", type=float, default=DETECTION_RANGE_M,
                     help="detection range assumed by the envelope [m]")
