@@ -48,9 +48,9 @@ def make_detector(name: str, *, model_path: str | None = None, threads: int = 1,
     if name == "onnx":
         from companion.detector_onnx import OnnxDetector
 
+        path = {"model_path": model_path} if model_path else {}  # else the class's shipped default
         conf = TRACKING_CONFIDENCE if confidence is None else float(confidence)
-        return OnnxDetector(model_path=model_path, intra_op_threads=threads, confidence=conf) if model_path \
-            else OnnxDetector(intra_op_threads=threads, confidence=conf)
+        return OnnxDetector(**path, intra_op_threads=threads, confidence=conf)
     raise ValueError(f"unknown detector {name!r} (onnx | classical)")
 
 

@@ -88,9 +88,6 @@ class TrackerConfig:
 def measurements_from_targets(targets: Sequence[Target]) -> tuple[np.ndarray, np.ndarray]:
     """Stack usable NED positions ``z (m,3)`` and covariances ``R (m,3,3)``; skip (and log)
     targets without a NED position or with a bad covariance."""
-    fast = _stack_fast(targets)
-    if fast is not None:
-        return fast
     zs, Rs = [], []
     for k, tgt in enumerate(targets):
         if not isinstance(tgt, Target):
@@ -117,31 +114,6 @@ def measurements_from_targets(targets: Sequence[Target]) -> tuple[np.ndarray, np
         log.warning("%d target(s) with a non-finite position or a covariance that is not positive "
                     "definite; skipped", int((~good).sum()))
         z, R = z[good], R[good]
-    return z, R
-
-
-def _stack_fast(targets: Sequence[Target]) -> tuple[np.ndarray, np.ndarray] | None:
-    """The common case in one pass: every input a Target with a finite (3,) position and a
-    symmetric positive definite (3, 3) covariance. None (take the checking path, which
-    says what was wrong) when anything is off."""
-    if not targets:
-        return np.zeros((0, 3)), np.zeros((0, 3, 3))
-    try:
-        if not all(type(t) is Target for t in targets):
-            return None
-        z = np.array([t.p_ned_m for t in targets], dtype=np.float64)
-        R = np.array([t.cov_ned_m2 for t in targets], dtype=np.float64)
-    except (TypeError, ValueError):  # None, ragged or non-numeric entries
-        return None
-    if z.shape != (len(targets), 3) or R.shape != (len(targets), 3, 3):
-        return None
-    R = 0.5 * (R + np.swapaxes(R, 1, 2))
-    if not np.isfinite(z.sum() + R.sum()):  # any NaN or inf (or an overflow) shows in the sum
-        return None
-    try:
-        np.linalg.cholesky(R)  # one batched call: raises unless every R is positive definite
-    except np.linalg.LinAlgError:
-        return None
     return z, R
 
 
