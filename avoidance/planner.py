@@ -182,9 +182,11 @@ class Avoider:
         given = [tr for tr in tracks if tr.confirmed or not cfg.confirmed_only]
         for tr in given:
             self._memory[tr.track_id] = tr
-        self._memory = {i: tr for i, tr in self._memory.items() if self._keep(t_ns, tr, p_host_ned)}
+        recalled = {i: self._recalled(t_ns, tr) for i, tr in self._memory.items()}
+        self._memory = {i: tr for i, tr in self._memory.items()
+                        if self._keep(t_ns, recalled[i], p_host_ned)}
         ids = {tr.track_id for tr in given}
-        return given + [self._recalled(t_ns, tr) for i, tr in self._memory.items() if i not in ids]
+        return given + [recalled[i] for i in self._memory if i not in ids]
 
     def _recalled(self, t_ns: int, tr: Track) -> Track:
         """A remembered track as the planner should see it: past memory_s, a slow one is held where it
@@ -196,14 +198,14 @@ class Avoider:
         x[3:6] = 0.0
         return replace(tr, x_ned=x)
 
-    def _keep(self, t_ns: int, tr: Track, p_host_ned: np.ndarray) -> bool:
+    def _keep(self, t_ns: int, seen: Track, p_host_ned: np.ndarray) -> bool:
+        """Whether a remembered track (as `_recalled` gives it) is still worth avoiding."""
         cfg = self.config
-        age_s = (t_ns - tr.t_ns) * 1e-9
+        age_s = (t_ns - seen.t_ns) * 1e-9
         if age_s <= cfg.memory_s:
             return True
         if age_s > cfg.near_memory_max_s:
             return False
-        seen = self._recalled(t_ns, tr)
         p_now = seen.p_ned_m + seen.v_ned_m_s * age_s  # constant velocity, as predict_tracks assumes
         return bool(np.linalg.norm(p_now - p_host_ned) <= cfg.near_memory_m)
 
