@@ -215,7 +215,14 @@ def write_plots(results: list[dict], out_dir: str, safety_radius_m: float = 2.0)
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    paths = []
+    paths: list[str] = []
+
+    def save(fig, name: str) -> None:
+        fig.tight_layout()
+        paths.append(str(out / name))
+        fig.savefig(paths[-1])
+        plt.close(fig)
+
     modes = [m for m in MODES if any(r["mode"] == m for r in results)]
     fig, ax = plt.subplots(figsize=(7, 4), dpi=110)
     bins = np.linspace(0, 15, 61)
@@ -228,10 +235,7 @@ def write_plots(results: list[dict], out_dir: str, safety_radius_m: float = 2.0)
     ax.set_xlabel("minimum centre separation [m]")
     ax.set_ylabel("runs")
     ax.legend()
-    fig.tight_layout()
-    paths.append(str(out / "separation_hist.png"))
-    fig.savefig(paths[-1])
-    plt.close(fig)
+    save(fig, "separation_hist.png")
     fig, ax = plt.subplots(figsize=(7, 4), dpi=110)
     for m in modes:
         rs = [r for r in results if r["mode"] == m]
@@ -242,10 +246,7 @@ def write_plots(results: list[dict], out_dir: str, safety_radius_m: float = 2.0)
     ax.set_xlabel("closing speed at detection [m/s]")
     ax.set_ylabel("minimum separation [m]")
     ax.legend()
-    fig.tight_layout()
-    paths.append(str(out / "closing_vs_separation.png"))
-    fig.savefig(paths[-1])
-    plt.close(fig)
+    save(fig, "closing_vs_separation.png")
     traj = [r for r in results if r.get("trajectory")]
     if traj:
         n = min(6, len(traj))
@@ -257,10 +258,7 @@ def write_plots(results: list[dict], out_dir: str, safety_radius_m: float = 2.0)
                 ax.plot(intr[:, 1], intr[:, 0], color="tab:red")
             ax.set_title(f"{r['geometry']} {r['mode']}\nmin {r['min_separation_m']:.1f} m", fontsize=8)
             ax.set_aspect("equal", adjustable="datalim")
-        fig.tight_layout()
-        paths.append(str(out / "trajectories.png"))
-        fig.savefig(paths[-1])
-        plt.close(fig)
+        save(fig, "trajectories.png")
     return paths
 
 
