@@ -295,10 +295,30 @@ def _lr_at(step: int, cfg: TrainConfig) -> float:
     return cfg.lr * (0.02 + 0.98 * 0.5 * (1.0 + math.cos(math.pi * t)))
 
 
+def draw_probabilities(samples: list[Sample], positive_weight: float, groups: np.ndarray | None = None,
+                       extra_share: float = 0.0) -> np.ndarray:
+    """Per-sample probability of being drawn into a batch.
+
+    Frames with a drone are drawn `positive_weight` times as often as frames without. When
+    `groups` marks samples from the extra frame-sets (1, else 0) and `extra_share` > 0, those
+    get that share of all draws together, whatever their count (e.g. a few SGBM frames mixed
+    into many parametric-noise ones)."""
+    has = np.array([bool(s.boxes) for s in samples], dtype=np.float64)
+    w = 1.0 + (positive_weight - 1.0) * has
+    if groups is not None and extra_share > 0.0 and 0 < groups.sum() < len(groups):
+        extra = groups.astype(bool)
+        w[extra] *= extra_share / w[extra].sum()
+        w[~extra] *= (1.0 - extra_share) / w[~extra].sum()
+    return w / w.sum()
+
+
 def train(samples: list[Sample], cfg: TrainConfig, pool: int, checkpoint: Path | None,
           checkpoint_every: int = 100, max_minutes: float | None = None,
-          progress: bool = True):
+          progress: bool = True, groups: np.ndarray | None = None):
     """Train a network on `samples`; resumes from `checkpoint` when it exists and matches.
+
+    `groups` (1 for frames of the extra frame-sets) with ``cfg.extra["extra_share"]`` sets
+    how often extra frames are drawn (`draw_probabilities`).
 
     Returns (net, finished, steps done). `finished` is False when `max_minutes` stopped it
     early (the checkpoint then holds the state to resume from).
@@ -336,10 +356,8 @@ def train(samples: list[Sample], cfg: TrainConfig, pool: int, checkpoint: Path |
                     "rng": rng.bit_generator.state, "step": step}, tmp)
         tmp.replace(checkpoint)
 
-    # Frames with a drone are drawn `positive_weight` times as often as frames without.
-    has = np.array([bool(s.boxes) for s in samples], dtype=np.float64)
-    p_draw = 1.0 + (cfg.positive_weight - 1.0) * has
-    p_draw /= p_draw.sum()
+    share = float(cfg.extra.get("extra_share", 0.0))
+    p_draw = draw_probabilities(samples, cfg.positive_weight, groups, share)
     t_start = time.monotonic()
     net.train()
     bar = tqdm(total=cfg.steps, initial=step, disable=not progress, mininterval=5.0,
@@ -471,6 +489,9 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="companion train", description=__doc__.splitlines()[0])
     p.add_argument("--out", type=Path, default=Path("models/depthnet.onnx"), help="ONNX file to write")
     p.add_argument("--data", type=Path, default=Path("data/train"), help="training frame-set folder")
+    p.add_argument("--extra-data", type=Path, nargs="+", default=[],
+                   help="more frame-sets to mix in (e.g. `companion dataset make --depth sgbm`)")
+    p.add_argument("--extra-share", type=float, default=0.3, help="share of draws from --extra-data")
     p.add_argument("--frames", type=int, default=3000, help="frames to generate when --data is empty")
     p.add_argument("--data-seed", type=int, default=1, help="seed of the generated training frames")
     p.add_argument("--models", nargs="+", default=None, help="drone models (default: TRAIN_MODELS)")
@@ -523,23 +544,34 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     ensure_frameset(args.data, args.frames, args.data_seed, args.models, args.camera)
     samples, fx = load_frameset(args.data, args.limit)
+    groups = [0] * len(samples)
+    for extra_dir in args.extra_data:
+        more, fx_more = load_frameset(extra_dir)
+        if abs(fx_more - fx) > 1e-6:
+            raise ValueError(f"{extra_dir}: camera fx {fx_more} differs from {args.data}'s {fx}")
+        samples += more
+        groups += [1] * len(more)
     pool = enc.pool_for(fx)
     cfg = TrainConfig(arch=args.arch, encoding=args.encoding, width=args.width, steps=args.steps,
                       batch=args.batch, lr=args.lr, seed=args.seed, appendage_p=args.appendage_p,
                       zoom_max=args.zoom_max, full_frame_p=args.full_frame_p)
     if args.init is not None:
         cfg.extra["init"] = str(args.init)
+    if args.extra_data:
+        cfg.extra["extra_data"] = [str(d) for d in args.extra_data]
+        cfg.extra["extra_share"] = args.extra_share
     ckpt = args.checkpoint or Path("checkpoints") / f"{args.out.stem}.ckpt"
     ckpt.parent.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
     net, finished, steps_done = train(samples, cfg, pool, ckpt, args.checkpoint_every, args.max_minutes,
-                                      progress=not args.no_progress)
+                                      progress=not args.no_progress, groups=np.array(groups))
     train_s = time.monotonic() - t0
     if not finished:
         log.info("time limit reached at step %d; rerun the same command to resume from %s", steps_done, ckpt)
         if not args.export_partial:
             return 3
-    meta = {"train_data": str(args.data), "train_frames": len(samples), "data_seed": args.data_seed,
+    train_data = " ".join(map(str, [args.data, *args.extra_data]))
+    meta = {"train_data": train_data, "train_frames": len(samples), "data_seed": args.data_seed,
             "steps_done": steps_done, "finished": finished,
             "command": "companion train " + " ".join(argv if argv is not None else sys.argv[1:])}
     export_onnx(net, cfg, args.out, meta)

@@ -97,3 +97,16 @@ def test_appendages_grow_the_drone_and_its_box_at_its_own_depth(seed, x0, y0):
     ys, xs = np.nonzero((d > 4.0) & (d < 6.0))
     assert xs.min() >= nb[0] and xs.max() < nb[2] and ys.min() >= nb[1] and ys.max() < nb[3]
     np.testing.assert_array_equal(d[y0 + 16:y0 + 40, x0:x0 + 8], occluder)
+
+
+def test_draw_probabilities_give_the_extra_sets_their_share():
+    pos = _sample()
+    neg = tr.Sample(np.zeros((376, 672), np.uint16), 0.001, [], [])
+    samples = [pos] * 90 + [neg] * 10 + [pos] * 5
+    groups = np.array([0] * 100 + [1] * 5)
+    p = tr.draw_probabilities(samples, 2.0, groups, 0.3)
+    assert p.sum() == pytest.approx(1.0)
+    assert p[100:].sum() == pytest.approx(0.3)
+    assert p[0] == pytest.approx(2.0 * p[95])  # positives still twice as likely within a set
+    plain = tr.draw_probabilities(samples, 2.0)
+    assert plain[100] == pytest.approx(plain[0])
