@@ -26,7 +26,8 @@ command's reason says so. The threat ends once `v_desired_ned` has stayed safe w
 When every threatening track is an obstacle (slower than `static_speed_m_s`), candidates also pay
 for lost progress (`go_weight`), so the vehicle goes around it instead of stopping in front of it.
 Tracks no longer given are remembered: `memory_s` as predicted, then up to `near_memory_max_s`
-while predicted within `near_memory_m` (a forward camera cannot see what it is passing).
+while predicted within `near_memory_m` (a forward camera cannot see what it is passing); the bubble
+of a remembered track grows by `memory_drift_m_s` per second unseen, up to `memory_max_inflation_m`.
 """
 
 from __future__ import annotations
@@ -97,6 +98,13 @@ class AvoidanceConfig:
     near_memory_m: float = 8.0
     near_memory_max_s: float = 20.0
     slow_memory_m_s: float = 1.0  # ... and one slower than this is held where it was last seen
+    # What a remembered track's prediction misses grows with the time it has been unseen, faster than
+    # its covariance says: its last velocity was estimated as it left the view, truncated by the frame
+    # edge (biased by 0.4-0.5 m/s in campaign seeds 1100095 and 1100143, which then passed 0.1 and 1.1 m
+    # from intruders predicted 3-4 m away). So its bubble grows by memory_drift_m_s per second unseen,
+    # up to memory_max_inflation_m (on top of the covariance inflation, whose cap is max_inflation_m).
+    memory_drift_m_s: float = 0.5
+    memory_max_inflation_m: float = 4.0
     n_headings: int = 24                 # directions sampled in the reach disc
     n_speeds: int = 4                    # radii sampled in the reach disc
     n_vertical: int = 2                  # vertical rates per direction besides level
@@ -115,7 +123,7 @@ class AvoidanceConfig:
         non_negative = ("k_sigma", "max_inflation_m", "intruder_accel_sigma_m_s2", "max_climb_m_s",
                         "max_descent_m_s", "latency_s", "threat_on_margin_m", "plan_margin_m", "hold_s",
                         "memory_s", "static_speed_m_s", "go_weight", "go_speed_m_s", "near_memory_m",
-                        "near_memory_max_s", "slow_memory_m_s",
+                        "near_memory_max_s", "slow_memory_m_s", "memory_drift_m_s", "memory_max_inflation_m",
                         "vertical_weight", "side_weight_m_s", "side_lock_weight_m_s", "smooth_weight")
         for name in non_negative:
             if not getattr(self, name) >= 0:
@@ -175,9 +183,11 @@ class Avoider:
         self._in_flight.clear()
         self._memory.clear()
 
-    def _remember(self, t_ns: int, tracks: Iterable[Track], p_host_ned: np.ndarray) -> list[Track]:
+    def _remember(self, t_ns: int, tracks: Iterable[Track], p_host_ned: np.ndarray
+                  ) -> tuple[list[Track], dict[int, float]]:
         """The tracks given, plus those seen in the last `memory_s` that are no longer given, plus
-        older ones predicted near the host (`near_memory_m`, `near_memory_max_s`)."""
+        older ones predicted near the host (`near_memory_m`, `near_memory_max_s`); and, per recalled
+        track id, the seconds since it was last given."""
         cfg = self.config
         given = [tr for tr in tracks if tr.confirmed or not cfg.confirmed_only]
         for tr in given:
@@ -186,7 +196,8 @@ class Avoider:
         self._memory = {i: tr for i, tr in self._memory.items()
                         if self._keep(t_ns, recalled[i], p_host_ned)}
         ids = {tr.track_id for tr in given}
-        return given + [recalled[i] for i in self._memory if i not in ids]
+        back = [recalled[i] for i in self._memory if i not in ids]
+        return given + back, {tr.track_id: (t_ns - tr.t_ns) * 1e-9 for tr in back}
 
     def _recalled(self, t_ns: int, tr: Track) -> Track:
         """A remembered track as the planner should see it: past memory_s, a slow one is held where it
@@ -242,11 +253,13 @@ class Avoider:
         # Until the new command acts, the autopilot keeps following the setpoints already in flight.
         p_act, v_act = self._in_flight.host_at(p_now, v_now, vehicle.t_ns, t_act_ns, cfg.max_accel_m_s2,
                                                v_des)
-        pred = predict_tracks(self._remember(t_ns, tracks, p_now), t_act_ns,
-                              accel_sigma_m_s2=cfg.intruder_accel_sigma_m_s2,
+        known, unseen_s = self._remember(t_ns, tracks, p_now)
+        pred = predict_tracks(known, t_act_ns, accel_sigma_m_s2=cfg.intruder_accel_sigma_m_s2,
                               confirmed_only=cfg.confirmed_only)
-        radius = cfg.safety_radius_m + uncertainty_inflation_m(pred.cov_p_ned_m2, cfg.k_sigma,
-                                                               cfg.max_inflation_m)
+        unseen = np.array([unseen_s.get(i, 0.0) for i in pred.track_ids])
+        radius = (cfg.safety_radius_m
+                  + uncertainty_inflation_m(pred.cov_p_ned_m2, cfg.k_sigma, cfg.max_inflation_m)
+                  + np.minimum(cfg.memory_drift_m_s * unseen, cfg.memory_max_inflation_m))
         p_rel = pred.p_ned_m - p_act
         if len(pred) == 0:
             d_des = t_des = np.zeros(0)

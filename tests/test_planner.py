@@ -383,3 +383,35 @@ def test_climbs_when_a_wall_of_intruders_blocks_every_lateral_escape():
     for t, p, _, _ in log:
         for kw in kws:
             assert np.linalg.norm(head_on(t, **kw).p_ned_m - p) >= CFG.safety_radius_m
+
+
+def _min_sep_with_biased_memory(cfg, start, v_true, v_bias, seen_s=2.0, v_des=(1.0, 0.0, 0.0)):
+    """Closed loop against a crossing intruder seen for `seen_s` with its velocity off by `v_bias` (as
+    estimated while it leaves the camera's view), then never again; min separation from the truth."""
+    start, v_true, v_bias = (np.array(a, float) for a in (start, v_true, v_bias))
+
+    def tracks_at(t_ns):
+        t = t_ns * 1e-9
+        return [] if t > seen_s else [track(start + v_true * t, v_true + v_bias, t_ns=t_ns, tid=5)]
+
+    log = fly(Avoider(cfg), tracks_at, np.array(v_des, float), 300, v0=v_des)
+    return min(np.linalg.norm(start + v_true * t * 1e-9 - p) for t, p, _, _ in log)
+
+
+CROSSERS_WITH_BIASED_VELOCITY = [((8.0, -5.0, -10.0), (0.0, 0.8, 0.0), (0.3, 0.4, 0.0)),
+                                 ((10.0, -4.0, -10.0), (-0.4, 0.8, 0.0), (0.3, 0.4, 0.0)),
+                                 ((10.0, -4.0, -10.0), (-0.4, 0.8, 0.0), (0.0, -0.5, 0.0))]
+
+
+@pytest.mark.parametrize("start,v_true,v_bias", CROSSERS_WITH_BIASED_VELOCITY)
+def test_unseen_intruder_with_a_biased_velocity_is_still_missed_by_the_safety_radius(start, v_true, v_bias):
+    """The bubble of a remembered track grows with the time it is unseen (memory_drift_m_s), so a
+    velocity 0.5 m/s off (campaign seeds 1100095, 1100143) still leaves the safety radius."""
+    assert _min_sep_with_biased_memory(CFG, start, v_true, v_bias) >= CFG.safety_radius_m
+
+
+def test_without_memory_drift_a_biased_velocity_brings_the_intruder_inside_the_radius():
+    """The cases above are not passed by luck: with no drift allowance each flies inside 2 m."""
+    cfg = replace(CFG, memory_drift_m_s=0.0)
+    seps = [_min_sep_with_biased_memory(cfg, *case) for case in CROSSERS_WITH_BIASED_VELOCITY]
+    assert all(s < CFG.safety_radius_m for s in seps), seps
