@@ -24,6 +24,10 @@ Assumptions, stated once:
   `delete_after_misses` consecutive misses or when its position standard deviation
   (sqrt of the largest eigenvalue of the 3x3 position covariance) exceeds
   `max_position_sigma_m`;
+- two tracks whose states are the same within their uncertainty (Mahalanobis distance of
+  the 6-D state difference under P_i + P_j below `merge_mahalanobis`; in practice both
+  were born from two boxes on one drone and then shared every measurement) are one track:
+  the one with more hits (then the older) is kept, confirmed if either was;
 - track ids are positive, increase monotonically per Tracker and are never reused.
 """
 
@@ -70,12 +74,15 @@ class TrackerConfig:
     max_position_sigma_m: float = 5.0
     hit_probability: float = 0.5
     max_joint_events: int = 20_000
+    merge_mahalanobis: float = 1.0  # ... two tracks closer than this (6-D state) are one; 0: never merge
 
     def __post_init__(self) -> None:
         if not 1 <= self.confirm_m <= self.confirm_n:
             raise ValueError(f"need 1 <= confirm_m <= confirm_n, got {self.confirm_m} of {self.confirm_n}")
         if self.q_m2_s3 < 0 or self.init_speed_sigma_m_s <= 0 or self.max_position_sigma_m <= 0:
             raise ValueError("q must be >= 0; speed prior and max position sigma must be > 0")
+        if self.merge_mahalanobis < 0:
+            raise ValueError("merge_mahalanobis must be >= 0")
         if self.delete_after_misses < 1 or self.max_joint_events < 1:
             raise ValueError("delete_after_misses and max_joint_events must be >= 1")
         gate_threshold(self.p_gate)  # validates p_gate
@@ -156,6 +163,7 @@ class Tracker:
             self._predict((t_ns - self._t_ns) * 1e-9)
         self._t_ns = t_ns
         unclaimed = self._associate_and_update(z, R)
+        self._merge_duplicates()
         self._delete()
         self._initiate(z[unclaimed], R[unclaimed])
         return self.tracks()
@@ -199,6 +207,40 @@ class Tracker:
         b[:, _MISSES] = np.where(hit, 0, b[:, _MISSES] + 1)
         b[:, _AGE] += 1
         return ~res.valid.any(axis=0)
+
+    def _merge_duplicates(self) -> None:
+        """Drop the weaker of every pair of tracks whose states coincide (see module docstring)."""
+        gate = self.config.merge_mahalanobis
+        n = len(self._x)
+        if n < 2 or gate <= 0:
+            return
+        # coarse pre-test on position alone: |dp|^2 <= gate^2 (tr P_i + tr P_j) holds for every pair
+        # that passes the exact test (dx' S^-1 dx >= dp' S_pp^-1 dp >= |dp|^2 / tr S_pp)
+        p = self._x[:, :3]
+        var_p = np.trace(self._P[:, :3, :3], axis1=1, axis2=2)
+        sq = np.einsum("ij,ij->i", p, p)
+        d2_p = sq[:, None] + sq[None, :] - 2.0 * (p @ p.T)
+        i, j = np.nonzero(np.triu(d2_p <= gate ** 2 * (var_p[:, None] + var_p[None, :]), 1))
+        if len(i) == 0:
+            return
+        dx = self._x[i] - self._x[j]
+        S = self._P[i] + self._P[j]
+        d2 = np.einsum("ij,ij->i", dx, np.linalg.solve(S, dx[..., None])[..., 0])
+        same = d2 < gate ** 2
+        if not same.any():
+            return
+        b = self._book
+        drop = np.zeros(n, dtype=bool)
+        for a, c in zip(i[same].tolist(), j[same].tolist(), strict=True):
+            if drop[a] or drop[c]:
+                continue
+            # keep more hits, then the older (lower id); the survivor is confirmed if either was
+            keep, lose = (a, c) if (b[a, _HITS], -b[a, _ID]) >= (b[c, _HITS], -b[c, _ID]) else (c, a)
+            b[keep, _CONFIRMED] |= b[lose, _CONFIRMED]
+            drop[lose] = True
+            log.debug("track %d merged into track %d", b[lose, _ID], b[keep, _ID])
+        keep = ~drop
+        self._x, self._P, self._book = self._x[keep], self._P[keep], self._book[keep]
 
     def _delete(self) -> None:
         cfg = self.config

@@ -176,7 +176,7 @@ def test_positive_definite_check_agrees_with_eigenvalues(seed, shift):
 
 def test_cluster_past_the_event_bound_falls_back_and_logs(caplog):
     rng = np.random.default_rng(5)
-    tr = Tracker(TrackerConfig(max_joint_events=1))
+    tr = Tracker(TrackerConfig(max_joint_events=1, merge_mahalanobis=0.0))  # keep both: it is about JPDA
     with caplog.at_level(logging.INFO, logger="companion.tracker"):
         for k in range(12):  # two drones 0.3 m apart share every measurement
             t = k * DT_NS
@@ -192,3 +192,59 @@ def test_repeated_timestamp_updates_without_prediction():
     tr.update(0, [target(0, np.array([5.0, 1.0, -2.0]))])
     tracks = tr.update(0, [target(0, np.array([5.0, 1.0, -2.0]))])
     assert len(tracks) == 1 and tracks[0].hits == 2 and tracks[0].t_ns == 0
+
+
+def test_two_boxes_on_one_drone_end_as_one_track():
+    """Two measurements of one drone in every frame (e.g. two detector boxes on it) would give two
+    tracks sharing every measurement; they are merged into the one with more hits, then the older."""
+    rng = np.random.default_rng(5)
+    tr = Tracker()
+    for k in range(20):
+        t = k * DT_NS
+        p = np.array([10.0, 0.2 * k * 0.1, -3.0])
+        tr.update(t, [target(t, p + rng.normal(0, 0.05, 3)), target(t, p + rng.normal(0, 0.05, 3))])
+    conf = tr.confirmed_tracks
+    assert [t.track_id for t in conf] == [1]
+    never = Tracker(TrackerConfig(merge_mahalanobis=0.0))
+    for k in range(20):
+        t = k * DT_NS
+        p = np.array([10.0, 0.2 * k * 0.1, -3.0])
+        never.update(t, [target(t, p + rng.normal(0, 0.05, 3)), target(t, p + rng.normal(0, 0.05, 3))])
+    assert len(never.confirmed_tracks) == 2, "without merging the duplicate survives (the test is real)"
+
+
+def test_two_close_but_distinct_drones_are_not_merged():
+    """Merging tests the whole state: two drones 1 m apart, crossing at 2 m/s, stay two tracks."""
+    rng = np.random.default_rng(6)
+    tr = Tracker()
+    for k in range(30):
+        t = k * DT_NS
+        a = np.array([10.0, -1.5 + 0.2 * k * 0.1, -3.0])
+        b = np.array([10.0, 1.5 - 0.2 * k * 0.1, -2.0])
+        tr.update(t, [target(t, a + rng.normal(0, 0.05, 3)), target(t, b + rng.normal(0, 0.05, 3))])
+    assert len(tr.confirmed_tracks) == 2
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 10_000), n=st.integers(2, 12), spread=st.floats(0.05, 3.0))
+def test_merge_pre_test_keeps_exactly_the_brute_force_result(seed, n, spread):
+    """The position pre-test only skips pairs the exact 6-D test would reject."""
+    rng = np.random.default_rng(seed)
+    x = rng.normal(0, spread, (n, 6))
+    A = rng.normal(0, 0.3, (n, 6, 6))
+    P = A @ np.swapaxes(A, 1, 2) + 0.05 * np.eye(6)
+    hits = rng.integers(1, 5, n)
+    tr = Tracker()
+    tr._x, tr._P = x.copy(), P.copy()
+    tr._book = np.zeros((n, 5), dtype=np.int64)
+    tr._book[:, 0] = np.arange(1, n + 1)
+    tr._book[:, 1] = hits
+    tr._merge_duplicates()
+    drop = np.zeros(n, bool)
+    for a in range(n):
+        for c in range(a + 1, n):
+            dx = x[a] - x[c]
+            if drop[a] or drop[c] or dx @ np.linalg.solve(P[a] + P[c], dx) >= 1.0:
+                continue
+            drop[c if (hits[a], -a) >= (hits[c], -c) else a] = True
+    np.testing.assert_array_equal(tr._x, x[~drop])
