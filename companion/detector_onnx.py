@@ -53,6 +53,10 @@ def nms_boxes(boxes: list[tuple[tuple[int, int, int, int], float]], iou_threshol
     return kept
 
 
+# Box size (sqrt of area, px) at which a size-aware calibration's size term is zero.
+SIZE_REF_PX = 30.0
+
+
 class ModelError(RuntimeError):
     """The model file is missing, unreadable or not a detector this module understands."""
 
@@ -116,26 +120,43 @@ class OnnxDetector:
         self.metadata = dict(meta)
         self._cal = self._calibration(meta) if calibrated else None
 
-    def _calibration(self, meta: dict) -> tuple[float, float] | None:
+    def _calibration(self, meta: dict) -> tuple[float, float, float, float] | None:
+        """(a, b, c, size_ref_px) of the model's calibration; c = 0 for a score-only one."""
         if "calibration" not in meta:
             return None
         try:
-            c = json.loads(meta["calibration"])
-            a, b = float(c["a"]), float(c["b"])
-        except (ValueError, KeyError, TypeError) as e:
+            cal = json.loads(meta["calibration"])
+            a, b = float(cal["a"]), float(cal["b"])
+            c, ref = float(cal.get("c_log_size", 0.0)), float(cal.get("size_ref_px", SIZE_REF_PX))
+        except (ValueError, KeyError, TypeError, AttributeError) as e:
             raise ModelError(f"{self.model_path}: bad calibration metadata ({e})") from e
-        if not (np.isfinite(a) and np.isfinite(b) and a > 0):
-            raise ModelError(f"{self.model_path}: calibration must be increasing, got a={a}")
-        return a, b
+        if not (np.isfinite(a) and np.isfinite(b) and np.isfinite(c) and a > 0 and ref > 0):
+            raise ModelError(f"{self.model_path}: calibration must be increasing in the score, got a={a}")
+        return a, b, c, ref
 
-    def calibrate(self, p: np.ndarray) -> np.ndarray:
-        """Heat peak -> confidence: sigmoid(a logit(p) + b) from the model's metadata
-        (identity when it has none). Monotonic, so ranking and NMS are unchanged."""
+    def calibrate(self, p: np.ndarray, size_px: np.ndarray | float | None = None) -> np.ndarray:
+        """Heat peak -> confidence: sigmoid(a logit(p) + c log(size / size_ref) + b) from the
+        model's metadata, `size_px` being the box's sqrt(area) (identity when the model has no
+        calibration). Increasing in p for every size. With c != 0 and no size, the size term is left
+        out (the reference size)."""
         if self._cal is None:
             return p
-        a, b = self._cal
+        a, b, c, ref = self._cal
         q = np.clip(p, 1e-6, 1 - 1e-6)
-        return 1.0 / (1.0 + np.exp(-(a * np.log(q / (1 - q)) + b)))
+        z = a * np.log(q / (1 - q)) + b
+        if c != 0.0 and size_px is not None:
+            z = z + c * np.log(np.maximum(np.asarray(size_px, dtype=np.float64), 1.0) / ref)
+        return 1.0 / (1.0 + np.exp(-z))
+
+    def _raw_floor(self, floor: float, image_wh: tuple[int, int]) -> float:
+        """The lowest heat peak that can still reach `floor` once calibrated, at any box size."""
+        if self._cal is None or floor <= 0.0:
+            return floor
+        a, b, c, ref = self._cal
+        size = float(np.sqrt(image_wh[0] * image_wh[1])) if c > 0 else 1.0
+        boost = c * np.log(size / ref)
+        f = min(max(floor, 1e-6), 1 - 1e-6)
+        return float(1.0 / (1.0 + np.exp(-((np.log(f / (1 - f)) - b - boost) / a))))
 
     def pool_for(self, fx_px: float) -> int:
         return max(1, int(round(fx_px / self.reference_fx_px)))
@@ -156,14 +177,18 @@ class OnnxDetector:
         if why is not None:
             log.warning("onnx detector skipped frame %d: %s", frame.seq, why)
             return []
+        wh = (frame.camera.width, frame.camera.height)
         boxes = []
         for scale in self.scales:
             heat, reg, grid = self.raw(frame, scale)
-            heat = self.calibrate(heat) if self._cal is not None else heat
-            boxes += enc.decode_heatmap(heat, reg, grid, floor,
-                                        (frame.camera.width, frame.camera.height), self.max_boxes)
+            boxes += enc.decode_heatmap(heat, reg, grid, self._raw_floor(floor, wh), wh, self.max_boxes)
         if self.refine_boxes:
             boxes = [(refine_box(frame.depth_m, b, frame.camera), c) for b, c in boxes]
+        if self._cal is not None and boxes:
+            # calibrated on the final (refined) box: its size is one of the calibration's inputs
+            size = np.sqrt([max(1, (b[2] - b[0]) * (b[3] - b[1])) for b, _ in boxes])
+            conf = self.calibrate(np.array([c for _, c in boxes]), size)
+            boxes = [(b, float(q)) for (b, _), q in zip(boxes, conf, strict=True) if q >= floor]
         return [Detection(bbox=b, confidence=c) for b, c in nms_boxes(boxes, self.nms_iou)]
 
     def detect(self, frame: DepthFrame) -> list[Detection]:

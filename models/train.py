@@ -417,32 +417,44 @@ def export_onnx(net, cfg: TrainConfig, path: Path, metadata: dict) -> None:
     onnx.save(model, str(path))
 
 
-def fit_logistic(x: np.ndarray, y: np.ndarray, iters: int = 50, l2: float = 1e-3) -> tuple[float, float]:
-    """(a, b) maximising the likelihood of P(y = 1 | x) = sigmoid(a x + b) (Newton steps)."""
-    w = np.array([1.0, 0.0])
-    X = np.column_stack([x, np.ones_like(x)])
+def fit_logistic_nd(x: np.ndarray, y: np.ndarray, iters: int = 50, l2: float = 1e-3) -> np.ndarray:
+    """Weights w (features..., bias) maximising the likelihood of P(y = 1 | x) = sigmoid(x w + bias)
+    (Newton steps, small L2); `x` is (n,) or (n, k)."""
+    X = np.column_stack([np.asarray(x, dtype=np.float64).reshape(len(y), -1), np.ones(len(y))])
+    w = np.zeros(X.shape[1])
+    w[0] = 1.0
     for _ in range(iters):
         p = 1.0 / (1.0 + np.exp(-(X @ w)))
         g = X.T @ (p - y) + l2 * w
-        H = (X * (p * (1 - p))[:, None]).T @ X + l2 * np.eye(2)
+        H = (X * (p * (1 - p))[:, None]).T @ X + l2 * np.eye(len(w))
         step = np.linalg.solve(H, g)
         w -= step
         if np.abs(step).max() < 1e-8:
             break
-    return float(w[0]), float(w[1])
+    return w
 
 
-def calibrate(model_path: Path, val_dir: Path, threads: int) -> dict:
+def fit_logistic(x: np.ndarray, y: np.ndarray, iters: int = 50, l2: float = 1e-3) -> tuple[float, float]:
+    """(a, b) maximising the likelihood of P(y = 1 | x) = sigmoid(a x + b) (Newton steps)."""
+    a, b = fit_logistic_nd(x, y, iters, l2)
+    return float(a), float(b)
+
+
+def calibrate(model_path: Path, val_dir: Path, threads: int, size: bool = True) -> dict:
     """Fit confidence calibration on a validation frame-set and store it in the model.
 
     The heat peak is a ranking score, not a probability (the focal loss leaves it low on
-    wide boxes whose centre falls between cells). A logistic map of its logit, fitted to
-    whether each box is a true positive by the FRAMESET.md rules, makes "confidence 0.7"
-    mean what it says. Monotonic, so AP and the ranking are unchanged.
+    wide boxes whose centre falls between cells). A logistic map of its logit and of the log
+    of the box's size (sqrt of its area, px), fitted to whether each box is a true positive by
+    the FRAMESET.md rules, makes "confidence 0.7" mean what it says. The size term is there
+    because the network, trained mostly on small far drones, under-scores near ones it boxes
+    well (v2 on 400 held-out frames: AP50 0.247 -> 0.274, recall 0-5 m at 0.7 2 -> 12 %, with the
+    map fitted on the training airframe's validation set). Increasing in the score for every size.
+    `size=False` fits the score-only map.
     """
     import onnx
 
-    from companion.detector_onnx import OnnxDetector
+    from companion.detector_onnx import SIZE_REF_PX, OnnxDetector
     from companion.eval_detector import score_frame
     from companion.frameset import iter_frames, read_camera
     from companion.types import DepthFrame
@@ -455,14 +467,23 @@ def calibrate(model_path: Path, val_dir: Path, threads: int) -> dict:
         preds = [(d.bbox, d.confidence) for d in dets]
         r = score_frame(f.name, f.depth_m, [(d.bbox, d.center_m[2], d.model) for d in f.drones], preds,
                         [tuple(b) for b in f.extra.get("ignore", [])], False)
-        for (_, c), j, ign in zip(preds, r.pred_match, r.pred_ignored, strict=True):
+        for (box, c), j, ign in zip(preds, r.pred_match, r.pred_ignored, strict=True):
             if not ign:
-                xs.append(np.log(c / (1.0 - c)))
+                q = min(max(c, 1e-6), 1 - 1e-6)
+                side = np.sqrt(max(1, (box[2] - box[0]) * (box[3] - box[1])))
+                xs.append((np.log(q / (1.0 - q)), np.log(side / SIZE_REF_PX)))
                 ys.append(1.0 if j is not None else 0.0)
     if not xs or min(ys) == max(ys):
         raise ValueError(f"{val_dir}: calibration needs both true and false positives")
-    a, b = fit_logistic(np.asarray(xs), np.asarray(ys))
-    cal = {"a": a, "b": b, "boxes": len(xs), "true_positives": int(sum(ys)), "fitted_on": str(val_dir)}
+    x, y = np.asarray(xs), np.asarray(ys)
+    cal: dict = {}
+    if size:
+        a, c, b = fit_logistic_nd(x, y)
+        cal = {"a": float(a), "b": float(b), "c_log_size": float(c), "size_ref_px": SIZE_REF_PX}
+    else:
+        a, b = fit_logistic(x[:, 0], y)
+        cal = {"a": a, "b": b}
+    cal.update({"boxes": len(xs), "true_positives": int(sum(ys)), "fitted_on": str(val_dir)})
     model = onnx.load(str(model_path))
     props = [p for p in model.metadata_props if p.key != "calibration"]
     del model.metadata_props[:]

@@ -131,3 +131,20 @@ def test_vectorised_nms_matches_the_shared_one(raw, thr):
     ours = nms_boxes(boxes, thr)
     ref = non_max_suppression([Detection(b, c) for b, c in boxes], thr)
     assert [(d.bbox, d.confidence) for d in ref] == ours
+
+
+def test_size_aware_calibration_is_increasing_in_score_and_its_raw_floor_is_safe(detector):
+    """With a size term, confidence still rises with the heat peak at every size, and no peak below the
+    raw floor can reach the confidence floor at any box size up to the whole image."""
+    sized = OnnxDetector(DEFAULT_MODEL, intra_op_threads=1)
+    sized._cal = (2.5, -1.0, 0.4, 30.0)
+    p = np.linspace(0.01, 0.99, 50)
+    for size in (1.0, 10.0, 30.0, 300.0):
+        assert np.all(np.diff(sized.calibrate(p, size)) > 0)
+    assert sized.calibrate(np.array([0.3]), 200.0)[0] > sized.calibrate(np.array([0.3]), 20.0)[0]
+    wh = (672, 376)
+    for floor in (0.05, 0.4, 0.7):
+        raw_floor = sized._raw_floor(floor, wh)
+        just_below = np.nextafter(raw_floor, 0.0)
+        assert sized.calibrate(np.array([just_below]), np.sqrt(wh[0] * wh[1]))[0] < floor + 1e-9
+        assert sized.calibrate(np.array([raw_floor]), np.sqrt(wh[0] * wh[1]))[0] == pytest.approx(floor)

@@ -110,3 +110,12 @@ def test_draw_probabilities_give_the_extra_sets_their_share():
     assert p[0] == pytest.approx(2.0 * p[95])  # positives still twice as likely within a set
     plain = tr.draw_probabilities(samples, 2.0)
     assert plain[100] == pytest.approx(plain[0])
+
+
+def test_fit_logistic_nd_recovers_a_size_term():
+    rng = np.random.default_rng(1)
+    x = np.column_stack([rng.normal(0, 2, 30_000), rng.normal(0, 1, 30_000)])
+    z = 1.5 * x[:, 0] + 0.6 * x[:, 1] - 0.5
+    y = (rng.random(len(z)) < 1 / (1 + np.exp(-z))).astype(float)
+    w = tr.fit_logistic_nd(x, y)
+    np.testing.assert_allclose(w, [1.5, 0.6, -0.5], atol=0.08)
