@@ -27,7 +27,8 @@ When every threatening track is an obstacle (slower than `static_speed_m_s`), ca
 for lost progress (`go_weight`), so the vehicle goes around it instead of stopping in front of it.
 Tracks no longer given are remembered: `memory_s` as predicted, then up to `near_memory_max_s`
 while predicted within `near_memory_m` (a forward camera cannot see what it is passing); the bubble
-of a remembered track grows by `memory_drift_m_s` per second unseen, up to `memory_max_inflation_m`.
+of a remembered track grows, per second unseen, by `memory_drift_fraction` of its last speed (at least
+`memory_drift_min_m_s`), up to `memory_max_inflation_m`, while it is still closing in.
 """
 
 from __future__ import annotations
@@ -51,6 +52,8 @@ _MIN_HEADING_SPEED_M_S = 0.5
 INFEASIBLE_REASON = "no admissible velocity"
 # Fallback ties: candidates whose worst margin is within this of the best one are "equally bad".
 _FALLBACK_TIE_M = 0.05
+# A track whose closest approach under the mission's velocity is later than this is still closing in.
+_CLOSING_CPA_S = 0.05
 
 
 @dataclass(frozen=True)
@@ -92,18 +95,23 @@ class AvoidanceConfig:
     # predicted position is within near_memory_m of the host (the camera looks ahead, so an intruder
     # being passed is out of view exactly when it is nearest), for at most near_memory_max_s (the
     # camera cannot confirm that an intruder behind it has left; a phantom held longer kept a 0.24 m/s
-    # mission from a waypoint 0.6 m from where it was last seen, seed 700241). A slow
-    # one's velocity estimate is the noisiest (0.5 m/s for a 0.12 m/s crosser: campaign seed 700050),
-    # so no speed test decides what is kept.
+    # mission from a waypoint 0.6 m from where it was last seen, seed 700241). One slower than
+    # slow_memory_m_s is held where it was last seen (a slow one's velocity estimate is the noisiest:
+    # 0.5 m/s for a 0.12 m/s crosser, seed 700050) and kept there up to near_memory_max_s however far the
+    # host goes, since the mission may come back past it.
     near_memory_m: float = 8.0
     near_memory_max_s: float = 20.0
-    slow_memory_m_s: float = 1.0  # ... and one slower than this is held where it was last seen
+    slow_memory_m_s: float = 1.0
     # What a remembered track's prediction misses grows with the time it has been unseen, faster than
     # its covariance says: its last velocity was estimated as it left the view, truncated by the frame
     # edge (biased by 0.4-0.5 m/s in campaign seeds 1100095 and 1100143, which then passed 0.1 and 1.1 m
-    # from intruders predicted 3-4 m away). So its bubble grows by memory_drift_m_s per second unseen,
-    # up to memory_max_inflation_m (on top of the covariance inflation, whose cap is max_inflation_m).
-    memory_drift_m_s: float = 0.5
+    # from intruders predicted 3-4 m away). So its bubble grows, per second unseen, by memory_drift_fraction
+    # of its last speed (at least memory_drift_min_m_s), up to memory_max_inflation_m (on top of the
+    # covariance inflation, capped at max_inflation_m). In proportion to speed: a flat 0.5 m/s grew the
+    # bubble of a 0.14 m/s crosser beside a slow mission to 6 m and held the vehicle until the run's end
+    # (seed 1100074).
+    memory_drift_fraction: float = 0.6
+    memory_drift_min_m_s: float = 0.1
     memory_max_inflation_m: float = 4.0
     n_headings: int = 24                 # directions sampled in the reach disc
     n_speeds: int = 4                    # radii sampled in the reach disc
@@ -123,7 +131,8 @@ class AvoidanceConfig:
         non_negative = ("k_sigma", "max_inflation_m", "intruder_accel_sigma_m_s2", "max_climb_m_s",
                         "max_descent_m_s", "latency_s", "threat_on_margin_m", "plan_margin_m", "hold_s",
                         "memory_s", "static_speed_m_s", "go_weight", "go_speed_m_s", "near_memory_m",
-                        "near_memory_max_s", "slow_memory_m_s", "memory_drift_m_s", "memory_max_inflation_m",
+                        "near_memory_max_s", "slow_memory_m_s", "memory_drift_fraction",
+                        "memory_drift_min_m_s", "memory_max_inflation_m",
                         "vertical_weight", "side_weight_m_s", "side_lock_weight_m_s", "smooth_weight")
         for name in non_negative:
             if not getattr(self, name) >= 0:
@@ -187,7 +196,7 @@ class Avoider:
                   ) -> tuple[list[Track], dict[int, float]]:
         """The tracks given, plus those seen in the last `memory_s` that are no longer given, plus
         older ones predicted near the host (`near_memory_m`, `near_memory_max_s`); and, per recalled
-        track id, the seconds since it was last given."""
+        track id, how much its bubble grows for the time it has been unseen (see memory_drift_fraction)."""
         cfg = self.config
         given = [tr for tr in tracks if tr.confirmed or not cfg.confirmed_only]
         for tr in given:
@@ -196,8 +205,15 @@ class Avoider:
         self._memory = {i: tr for i, tr in self._memory.items()
                         if self._keep(t_ns, recalled[i], p_host_ned)}
         ids = {tr.track_id for tr in given}
-        back = [recalled[i] for i in self._memory if i not in ids]
-        return given + back, {tr.track_id: (t_ns - tr.t_ns) * 1e-9 for tr in back}
+        back = [i for i in self._memory if i not in ids]
+        return given + [recalled[i] for i in back], {i: self._drift_m(t_ns, self._memory[i]) for i in back}
+
+    def _drift_m(self, t_ns: int, last: Track) -> float:
+        """Bubble growth of a track last given as `last` (its own velocity, before any hold)."""
+        cfg = self.config
+        speed = float(np.linalg.norm(last.v_ned_m_s))
+        rate = max(cfg.memory_drift_min_m_s, cfg.memory_drift_fraction * speed)
+        return min(cfg.memory_max_inflation_m, rate * max(0.0, (t_ns - last.t_ns) * 1e-9))
 
     def _recalled(self, t_ns: int, tr: Track) -> Track:
         """A remembered track as the planner should see it: past memory_s, a slow one is held where it
@@ -217,6 +233,11 @@ class Avoider:
             return True
         if age_s > cfg.near_memory_max_s:
             return False
+        if np.linalg.norm(seen.v_ned_m_s) < cfg.slow_memory_m_s:
+            # held where it was last seen (`_recalled`): it stays there however far the host goes, and is
+            # still there when the mission comes back (seed 1100074: a 0.14 m/s crosser beside home,
+            # forgotten 8 m away and missed by the detector on the way back, was hit at 0.3 m)
+            return True
         p_now = seen.p_ned_m + seen.v_ned_m_s * age_s  # constant velocity, as predict_tracks assumes
         return bool(np.linalg.norm(p_now - p_host_ned) <= cfg.near_memory_m)
 
@@ -253,13 +274,11 @@ class Avoider:
         # Until the new command acts, the autopilot keeps following the setpoints already in flight.
         p_act, v_act = self._in_flight.host_at(p_now, v_now, vehicle.t_ns, t_act_ns, cfg.max_accel_m_s2,
                                                v_des)
-        known, unseen_s = self._remember(t_ns, tracks, p_now)
+        known, drift_m = self._remember(t_ns, tracks, p_now)
         pred = predict_tracks(known, t_act_ns, accel_sigma_m_s2=cfg.intruder_accel_sigma_m_s2,
                               confirmed_only=cfg.confirmed_only)
-        unseen = np.array([unseen_s.get(i, 0.0) for i in pred.track_ids])
-        radius = (cfg.safety_radius_m
-                  + uncertainty_inflation_m(pred.cov_p_ned_m2, cfg.k_sigma, cfg.max_inflation_m)
-                  + np.minimum(cfg.memory_drift_m_s * unseen, cfg.memory_max_inflation_m))
+        radius = cfg.safety_radius_m + uncertainty_inflation_m(pred.cov_p_ned_m2, cfg.k_sigma,
+                                                               cfg.max_inflation_m)
         p_rel = pred.p_ned_m - p_act
         if len(pred) == 0:
             d_des = t_des = np.zeros(0)
@@ -267,6 +286,10 @@ class Avoider:
             d, t, _ = ramped_closest_approach(p_rel, pred.v_ned_m_s, v_act, v_des[None], cfg.max_accel_m_s2,
                                               cfg.horizon_s)
             d_des, t_des = d[0], t[0]
+        # Drift only widens the bubble of a remembered track still closing in under the mission's velocity:
+        # one already passed (closest approach now) must not hold the vehicle inside a bubble that grew.
+        drift = np.array([drift_m.get(i, 0.0) for i in pred.track_ids])
+        radius = radius + np.where(t_des > _CLOSING_CPA_S, drift, 0.0)
         if not self._update_threat(t_ns, d_des - radius):
             sep, ttc = _worst(d_des, t_des, radius, cfg.latency_s)
             self._in_flight.record(t_ns, v_des)

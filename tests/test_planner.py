@@ -239,8 +239,8 @@ def test_obstacle_ahead_of_a_slow_mission_is_flown_around():
 
 def test_intruder_out_of_view_is_remembered_while_predicted_near():
     """A track no longer seen is kept past memory_s while its predicted position is within
-    near_memory_m of the host (being passed, it is beside or behind the camera); far away, it is
-    forgotten."""
+    near_memory_m of the host (being passed, it is beside or behind the camera); a moving one predicted
+    far away is forgotten."""
     cfg = replace(CFG, memory_s=1.0, near_memory_m=8.0, near_memory_max_s=20.0)
     av = Avoider(cfg)
     v_des = np.array([1.0, 0.0, 0.0])
@@ -248,10 +248,11 @@ def test_intruder_out_of_view_is_remembered_while_predicted_near():
     assert av.decide(0, obstacle, vehicle(v=(1.0, 0, 0)), v_des).threat
     near = av.decide(5 * 10**9, [], vehicle(v=(1.0, 0, 0), t_ns=5 * 10**9), v_des)
     assert near.threat, "remembered past memory_s while near"
-    # moved 20 m away: forgotten
-    far = [av.decide(k * DT_NS, [], vehicle(p=(-20.0, 0, -10.0), v=(1.0, 0, 0), t_ns=k * DT_NS), v_des)
-           for k in range(101, 200)]
-    assert far[-1].reason == "no tracks"
+    # moved 20 m away: a slow one is held where it was seen until near_memory_max_s (the mission may come
+    # back), then forgotten
+    far = {k: av.decide(k * DT_NS, [], vehicle(p=(-20.0, 0, -10.0), v=(1.0, 0, 0), t_ns=k * DT_NS), v_des)
+           for k in range(101, 420)}
+    assert far[399].reason == "clear" and far[419].reason == "no tracks"
     # a track predicted to have flown away is forgotten after memory_s, though it was near when seen
     av = Avoider(cfg)
     mover = [track((6.0, 3.0, -10.0), (0.0, 3.0, 0.0), tid=8)]
@@ -405,13 +406,13 @@ CROSSERS_WITH_BIASED_VELOCITY = [((8.0, -5.0, -10.0), (0.0, 0.8, 0.0), (0.3, 0.4
 
 @pytest.mark.parametrize("start,v_true,v_bias", CROSSERS_WITH_BIASED_VELOCITY)
 def test_unseen_intruder_with_a_biased_velocity_is_still_missed_by_the_safety_radius(start, v_true, v_bias):
-    """The bubble of a remembered track grows with the time it is unseen (memory_drift_m_s), so a
-    velocity 0.5 m/s off (campaign seeds 1100095, 1100143) still leaves the safety radius."""
+    """The bubble of a remembered track grows with the time it is unseen (memory_drift_fraction of its
+    speed), so a velocity 0.5 m/s off (campaign seeds 1100095, 1100143) still leaves the safety radius."""
     assert _min_sep_with_biased_memory(CFG, start, v_true, v_bias) >= CFG.safety_radius_m
 
 
 def test_without_memory_drift_a_biased_velocity_brings_the_intruder_inside_the_radius():
     """The cases above are not passed by luck: with no drift allowance each flies inside 2 m."""
-    cfg = replace(CFG, memory_drift_m_s=0.0)
+    cfg = replace(CFG, memory_drift_fraction=0.0, memory_drift_min_m_s=0.0)
     seps = [_min_sep_with_biased_memory(cfg, *case) for case in CROSSERS_WITH_BIASED_VELOCITY]
     assert all(s < CFG.safety_radius_m for s in seps), seps
