@@ -416,3 +416,25 @@ def test_without_memory_drift_a_biased_velocity_brings_the_intruder_inside_the_r
     cfg = replace(CFG, memory_drift_fraction=0.0, memory_drift_min_m_s=0.0)
     seps = [_min_sep_with_biased_memory(cfg, *case) for case in CROSSERS_WITH_BIASED_VELOCITY]
     assert all(s < CFG.safety_radius_m for s in seps), seps
+
+
+def test_a_passed_remembered_track_does_not_hold_the_vehicle_in_its_grown_bubble():
+    """Drift widens the bubble of a remembered track only while it closes in: one the host is drawing
+    away from, though inside its grown bubble, leaves the mission alone; one closing in is avoided
+    with the grown bubble where the plain one would not have been."""
+    v_des = np.array([1.0, 0.0, 0.0])
+    # flying beside the host, 4 m to its left, drifting away at 0.3 m/s
+    av = Avoider(CFG)
+    beside = track((0.0, -4.0, -10.0), (1.0, -0.3, 0.0), tid=4)
+    assert av.decide(0, [beside], vehicle(v=(1.0, 0, 0)), v_des).v_ned_m_s is None
+    t_ns = 4 * 10**9  # unseen 4 s: 5.2 m away, its bubble 4 m + drift 0.6 x 1.04 m/s x 4 s = 6.5 m
+    cmd = av.decide(t_ns, [], vehicle(p=(4.0, 0.0, -10.0), v=(1.0, 0, 0), t_ns=t_ns), v_des)
+    assert cmd.v_ned_m_s is None and cmd.reason == "clear", cmd.reason
+    # closing in from ahead, to pass 4.6 m abeam: outside the plain 4 m bubble, inside the grown one
+    ahead = track((12.0, 4.6, -10.0), (-1.5, 0.0, 0.0), tid=5)
+    no_drift = replace(CFG, memory_drift_fraction=0.0, memory_drift_min_m_s=0.0)
+    for cfg, threat in ((CFG, True), (no_drift, False)):
+        av = Avoider(cfg)
+        av.decide(0, [ahead], vehicle(v=(1.0, 0, 0)), v_des)
+        cmd = av.decide(2 * 10**9, [], vehicle(p=(2.0, 0.0, -10.0), v=(1.0, 0, 0), t_ns=2 * 10**9), v_des)
+        assert cmd.threat is threat, (cfg.memory_drift_fraction, cmd.reason)
