@@ -24,7 +24,7 @@ Assumptions, stated once:
   `delete_after_misses` consecutive misses or when its position standard deviation
   (sqrt of the largest eigenvalue of the 3x3 position covariance) exceeds
   `max_position_sigma_m`;
-- two confirmed tracks whose states are the same within their uncertainty (Mahalanobis distance of
+- two tracks whose states are the same within their uncertainty (Mahalanobis distance of
   the 6-D state difference under P_i + P_j below `merge_mahalanobis`; in practice both
   were born from two boxes on one drone and then shared every measurement) are one track:
   the one with more hits (then the older) is kept, confirmed if either was;
@@ -212,28 +212,24 @@ class Tracker:
         """Drop the weaker of every pair of tracks whose states coincide (see module docstring)."""
         gate = self.config.merge_mahalanobis
         n = len(self._x)
-        b = self._book
-        # only confirmed tracks: duplicates are confirmed together, and the many vague tentative tracks
-        # of clutter would make most pairs pass the pre-test below
-        conf = np.flatnonzero(b[:, _CONFIRMED])
-        if len(conf) < 2 or gate <= 0:
+        if n < 2 or gate <= 0:
             return
         # coarse pre-test on position alone: |dp|^2 <= gate^2 (tr P_i + tr P_j) holds for every pair
         # that passes the exact test (dx' S^-1 dx >= dp' S_pp^-1 dp >= |dp|^2 / tr S_pp)
-        p = self._x[conf, :3]
-        var_p = np.trace(self._P[conf, :3, :3], axis1=1, axis2=2)
+        p = self._x[:, :3]
+        var_p = np.trace(self._P[:, :3, :3], axis1=1, axis2=2)
         sq = np.einsum("ij,ij->i", p, p)
         d2_p = sq[:, None] + sq[None, :] - 2.0 * (p @ p.T)
         i, j = np.nonzero(np.triu(d2_p <= gate ** 2 * (var_p[:, None] + var_p[None, :]), 1))
         if len(i) == 0:
             return
-        i, j = conf[i], conf[j]
         dx = self._x[i] - self._x[j]
         S = self._P[i] + self._P[j]
         d2 = np.einsum("ij,ij->i", dx, np.linalg.solve(S, dx[..., None])[..., 0])
         same = d2 < gate ** 2
         if not same.any():
             return
+        b = self._book
         drop = np.zeros(n, dtype=bool)
         for a, c in zip(i[same].tolist(), j[same].tolist(), strict=True):
             if drop[a] or drop[c]:

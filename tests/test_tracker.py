@@ -239,7 +239,6 @@ def test_merge_pre_test_keeps_exactly_the_brute_force_result(seed, n, spread):
     tr._book = np.zeros((n, 5), dtype=np.int64)
     tr._book[:, 0] = np.arange(1, n + 1)
     tr._book[:, 1] = hits
-    tr._book[:, 4] = 1  # confirmed: only confirmed tracks are merged
     tr._merge_duplicates()
     drop = np.zeros(n, bool)
     for a in range(n):
