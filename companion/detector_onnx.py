@@ -57,6 +57,20 @@ def nms_boxes(boxes: list[tuple[tuple[int, int, int, int], float]], iou_threshol
 SIZE_REF_PX = 30.0
 
 
+def box_size_px(boxes: Sequence[tuple[int, int, int, int]]) -> np.ndarray:
+    """Size of each (x0, y0, x1, y1) box as the calibration sees it: sqrt of its area, at least 1 px."""
+    return np.sqrt([max(1, (b[2] - b[0]) * (b[3] - b[1])) for b in boxes])
+
+
+def calibration_features(p: np.ndarray, size_px: np.ndarray, size_ref_px: float = SIZE_REF_PX
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """The calibration's inputs: logit of the heat peak (clipped to (1e-6, 1 - 1e-6)) and
+    log(size / size_ref); one home for both, so the fit (models.train.calibrate) and its use
+    here read a box the same way."""
+    q = np.clip(np.asarray(p, dtype=np.float64), 1e-6, 1 - 1e-6)
+    return np.log(q / (1 - q)), np.log(np.maximum(np.asarray(size_px, dtype=np.float64), 1.0) / size_ref_px)
+
+
 class ModelError(RuntimeError):
     """The model file is missing, unreadable or not a detector this module understands."""
 
@@ -142,10 +156,10 @@ class OnnxDetector:
         if self._cal is None:
             return p
         a, b, c, ref = self._cal
-        q = np.clip(p, 1e-6, 1 - 1e-6)
-        z = a * np.log(q / (1 - q)) + b
+        logit, log_size = calibration_features(p, 1.0 if size_px is None else size_px, ref)
+        z = a * logit + b
         if c != 0.0 and size_px is not None:
-            z = z + c * np.log(np.maximum(np.asarray(size_px, dtype=np.float64), 1.0) / ref)
+            z = z + c * log_size
         return 1.0 / (1.0 + np.exp(-z))
 
     def _raw_floor(self, floor: float, image_wh: tuple[int, int]) -> float:
@@ -186,8 +200,7 @@ class OnnxDetector:
             boxes = [(refine_box(frame.depth_m, b, frame.camera), c) for b, c in boxes]
         if self._cal is not None and boxes:
             # calibrated on the final (refined) box: its size is one of the calibration's inputs
-            size = np.sqrt([max(1, (b[2] - b[0]) * (b[3] - b[1])) for b, _ in boxes])
-            conf = self.calibrate(np.array([c for _, c in boxes]), size)
+            conf = self.calibrate(np.array([c for _, c in boxes]), box_size_px([b for b, _ in boxes]))
             boxes = [(b, float(q)) for (b, _), q in zip(boxes, conf, strict=True) if q >= floor]
         return [Detection(bbox=b, confidence=c) for b, c in nms_boxes(boxes, self.nms_iou)]
 

@@ -417,7 +417,7 @@ def export_onnx(net, cfg: TrainConfig, path: Path, metadata: dict) -> None:
     onnx.save(model, str(path))
 
 
-def fit_logistic_nd(x: np.ndarray, y: np.ndarray, iters: int = 50, l2: float = 1e-3) -> np.ndarray:
+def fit_logistic(x: np.ndarray, y: np.ndarray, iters: int = 50, l2: float = 1e-3) -> np.ndarray:
     """Weights w (features..., bias) maximising the likelihood of P(y = 1 | x) = sigmoid(x w + bias)
     (Newton steps, small L2); `x` is (n,) or (n, k)."""
     X = np.column_stack([np.asarray(x, dtype=np.float64).reshape(len(y), -1), np.ones(len(y))])
@@ -434,13 +434,7 @@ def fit_logistic_nd(x: np.ndarray, y: np.ndarray, iters: int = 50, l2: float = 1
     return w
 
 
-def fit_logistic(x: np.ndarray, y: np.ndarray, iters: int = 50, l2: float = 1e-3) -> tuple[float, float]:
-    """(a, b) maximising the likelihood of P(y = 1 | x) = sigmoid(a x + b) (Newton steps)."""
-    a, b = fit_logistic_nd(x, y, iters, l2)
-    return float(a), float(b)
-
-
-def calibrate(model_path: Path, val_dir: Path, threads: int, size: bool = True) -> dict:
+def calibrate(model_path: Path, val_dir: Path, threads: int) -> dict:
     """Fit confidence calibration on a validation frame-set and store it in the model.
 
     The heat peak is a ranking score, not a probability (the focal loss leaves it low on
@@ -450,11 +444,10 @@ def calibrate(model_path: Path, val_dir: Path, threads: int, size: bool = True) 
     because the network, trained mostly on small far drones, under-scores near ones it boxes
     well (v2 on 400 held-out frames: AP50 0.247 -> 0.274, recall 0-5 m at 0.7 2 -> 12 %, with the
     map fitted on the training airframe's validation set). Increasing in the score for every size.
-    `size=False` fits the score-only map.
     """
     import onnx
 
-    from companion.detector_onnx import SIZE_REF_PX, OnnxDetector
+    from companion.detector_onnx import SIZE_REF_PX, OnnxDetector, box_size_px, calibration_features
     from companion.eval_detector import score_frame
     from companion.frameset import iter_frames, read_camera
     from companion.types import DepthFrame
@@ -467,23 +460,18 @@ def calibrate(model_path: Path, val_dir: Path, threads: int, size: bool = True) 
         preds = [(d.bbox, d.confidence) for d in dets]
         r = score_frame(f.name, f.depth_m, [(d.bbox, d.center_m[2], d.model) for d in f.drones], preds,
                         [tuple(b) for b in f.extra.get("ignore", [])], False)
-        for (box, c), j, ign in zip(preds, r.pred_match, r.pred_ignored, strict=True):
-            if not ign:
-                q = min(max(c, 1e-6), 1 - 1e-6)
-                side = np.sqrt(max(1, (box[2] - box[0]) * (box[3] - box[1])))
-                xs.append((np.log(q / (1.0 - q)), np.log(side / SIZE_REF_PX)))
-                ys.append(1.0 if j is not None else 0.0)
+        kept = [(box, c, j) for (box, c), j, ign in zip(preds, r.pred_match, r.pred_ignored, strict=True)
+                if not ign]
+        if kept:
+            sizes = box_size_px([b for b, _, _ in kept])
+            logit, log_size = calibration_features([c for _, c, _ in kept], sizes)
+            xs += list(zip(logit, log_size, strict=True))
+            ys += [1.0 if j is not None else 0.0 for *_, j in kept]
     if not xs or min(ys) == max(ys):
         raise ValueError(f"{val_dir}: calibration needs both true and false positives")
-    x, y = np.asarray(xs), np.asarray(ys)
-    cal: dict = {}
-    if size:
-        a, c, b = fit_logistic_nd(x, y)
-        cal = {"a": float(a), "b": float(b), "c_log_size": float(c), "size_ref_px": SIZE_REF_PX}
-    else:
-        a, b = fit_logistic(x[:, 0], y)
-        cal = {"a": a, "b": b}
-    cal.update({"boxes": len(xs), "true_positives": int(sum(ys)), "fitted_on": str(val_dir)})
+    a, c, b = fit_logistic(np.asarray(xs), np.asarray(ys))
+    cal = {"a": float(a), "b": float(b), "c_log_size": float(c), "size_ref_px": SIZE_REF_PX,
+           "boxes": len(xs), "true_positives": int(sum(ys)), "fitted_on": str(val_dir)}
     model = onnx.load(str(model_path))
     props = [p for p in model.metadata_props if p.key != "calibration"]
     del model.metadata_props[:]

@@ -77,7 +77,7 @@ def test_fit_logistic_recovers_known_parameters():
     rng = np.random.default_rng(0)
     x = rng.normal(0, 2, 20_000)
     y = (rng.random(x.size) < 1 / (1 + np.exp(-(1.5 * x - 0.5)))).astype(float)
-    a, b = tr.fit_logistic(x, y)
+    a, b = tr.fit_logistic(x, y)  # 1-D x: weights (a, bias)
     assert a == pytest.approx(1.5, abs=0.1) and b == pytest.approx(-0.5, abs=0.1)
 
 
@@ -112,10 +112,10 @@ def test_draw_probabilities_give_the_extra_sets_their_share():
     assert plain[100] == pytest.approx(plain[0])
 
 
-def test_fit_logistic_nd_recovers_a_size_term():
+def test_fit_logistic_recovers_a_size_term():
     rng = np.random.default_rng(1)
     x = np.column_stack([rng.normal(0, 2, 30_000), rng.normal(0, 1, 30_000)])
     z = 1.5 * x[:, 0] + 0.6 * x[:, 1] - 0.5
     y = (rng.random(len(z)) < 1 / (1 + np.exp(-z))).astype(float)
-    w = tr.fit_logistic_nd(x, y)
+    w = tr.fit_logistic(x, y)
     np.testing.assert_allclose(w, [1.5, 0.6, -0.5], atol=0.08)
