@@ -192,10 +192,11 @@ class OnnxDetector:
             log.warning("onnx detector skipped frame %d: %s", frame.seq, why)
             return []
         wh = (frame.camera.width, frame.camera.height)
+        raw_floor = self._raw_floor(floor, wh)
         boxes = []
         for scale in self.scales:
             heat, reg, grid = self.raw(frame, scale)
-            boxes += enc.decode_heatmap(heat, reg, grid, self._raw_floor(floor, wh), wh, self.max_boxes)
+            boxes += enc.decode_heatmap(heat, reg, grid, raw_floor, wh, self.max_boxes)
         if self.refine_boxes:
             boxes = [(refine_box(frame.depth_m, b, frame.camera), c) for b, c in boxes]
         if self._cal is not None and boxes:
