@@ -3,8 +3,9 @@
 Both run in this one process, with the same onnxruntime thread count, on the same depth
 frames, interleaved frame by frame so that load from other processes hits both alike.
 
-- shipped: `OnnxDetector.detect` end to end (encoding, inference, decoding, NMS) on the
-  672 x 376 frame;
+- shipped: `OnnxDetector.detect` end to end (encoding, inference, decoding, box refinement,
+  the second-stage verifier, NMS) on the
+  672 x 376 frame; `also_ms.without_verifier` is the same without the verifier;
 - paper: Tiny YOLOv2 (VOC layout: 16-512 channel 3x3 convolutions with 2x2 max-pools, a
   stride-1 max-pool, two 1024-channel 3x3 convolutions, a 1x1 to 5 anchors x 6 outputs for
   one class) at 672 x 672 with random weights (batch norm folded), fed the paper's 8-bit
@@ -126,6 +127,8 @@ def main(argv: list[str] | None = None) -> int:
     yolo = ort.InferenceSession(tiny_yolo_v2_onnx(args.size, np.random.default_rng(0)), so,
                                 providers=["CPUExecutionProvider"])
     others = {str(m): OnnxDetector(m, intra_op_threads=args.threads) for m in args.also}
+    if det.verifier is not None:  # the same detector without its second stage, for the verifier's cost
+        others["without_verifier"] = OnnxDetector(args.model, intra_op_threads=args.threads, verifier=None)
     frames = [DepthFrame(t_ns=i, depth_m=d, camera=cam, seq=i) for i, d in enumerate(depths)]
     det.detect(frames[0])
     yolo.run(None, {"input": letterbox_u8x3(depths[0], args.size)})
@@ -149,6 +152,8 @@ def main(argv: list[str] | None = None) -> int:
     result = {
         "frames": len(frames), "threads": args.threads, "image": [cam.width, cam.height],
         "model": str(args.model), "model_bytes": args.model.stat().st_size,
+        "verifier": str(det.verifier.path) if det.verifier else None,
+        "verifier_bytes": det.verifier.path.stat().st_size if det.verifier else 0,
         "shipped_ms": _stats(ours),
         "tiny_yolo_v2_ms": {**_stats(paper), "input": [args.size, args.size]},
         "speedup_median": round(float(np.median(paper) / np.median(ours)), 2),

@@ -20,7 +20,7 @@ from companion.types import CameraModel
 DEPTH_EXTENT_M = 0.6  # half of the largest airframe's depth extent we expect (~1.2 m octo/VTOL)
 
 
-def _nearest_dense_depth(z: np.ndarray, min_count: int) -> float | None:
+def nearest_dense_depth(z: np.ndarray, min_count: int) -> float | None:
     """Smallest depth that has at least `min_count` valid pixels within ±0.15 m of it."""
     zs = np.sort(z)
     if zs.size < min_count:
@@ -41,7 +41,7 @@ def refine_box(depth_m: np.ndarray, bbox: tuple[int, int, int, int], camera: Cam
     bw, bh = max(1, x1 - x0), max(1, y1 - y0)
     inner = depth_m[y0:y1, x0:x1]
     valid_inner = inner[camera.valid_depth(inner)]
-    z_ref = _nearest_dense_depth(valid_inner, max(3, valid_inner.size // 20))
+    z_ref = nearest_dense_depth(valid_inner, max(3, valid_inner.size // 20))
     if z_ref is None:
         return bbox
     tol = DEPTH_EXTENT_M + 3.0 * float(camera.depth_sigma_m(z_ref))

@@ -15,6 +15,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "autopilot": ("sitl.autopilot_server", "start the built-in simulated autopilot (PX4/ArduPilot flavour)"),
     "dataset": ("companion.dataset_cli", "make, import or export labelled depth frame-sets"),
     "train": ("models.train", "generate data, train and export the ONNX detector (needs the train extra)"),
+    "train-verifier": ("models.train_verifier", "train and export the second-stage box verifier"),
     "eval-detector": ("companion.eval_detector", "score a detector on a frame-set"),
     "eval-localizer": ("companion.eval_localizer", "score 3D localization on a frame-set"),
     "eval-tracker": ("companion.eval_tracker", "score the tracker on simulated multi-intruder scenarios"),

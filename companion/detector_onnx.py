@@ -21,6 +21,7 @@ import numpy as np
 from companion.box_refine import refine_box
 from companion.detector import validate_frame
 from companion.types import DepthFrame, Detection
+from companion.verifier import DEFAULT_VERIFIER, Verifier
 from models import encoding as enc
 
 log = logging.getLogger(__name__)
@@ -28,16 +29,16 @@ log = logging.getLogger(__name__)
 DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "depthnet.onnx"
 
 
-def nms_boxes(boxes: list[tuple[tuple[int, int, int, int], float]], iou_threshold: float
-              ) -> list[tuple[tuple[int, int, int, int], float]]:
-    """Greedy NMS with the semantics of `companion.detector.non_max_suppression` (keep the
-    most confident, drop boxes overlapping a kept one by IoU >= threshold), vectorised: at
-    the low floor an evaluation asks for (tens of boxes a frame) the pure-Python pairwise
-    loop costs more than the network."""
+def nms_keep(boxes: Sequence[tuple[int, int, int, int]], scores: Sequence[float], iou_threshold: float
+             ) -> list[int]:
+    """Indices NMS keeps, most confident first, with the semantics of
+    `companion.detector.non_max_suppression` (keep the most confident, drop boxes overlapping a
+    kept one by IoU >= threshold), vectorised: at the low floor an evaluation asks for (tens of
+    boxes a frame) the pure-Python pairwise loop costs more than the network."""
     if len(boxes) <= 1:
-        return list(boxes)
-    order = sorted(range(len(boxes)), key=lambda i: -boxes[i][1])
-    b = np.array([boxes[i][0] for i in order], dtype=np.float64)
+        return list(range(len(boxes)))
+    order = sorted(range(len(boxes)), key=lambda i: -scores[i])
+    b = np.array([boxes[i] for i in order], dtype=np.float64)
     area = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
     iw = np.clip(np.minimum(b[:, None, 2], b[None, :, 2]) - np.maximum(b[:, None, 0], b[None, :, 0]), 0, None)
     ih = np.clip(np.minimum(b[:, None, 3], b[None, :, 3]) - np.maximum(b[:, None, 1], b[None, :, 1]), 0, None)
@@ -48,10 +49,19 @@ def nms_boxes(boxes: list[tuple[tuple[int, int, int, int], float]], iou_threshol
     kept = []
     for i in range(len(order)):
         if alive[i]:
-            kept.append(boxes[order[i]])
+            kept.append(order[i])
             alive &= iou[i] < iou_threshold
     return kept
 
+
+def nms_boxes(boxes: list[tuple[tuple[int, int, int, int], float]], iou_threshold: float
+              ) -> list[tuple[tuple[int, int, int, int], float]]:
+    """`nms_keep` on (box, confidence) pairs: the kept pairs, most confident first."""
+    return [boxes[i] for i in nms_keep([b for b, _ in boxes], [c for _, c in boxes], iou_threshold)]
+
+
+# Lowest calibrated network confidence a box needs to be shown to the verifier.
+CANDIDATE_FLOOR = 0.02
 
 # Box size (sqrt of area, px) at which a size-aware calibration's size term is zero.
 SIZE_REF_PX = 30.0
@@ -99,7 +109,10 @@ class OnnxDetector:
     """`companion.detector.Detector` backed by an ONNX model.
 
     `confidence` is the score a box needs to be reported; `nms_iou` the overlap at which the
-    less confident of two boxes is dropped. `providers` are onnxruntime execution providers in
+    less confident of two boxes is dropped. With a `verifier` (companion.verifier; "auto": the
+    shipped one for the shipped model, none for another; None: the network alone) every box
+    the network scores at or above `candidate_floor` is re-scored and re-boxed from its depth
+    crop before the threshold and NMS. `providers` are onnxruntime execution providers in
     order of preference (e.g. ``("TensorrtExecutionProvider", "CUDAExecutionProvider",
     "CPUExecutionProvider")`` on a Jetson); unavailable ones are skipped.
     """
@@ -107,7 +120,8 @@ class OnnxDetector:
     def __init__(self, model_path: str | Path = DEFAULT_MODEL, *, confidence: float = 0.7,
                  nms_iou: float = 0.5, intra_op_threads: int = 2,
                  providers: Sequence[str] = ("CPUExecutionProvider",), max_boxes: int = 50,
-                 calibrated: bool = True, scales: Sequence[int] = (1, 2), refine_boxes: bool = True):
+                 calibrated: bool = True, scales: Sequence[int] = (1, 2), refine_boxes: bool = True,
+                 verifier: str | Path | None = "auto", candidate_floor: float = CANDIDATE_FLOOR):
         self.model_path = Path(model_path)
         self.confidence = float(confidence)
         self.nms_iou = float(nms_iou)
@@ -133,6 +147,11 @@ class OnnxDetector:
         self._input = inputs[0].name
         self.metadata = dict(meta)
         self._cal = self._calibration(meta) if calibrated else None
+        self.candidate_floor = float(candidate_floor)
+        if verifier == "auto":  # the shipped verifier was trained on the shipped model's boxes
+            verifier = DEFAULT_VERIFIER if self.model_path.resolve() == DEFAULT_MODEL.resolve() else None
+        self.verifier = (Verifier(verifier, threads=intra_op_threads, providers=providers)
+                         if verifier is not None else None)
 
     def _calibration(self, meta: dict) -> tuple[float, float, float, float] | None:
         """(a, b, c, size_ref_px) of the model's calibration; c = 0 for a score-only one."""
@@ -185,8 +204,9 @@ class OnnxDetector:
         grid = enc.GridSpec(pool=enc.input_pool(self.encoding, pool), stride=self.stride)
         return heat[0, 0], reg[0], grid
 
-    def detect_all(self, frame: DepthFrame, floor: float) -> list[Detection]:
-        """Every box at or above `floor` after NMS (for threshold sweeps); [] for a bad frame."""
+    def candidates(self, frame: DepthFrame, floor: float) -> list[tuple[tuple[int, int, int, int], float]]:
+        """The network's boxes (all scales, refined, calibrated) at or above `floor`, before the
+        verifier and NMS; [] (logged) for a bad frame."""
         why = validate_frame(frame)
         if why is not None:
             log.warning("onnx detector skipped frame %d: %s", frame.seq, why)
@@ -203,6 +223,18 @@ class OnnxDetector:
             # calibrated on the final (refined) box: its size is one of the calibration's inputs
             conf = self.calibrate(np.array([c for _, c in boxes]), box_size_px([b for b, _ in boxes]))
             boxes = [(b, float(q)) for (b, _), q in zip(boxes, conf, strict=True) if q >= floor]
+        return boxes
+
+    def detect_all(self, frame: DepthFrame, floor: float) -> list[Detection]:
+        """Every box at or above `floor` after the verifier and NMS (for threshold sweeps)."""
+        if self.verifier is None:
+            boxes = self.candidates(frame, floor)
+        else:
+            boxes = self.candidates(frame, min(floor, self.candidate_floor))
+            if boxes:
+                conf, fitted = self.verifier.rescore(frame.depth_m, [b for b, _ in boxes],
+                                                     np.array([c for _, c in boxes]), frame.camera)
+                boxes = [(b, float(q)) for b, q in zip(fitted, conf, strict=True) if q >= floor]
         return [Detection(bbox=b, confidence=c) for b, c in nms_boxes(boxes, self.nms_iou)]
 
     def detect(self, frame: DepthFrame) -> list[Detection]:

@@ -192,11 +192,12 @@ def summarize(results: list[FrameResult], threshold: float = CONF_REPORT) -> dic
     }
 
 
-def _make_detector(name: str, model: Path | None, threads: int):
+def _make_detector(name: str, model: Path | None, threads: int, verifier: str = "auto"):
     if name == "onnx":
         from companion.detector_onnx import DEFAULT_MODEL, OnnxDetector
 
-        return OnnxDetector(model or DEFAULT_MODEL, intra_op_threads=threads)
+        ver = None if verifier == "none" else verifier
+        return OnnxDetector(model or DEFAULT_MODEL, intra_op_threads=threads, verifier=ver)
     if name == "classical":
         from companion.detector_classical import ClassicalDetector
 
@@ -281,6 +282,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--detector", default="onnx", choices=("onnx", "classical"))
     p.add_argument("--model", type=Path, default=None, help="ONNX model (default: the shipped one)")
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--verifier", default="auto",
+                   help="box verifier: a path, 'none', or 'auto' (the shipped one with the shipped model)")
     p.add_argument("--threshold", type=float, default=CONF_REPORT)
     p.add_argument("--floor", type=float, default=CONF_FLOOR, help="lowest confidence kept")
     p.add_argument("--predictions", type=Path, default=None, help="write every box found here")
@@ -289,7 +292,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     try:
-        detector = _make_detector(args.detector, args.model, args.threads)
+        detector = _make_detector(args.detector, args.model, args.threads, args.verifier)
         preds: dict = {}
         report = evaluate(args.dir, detector, args.threshold, args.floor, preds, progress=not args.json)
     except (FileNotFoundError, ValueError, RuntimeError) as e:

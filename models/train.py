@@ -452,7 +452,7 @@ def calibrate(model_path: Path, val_dir: Path, threads: int) -> dict:
     from companion.frameset import iter_frames, read_camera
     from companion.types import DepthFrame
 
-    det = OnnxDetector(model_path, intra_op_threads=threads, calibrated=False)
+    det = OnnxDetector(model_path, intra_op_threads=threads, calibrated=False, verifier=None)
     camera, _ = read_camera(val_dir)
     xs, ys = [], []
     for k, f in enumerate(iter_frames(val_dir)):

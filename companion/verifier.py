@@ -1,0 +1,171 @@
+"""Second-stage verifier: re-score each detector box from a scale-normalised depth crop.
+
+The single-stage network boxes most drones (on its validation set 70-88 % of them at IoU >= 0.5
+above confidence 0.05) but ranks them poorly against clutter: it sees a drone at 3 m as 50 px
+and at 18 m as 9 px, with one small receptive field for both. The verifier sees every
+candidate at one size: a square window twice the box's larger side, resampled to
+`PATCH_PX` x `PATCH_PX`, with depth expressed relative to the object's own depth (so a drone
+at 3 m and one at 18 m look alike apart from the noise, whose level it is told by `log Z`).
+
+Crop encoding (`crop_features`, the one home for it; models.train_verifier uses it too):
+- channel 0: z_ref / Z clipped to [0, 3] (1 = at the object's depth, < 1 behind it, > 1 in
+  front of it), 0 where there is no depth or outside the image;
+- channel 1: 1 valid depth, 0 no depth, -1 outside the image (a drone cut by the frame edge);
+- scalars: log(z_ref / 10 m), the box's fraction of valid pixels, and whether the box touches
+  the image edge. Not the box's size in pixels or metres: trained on one airframe, a size
+  input would teach the quad's size.
+
+z_ref is the box's nearest dense depth (`box_refine.nearest_dense_depth`), the depth the
+localizer would choose. The final confidence combines the detector's calibrated confidence
+and the verifier's logit by a logistic map fitted on validation frames (models.train_verifier),
+stored in the verifier's metadata as ``{"w_det", "w_ver", "b"}``.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from companion.box_refine import nearest_dense_depth
+from companion.types import CameraModel
+
+PATCH_PX = 32
+CONTEXT = 2.0  # window side / the box's larger side
+MIN_WINDOW_PX = 12
+N_SCALARS = 3
+DEFAULT_VERIFIER = Path(__file__).resolve().parent.parent / "models" / "verifier.onnx"
+
+
+def box_reference_depth(depth_m: np.ndarray, bbox: tuple[int, int, int, int], camera: CameraModel
+                        ) -> tuple[float | None, float]:
+    """(nearest dense depth in the box or None, fraction of the box's pixels with depth)."""
+    x0, y0, x1, y1 = (int(v) for v in bbox)
+    inner = depth_m[max(0, y0):max(0, y1), max(0, x0):max(0, x1)]
+    if inner.size == 0:
+        return None, 0.0
+    ok = camera.valid_depth(inner)
+    z = inner[ok]
+    return nearest_dense_depth(z, max(3, z.size // 20)), float(ok.mean())
+
+
+def crop_window(bbox: tuple[float, float, float, float]) -> tuple[int, int, int]:
+    """(x0, y0, side) in image px of the square window the verifier sees around `bbox`."""
+    x0, y0, x1, y1 = (float(v) for v in bbox)
+    side = max(MIN_WINDOW_PX, CONTEXT * max(x1 - x0, y1 - y0))
+    cx, cy = (x0 + x1) / 2.0, (y0 + y1) / 2.0
+    return int(round(cx - side / 2)), int(round(cy - side / 2)), int(round(side))
+
+
+def box_to_window(bbox, window: tuple[int, int, int]) -> np.ndarray:
+    """A box in image px as fractions of `window` (0 = its left/top edge, 1 = its right/bottom)."""
+    wx0, wy0, n = window
+    return np.array([(bbox[0] - wx0) / n, (bbox[1] - wy0) / n, (bbox[2] - wx0) / n, (bbox[3] - wy0) / n],
+                    np.float32)
+
+
+def box_from_window(frac: np.ndarray, window: tuple[int, int, int], width: int, height: int
+                    ) -> tuple[int, int, int, int] | None:
+    """Inverse of `box_to_window`, rounded and clipped to the image; None if nothing is left."""
+    wx0, wy0, n = window
+    x0 = int(np.clip(round(wx0 + float(frac[0]) * n), 0, width))
+    y0 = int(np.clip(round(wy0 + float(frac[1]) * n), 0, height))
+    x1 = int(np.clip(round(wx0 + float(frac[2]) * n), 0, width))
+    y1 = int(np.clip(round(wy0 + float(frac[3]) * n), 0, height))
+    return (x0, y0, x1, y1) if x1 > x0 and y1 > y0 else None
+
+
+def crop_features(depth_m: np.ndarray, bbox: tuple[int, int, int, int], camera: CameraModel
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """(2 x PATCH_PX x PATCH_PX float32 patch, N_SCALARS float32 scalars) for one box."""
+    height, width = depth_m.shape
+    wx0, wy0, n = crop_window(bbox)
+    x0, y0, x1, y1 = bbox
+    z_ref, valid_frac = box_reference_depth(depth_m, bbox, camera)
+    inv = np.zeros((n, n), np.float32)
+    state = np.full((n, n), -1.0, np.float32)
+    sx0, sy0, sx1, sy1 = max(0, wx0), max(0, wy0), min(width, wx0 + n), min(height, wy0 + n)
+    if sx1 > sx0 and sy1 > sy0:
+        win = depth_m[sy0:sy1, sx0:sx1]
+        ok = camera.valid_depth(win)
+        ref = z_ref if z_ref is not None else 1.0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            rel = np.where(ok, np.clip(ref / np.where(ok, win, 1.0), 0.0, 3.0), 0.0)
+        inv[sy0 - wy0:sy1 - wy0, sx0 - wx0:sx1 - wx0] = rel
+        state[sy0 - wy0:sy1 - wy0, sx0 - wx0:sx1 - wx0] = ok
+    patch = np.stack([cv2.resize(c, (PATCH_PX, PATCH_PX), interpolation=cv2.INTER_AREA)
+                      for c in (inv, state)])
+    edge = float(x0 <= 0 or y0 <= 0 or x1 >= width or y1 >= height)
+    log_z = float(np.log((z_ref if z_ref is not None else 10.0) / 10.0))
+    return patch.astype(np.float32), np.array([log_z, valid_frac, edge], np.float32)
+
+
+def crop_batch(depth_m: np.ndarray, boxes: Sequence[tuple[int, int, int, int]], camera: CameraModel
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """`crop_features` of every box, stacked: (n x 2 x P x P, n x N_SCALARS)."""
+    feats = [crop_features(depth_m, b, camera) for b in boxes]
+    if not feats:
+        return (np.zeros((0, 2, PATCH_PX, PATCH_PX), np.float32), np.zeros((0, N_SCALARS), np.float32))
+    return np.stack([f[0] for f in feats]), np.stack([f[1] for f in feats])
+
+
+def combine(det_conf: np.ndarray, ver_logit: np.ndarray, w_det: float, w_ver: float, b: float) -> np.ndarray:
+    """Final confidence: sigmoid(w_det logit(det_conf) + w_ver ver_logit + b)."""
+    q = np.clip(np.asarray(det_conf, np.float64), 1e-6, 1 - 1e-6)
+    z = w_det * np.log(q / (1 - q)) + w_ver * np.asarray(ver_logit, np.float64) + b
+    return 1.0 / (1.0 + np.exp(-z))
+
+
+class Verifier:
+    """onnxruntime session around a verifier exported by models.train_verifier: inputs
+    ``patch`` (n x 2 x P x P) and ``scalars`` (n x N_SCALARS), outputs ``logit`` (n) and ``box``
+    (n x 4, the object's box as fractions of the crop window, see `box_to_window`)."""
+
+    def __init__(self, path: str | Path = DEFAULT_VERIFIER, *, threads: int = 1,
+                 providers: Sequence[str] = ("CPUExecutionProvider",)):
+        from companion.detector_onnx import ModelError, _session
+
+        self.path = Path(path)
+        self._sess = _session(self.path, threads, providers)
+        names = sorted(i.name for i in self._sess.get_inputs())
+        outs = [o.name for o in self._sess.get_outputs()]
+        if names != ["patch", "scalars"] or outs != ["logit", "box"]:
+            raise ModelError(f"{self.path}: a verifier takes 'patch', 'scalars' and gives 'logit', 'box'; "
+                             f"this one takes {names} and gives {outs}")
+        meta = self._sess.get_modelmeta().custom_metadata_map
+        try:
+            c = json.loads(meta["combine"])
+            self.weights = (float(c["w_det"]), float(c["w_ver"]), float(c["b"]))
+        except (KeyError, ValueError, TypeError) as e:
+            raise ModelError(f"{self.path}: verifier metadata lacks or has a bad 'combine' map ({e})") from e
+        if not all(np.isfinite(self.weights)) or self.weights[0] < 0 or self.weights[1] <= 0:
+            raise ModelError(f"{self.path}: 'combine' must be non-decreasing in both scores, "
+                             f"got {self.weights}")
+        self.metadata = dict(meta)
+
+    def run(self, depth_m: np.ndarray, boxes: Sequence[tuple[int, int, int, int]], camera: CameraModel
+            ) -> tuple[np.ndarray, list[tuple[int, int, int, int]]]:
+        """The verifier's logit and its box (image px; the input box where the regressed one
+        is empty) for each box."""
+        patch, scalars = crop_batch(depth_m, boxes, camera)
+        if len(patch) == 0:
+            return np.zeros(0), []
+        logit, frac = self._sess.run(None, {"patch": patch, "scalars": scalars})
+        h, w = depth_m.shape
+        out = []
+        for b, f in zip(boxes, frac, strict=True):
+            r = box_from_window(f, crop_window(b), w, h)
+            out.append(r if r is not None else tuple(b))
+        return logit.reshape(-1).astype(np.float64), out
+
+    def rescore(self, depth_m: np.ndarray, boxes: Sequence[tuple[int, int, int, int]],
+                det_conf: np.ndarray, camera: CameraModel
+                ) -> tuple[np.ndarray, list[tuple[int, int, int, int]]]:
+        """Final confidence and box of each detector box, from its confidence and its crop."""
+        if len(boxes) == 0:
+            return np.zeros(0), []
+        logit, out = self.run(depth_m, boxes, camera)
+        return combine(det_conf, logit, *self.weights), out

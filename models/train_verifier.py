@@ -1,0 +1,315 @@
+"""`companion train-verifier`: mine detector candidates, train and export the second-stage verifier.
+
+1. Mining: the shipped detector (calibrated, with its runtime post-processing) runs on
+   augmented training frames (the detector's own augmentation: flips, zoom, stretch, world
+   scale, appendages, holes) at the candidate floor; each box it reports is labelled by the
+   FRAMESET.md rules (true positive: IoU >= 0.5 with a drone; boxes inside "ignore" regions are
+   dropped). Each labelled drone also gives one jittered box (IoU >= 0.5 kept), so the verifier
+   sees drones the detector boxed imprecisely or scored under the floor.
+2. Training: `VerifierNet` on the crops of companion.verifier.crop_features, binary
+   cross-entropy, AdamW with cosine decay, horizontal flips.
+3. Combination: on the validation frame-set (never trained on), a logistic map of the
+   detector's calibrated logit and the verifier's logit to "is a true positive", stored in
+   the ONNX metadata (`combine`).
+
+Deterministic for a seed. Needs the `train` extra (torch, onnx).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from companion.verifier import N_SCALARS, PATCH_PX, box_to_window, crop_batch, crop_window
+
+log = logging.getLogger("models.train_verifier")
+
+CANDIDATE_FLOOR = 0.02
+
+
+@dataclass
+class VerifierConfig:
+    passes: int = 2
+    epochs: int = 12
+    batch: int = 256
+    lr: float = 2e-3
+    weight_decay: float = 1e-4
+    width: int = 24
+    seed: int = 0
+    jitter: float = 0.15
+    candidate_floor: float = CANDIDATE_FLOOR
+    positive_iou: float = 0.5  # a crop whose box overlaps a drone this much is "a drone" (the eval's rule)
+    negative_iou: float = 0.3  # ... this little, "no drone"; in between the class loss ignores it
+    box_iou: float = 0.3  # crops overlapping a drone this much learn to re-box it
+    box_weight: float = 5.0
+
+
+def _jitter_box(b, rng: np.random.Generator, amount: float, w: int, h: int):
+    """A box near `b` (shift and scale up to `amount` of its size) with IoU >= 0.5, or None."""
+    from companion.detector import iou
+
+    bw, bh = b[2] - b[0], b[3] - b[1]
+    for _ in range(5):
+        cx = (b[0] + b[2]) / 2 + rng.uniform(-amount, amount) * bw
+        cy = (b[1] + b[3]) / 2 + rng.uniform(-amount, amount) * bh
+        sw, sh = bw * np.exp(rng.uniform(-amount, amount)), bh * np.exp(rng.uniform(-amount, amount))
+        j = (int(max(0, cx - sw / 2)), int(max(0, cy - sh / 2)), int(min(w, cx + sw / 2 + 0.5)),
+             int(min(h, cy + sh / 2 + 0.5)))
+        if j[2] > j[0] and j[3] > j[1] and iou(j, tuple(int(v) for v in b)) >= 0.5:
+            return j
+    return None
+
+
+def mine(frame_dirs: list[Path], detector, cfg: VerifierConfig, limit: int | None = None
+         ) -> dict[str, np.ndarray]:
+    """Crops and labels from augmented frames of `frame_dirs` (see the module docstring)."""
+    from companion.detector import iou
+    from companion.eval_detector import score_frame
+    from companion.frameset import read_camera
+    from companion.types import DepthFrame
+    from models.train import TrainConfig, augment, load_frameset
+
+    aug = TrainConfig(appendage_p=0.5, zoom_max=2.5)
+    rng = np.random.default_rng(cfg.seed)
+    patches, scalars, best_iou, targets = [], [], [], []
+    n_frames = 0
+    t0 = time.time()
+    for dir_ in frame_dirs:
+        camera, _ = read_camera(dir_)
+        samples, _ = load_frameset(dir_, limit)
+        for p in range(cfg.passes):
+            for k, s in enumerate(samples):
+                d, boxes, ignore = augment(s, aug, rng)
+                gt = [tuple(int(round(v)) for v in b) for b in boxes]
+                frame = DepthFrame(t_ns=k, depth_m=d, camera=camera, seq=k)
+                preds = detector.candidates(frame, cfg.candidate_floor)
+                r = score_frame("", d, [(b, 10.0, "") for b in gt], preds, ignore, False)
+                kept = [b for (b, _), j, ign in zip(preds, r.pred_match, r.pred_ignored, strict=True)
+                        if j is not None or not ign]
+                kept += [j for j in (_jitter_box(b, rng, cfg.jitter, d.shape[1], d.shape[0]) for b in gt)
+                         if j is not None]
+                if kept:
+                    pa, sc = crop_batch(d, kept, camera)
+                    patches.append(pa.astype(np.float16))
+                    scalars.append(sc)
+                    for b in kept:
+                        overlap = [iou(b, g) for g in gt]
+                        j = int(np.argmax(overlap)) if overlap else -1
+                        best_iou.append(overlap[j] if j >= 0 else 0.0)
+                        targets.append(box_to_window(gt[j], crop_window(b)) if j >= 0 and overlap[j] > 0
+                                       else np.zeros(4, np.float32))
+                n_frames += 1
+                if n_frames % 500 == 0:
+                    log.info("mined %d frames (%s pass %d), %d crops, %.0f s", n_frames, dir_, p,
+                             len(best_iou), time.time() - t0)
+    return {"patch": np.concatenate(patches), "scalars": np.concatenate(scalars),
+            "iou": np.asarray(best_iou, np.float32), "box": np.asarray(targets, np.float32)}
+
+
+def build_net(width: int):
+    """A small CNN on the 2-channel crop, with the scalars joined before the last layers; it gives
+    a logit and the object's box as fractions of the window."""
+    import torch
+    from torch import nn
+
+    from models.net import conv_bn
+
+    class VerifierNet(nn.Module):
+        def __init__(self):
+            super().__init__()
+            w = width
+            self.body = nn.Sequential(conv_bn(2, w), conv_bn(w, w), nn.MaxPool2d(2),        # 16
+                                      conv_bn(w, 2 * w), nn.MaxPool2d(2),                   # 8
+                                      conv_bn(2 * w, 4 * w), nn.MaxPool2d(2),               # 4
+                                      conv_bn(4 * w, 4 * w))
+            self.fc = nn.Sequential(nn.Linear(8 * w + N_SCALARS, 64), nn.ReLU(inplace=True), nn.Linear(64, 5))
+            with torch.no_grad():  # start by keeping the input box (1/4 .. 3/4 of the window)
+                self.fc[2].bias[1:] = torch.tensor([0.25, 0.25, 0.75, 0.75])
+
+        def forward(self, patch: torch.Tensor, scalars: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            f = self.body(patch)
+            g = self.fc(torch.cat([f.mean(dim=(2, 3)), f.amax(dim=(2, 3)), scalars], dim=1))
+            return g[:, 0], g[:, 1:]
+
+    return VerifierNet()
+
+
+def train_net(data: dict[str, np.ndarray], cfg: VerifierConfig):
+    """Train `VerifierNet` on mined crops; returns the network (eval mode)."""
+    import torch
+
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed + 1)
+    net = build_net(cfg.width)
+    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    n = len(data["iou"])
+    steps = cfg.epochs * max(1, n // cfg.batch)
+    pos = float((data["iou"] >= cfg.positive_iou).mean())
+    log.info("training verifier on %d crops (%.1f %% positive), %d steps", n, 100 * pos, steps)
+    t0 = time.time()
+    net.train()
+    for step in range(steps):
+        for g in opt.param_groups:
+            g["lr"] = cfg.lr * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * step / steps)))
+        idx = rng.integers(0, n, cfg.batch)
+        patch = data["patch"][idx].astype(np.float32)
+        box = data["box"][idx].copy()
+        flip = rng.random(cfg.batch) < 0.5
+        patch[flip] = patch[flip][..., ::-1]
+        box[flip] = np.stack([1 - box[flip, 2], box[flip, 1], 1 - box[flip, 0], box[flip, 3]], axis=1)
+        overlap = data["iou"][idx]
+        y = torch.from_numpy((overlap >= cfg.positive_iou).astype(np.float32))
+        clear = (overlap >= cfg.positive_iou) | (overlap < cfg.negative_iou)
+        w_cls = torch.from_numpy(clear.astype(np.float32))
+        w_box = torch.from_numpy((overlap >= cfg.box_iou).astype(np.float32))
+        x, sc = torch.from_numpy(np.ascontiguousarray(patch)), torch.from_numpy(data["scalars"][idx])
+        logit, pred = net(x, sc)
+        cls = (torch.nn.functional.binary_cross_entropy_with_logits(logit, y, reduction="none") * w_cls).sum()
+        cls = cls / w_cls.sum().clamp(min=1.0)
+        reg = ((pred - torch.from_numpy(box)).abs().sum(dim=1) * w_box).sum() / w_box.sum().clamp(min=1.0)
+        loss = cls + cfg.box_weight * reg
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if step % 200 == 0 or step == steps - 1:
+            log.info("step %d/%d loss %.4f (class %.4f, box L1 %.4f) (%.0f s)", step, steps, loss.item(),
+                     cls.item(), reg.item(), time.time() - t0)
+    return net.eval()
+
+
+def export(net, path: Path, metadata: dict) -> None:
+    """ONNX with inputs patch (n x 2 x P x P), scalars (n x N_SCALARS), outputs logit (n), box (n x 4)."""
+    import onnx
+    import torch
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.onnx.export(net, (torch.zeros(1, 2, PATCH_PX, PATCH_PX), torch.zeros(1, N_SCALARS)), str(path),
+                      input_names=["patch", "scalars"], output_names=["logit", "box"], opset_version=17,
+                      dynamo=False, dynamic_axes={"patch": {0: "n"}, "scalars": {0: "n"}, "logit": {0: "n"},
+                                                  "box": {0: "n"}})
+    model = onnx.load(str(path))
+    for k, v in metadata.items():
+        p = model.metadata_props.add()
+        p.key, p.value = k, v if isinstance(v, str) else json.dumps(v)
+    onnx.save(model, str(path))
+
+
+def fit_combine(detector, verifier_path: Path, val_dir: Path, floor: float) -> dict:
+    """Fit the logistic map (detector logit, verifier logit) -> true positive on `val_dir`."""
+    from companion.detector_onnx import nms_keep
+    from companion.eval_detector import score_frame
+    from companion.frameset import iter_frames, read_camera
+    from companion.types import DepthFrame
+    from companion.verifier import Verifier
+    from models.train import fit_logistic
+
+    camera, _ = read_camera(val_dir)
+    ver = Verifier(verifier_path)  # with the placeholder map export() wrote; only its logits are used
+    xs, ys = [], []
+    for k, f in enumerate(iter_frames(val_dir)):
+        cands = detector.candidates(DepthFrame(t_ns=k, depth_m=f.depth_m, camera=camera, seq=k), floor)
+        if not cands:
+            continue
+        logit, boxes = ver.run(f.depth_m, [b for b, _ in cands], camera)
+        # scored as the runtime reports them: the verifier's boxes after NMS (ranked by the
+        # verifier's logit, as the map to be fitted is not known yet); a duplicate NMS would
+        # drop must not count as a false positive
+        keep = nms_keep(boxes, logit, detector.nms_iou)
+        preds = [(boxes[i], float(logit[i])) for i in keep]
+        r = score_frame(f.name, f.depth_m, [(d.bbox, d.center_m[2], d.model) for d in f.drones], preds,
+                        [tuple(b) for b in f.extra.get("ignore", [])], False)
+        q = np.clip([cands[i][1] for i in keep], 1e-6, 1 - 1e-6)
+        lv_kept = logit[keep]
+        for lq, lv, j, ign in zip(np.log(q / (1 - q)), lv_kept, r.pred_match, r.pred_ignored, strict=True):
+            if j is not None or not ign:
+                xs.append((lq, lv))
+                ys.append(float(j is not None))
+    if not ys or min(ys) == max(ys):
+        raise ValueError(f"{val_dir}: the combination needs both true and false positives")
+    w_det, w_ver, b = fit_logistic(np.asarray(xs), np.asarray(ys))
+    return {"w_det": max(0.0, float(w_det)), "w_ver": float(w_ver), "b": float(b), "boxes": len(ys),
+            "true_positives": int(sum(ys)), "fitted_on": str(val_dir)}
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="companion train-verifier", description=__doc__.splitlines()[0])
+    p.add_argument("--data", type=Path, nargs="+", default=[Path("data/train"), Path("data/train-sgbm")],
+                   help="training frame-set folders to mine")
+    p.add_argument("--val", type=Path, default=Path("data/val"),
+                   help="frame-set the combination is fitted on")
+    p.add_argument("--detector", type=Path, default=None, help="detector ONNX (default: the shipped one)")
+    p.add_argument("--out", type=Path, default=Path("models/verifier.onnx"))
+    p.add_argument("--limit", type=int, default=None, help="use only the first N frames of each folder")
+    p.add_argument("--cache", type=Path, default=None,
+                   help="npz of mined crops: reused if present, else written")
+    p.add_argument("--threads", type=int, default=1, help="torch and onnxruntime threads")
+    p.add_argument("--refit", action="store_true", help="only refit the combination of the verifier at --out")
+    for f in ("passes", "epochs", "batch", "width", "seed"):
+        p.add_argument(f"--{f}", type=int, default=getattr(VerifierConfig, f))
+    p.add_argument("--lr", type=float, default=VerifierConfig.lr)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    args = _parser().parse_args(argv)
+    try:
+        import torch
+    except ImportError:
+        print("companion train-verifier needs the train extra: pip install -e '.[train]'", file=sys.stderr)
+        return 2
+    torch.set_num_threads(args.threads)
+    from companion.detector_onnx import DEFAULT_MODEL, OnnxDetector
+
+    cfg = VerifierConfig(passes=args.passes, epochs=args.epochs, batch=args.batch, width=args.width,
+                         seed=args.seed, lr=args.lr)
+    det = OnnxDetector(args.detector or DEFAULT_MODEL, intra_op_threads=args.threads, verifier=None)
+    if not args.refit:
+        data = _crops(args, det, cfg)
+        net = train_net(data, cfg)
+        meta = {"train_config": asdict(cfg), "trained_on": [str(d) for d in args.data],
+                "detector": str(det.model_path), "crops": int(len(data["iou"])),
+                "positives": int((data["iou"] >= cfg.positive_iou).sum()),
+                "combine": {"w_det": 1.0, "w_ver": 1.0, "b": 0.0}}
+        export(net, args.out, meta)
+    comb = fit_combine(det, args.out, args.val, cfg.candidate_floor)
+    log.info("combination fitted on %s: %s", args.val, comb)
+    store_combine(args.out, comb)
+    print(json.dumps({"out": str(args.out), "combine": comb}))
+    return 0
+
+
+def _crops(args, det, cfg: VerifierConfig) -> dict[str, np.ndarray]:
+    """Mined crops, from `--cache` when it exists (else mined, and cached there if asked)."""
+    if args.cache is not None and args.cache.is_file():
+        data = dict(np.load(args.cache))
+        log.info("reusing %s (%d crops)", args.cache, len(data["iou"]))
+        return data
+    data = mine(args.data, det, cfg, args.limit)
+    if args.cache is not None:
+        args.cache.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(args.cache, **data)
+    return data
+
+
+def store_combine(path: Path, comb: dict) -> None:
+    """Write the fitted combination into the verifier's ONNX metadata."""
+    import onnx
+
+    model = onnx.load(str(path))
+    for prop in model.metadata_props:
+        if prop.key == "combine":
+            prop.value = json.dumps(comb)
+    onnx.save(model, str(path))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,119 @@
+"""The second-stage box verifier (companion.verifier) and its use in OnnxDetector."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from companion.detector import iou
+from companion.detector_onnx import DEFAULT_MODEL, ModelError, OnnxDetector
+from companion.types import DepthFrame, camera_preset
+from companion.verifier import (
+    DEFAULT_VERIFIER,
+    N_SCALARS,
+    PATCH_PX,
+    Verifier,
+    box_from_window,
+    box_to_window,
+    combine,
+    crop_features,
+    crop_window,
+)
+
+CAM = camera_preset("zed-vga")
+
+
+def _scene(z_obj=8.0, z_bg=20.0, box=(300, 180, 320, 190)):
+    d = np.full((CAM.height, CAM.width), z_bg, np.float32)
+    x0, y0, x1, y1 = box
+    d[y0:y1, x0:x1] = z_obj
+    return d
+
+
+def test_object_at_its_own_depth_reads_one_and_background_reads_its_ratio():
+    patch, scalars = crop_features(_scene(), (300, 180, 320, 190), CAM)
+    assert patch.shape == (2, PATCH_PX, PATCH_PX) and scalars.shape == (N_SCALARS,)
+    c = PATCH_PX // 2
+    assert patch[0, c, c] == pytest.approx(1.0, abs=1e-3)          # the object
+    assert patch[0, 1, 1] == pytest.approx(8.0 / 20.0, abs=1e-3)   # the background behind it
+    assert np.all(patch[1] == 1.0)                                  # all valid, all inside
+    assert scalars[0] == pytest.approx(np.log(0.8), abs=1e-3)
+    assert scalars[1] == pytest.approx(1.0) and scalars[2] == 0.0
+
+
+def test_crop_is_scale_normalised():
+    """The same object twice as far and half the size gives (nearly) the same patch."""
+    near, _ = crop_features(_scene(5.0, 12.0, (280, 160, 320, 180)), (280, 160, 320, 180), CAM)
+    far, _ = crop_features(_scene(10.0, 24.0, (290, 165, 310, 175)), (290, 165, 310, 175), CAM)
+    assert np.abs(near - far).mean() < 0.02
+
+
+def test_outside_the_image_and_missing_depth_are_marked():
+    d = _scene(box=(0, 100, 10, 110))
+    d[100:105, 0:10] = 0.0  # half the object without depth
+    patch, scalars = crop_features(d, (0, 100, 10, 110), CAM)
+    assert patch[1, PATCH_PX // 2, 0] == -1.0      # left of the image
+    assert scalars[2] == 1.0                       # touches the edge
+    assert scalars[1] == pytest.approx(0.5)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(-30, 700), st.integers(-30, 400), st.integers(1, 200), st.integers(1, 200),
+       st.sampled_from([0.0, np.nan, np.inf, 5.0]))
+def test_any_box_gives_finite_features(x0, y0, w, h, fill):
+    d = _scene()
+    d[::7, ::5] = fill
+    patch, scalars = crop_features(d, (x0, y0, x0 + w, y0 + h), CAM)
+    assert patch.shape == (2, PATCH_PX, PATCH_PX)
+    assert np.all(np.isfinite(patch)) and np.all(np.isfinite(scalars))
+
+
+def test_combination_rises_with_both_scores():
+    conf = np.linspace(0.05, 0.95, 10)
+    assert np.all(np.diff(combine(conf, np.zeros(10), 1.0, 0.5, -0.2)) > 0)
+    assert np.all(np.diff(combine(np.full(10, 0.3), np.linspace(-3, 3, 10), 1.0, 0.5, -0.2)) > 0)
+
+
+def test_missing_verifier_names_the_path(tmp_path):
+    with pytest.raises(ModelError, match="nothere.onnx"):
+        Verifier(tmp_path / "nothere.onnx")
+    with pytest.raises(ModelError, match="nothere.onnx"):
+        OnnxDetector(DEFAULT_MODEL, verifier=tmp_path / "nothere.onnx")
+
+
+def test_a_detector_model_is_not_a_verifier():
+    with pytest.raises(ModelError, match="patch"):
+        Verifier(DEFAULT_MODEL)
+
+
+def test_window_round_trip():
+    box = (300, 180, 320, 190)
+    win = crop_window(box)
+    assert win[2] == 40 and box_from_window(box_to_window(box, win), win, CAM.width, CAM.height) == box
+    assert box_from_window(np.array([-1.0, -1.0, -0.5, -0.5]), win, 100, 100) is None
+    assert box_from_window(np.array([0.0, 0.0, 9.0, 9.0]), win, 320, 200) == (290, 165, 320, 200)
+
+
+def test_shipped_verifier_scores_and_reboxes_and_is_used_only_with_the_shipped_model(tmp_path):
+    ver = Verifier(DEFAULT_VERIFIER)
+    boxes = [(300, 180, 320, 190), (0, 0, 40, 40)]
+    q, out = ver.rescore(_scene(), boxes, np.array([0.5, 0.5]), CAM)
+    assert q.shape == (2,) and np.all((q > 0) & (q < 1)) and len(out) == 2
+    assert all(0 <= b[0] < b[2] <= CAM.width and 0 <= b[1] < b[3] <= CAM.height for b in out)
+    # a clean object against a far background: the re-boxed box stays on it
+    assert iou(out[0], boxes[0]) > 0.5
+    assert OnnxDetector(DEFAULT_MODEL, intra_op_threads=1).verifier is not None
+    assert OnnxDetector(DEFAULT_MODEL, intra_op_threads=1, verifier=None).verifier is None
+    other = tmp_path / "copy.onnx"
+    other.write_bytes(DEFAULT_MODEL.read_bytes())
+    assert OnnxDetector(other, intra_op_threads=1).verifier is None
+
+
+def test_verifier_changes_scores_not_the_interface():
+    frame = DepthFrame(t_ns=0, depth_m=_scene(), camera=CAM)
+    with_v = OnnxDetector(DEFAULT_MODEL, intra_op_threads=1)
+    dets = with_v.detect_all(frame, 0.05)
+    assert all(0.05 <= d.confidence <= 1.0 for d in dets)
+    assert with_v.detect(frame) == with_v.detect(frame)
