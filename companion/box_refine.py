@@ -30,7 +30,9 @@ def nearest_dense_depth(z: np.ndarray, min_count: int) -> float | None:
     if dense.size == 0:
         return None
     i = int(dense[0])
-    return float(np.median(zs[i:hi[i]]))
+    run = zs[i:hi[i]]  # sorted already: its median is its middle, without np.median's partition
+    m = run.size // 2
+    return float(run[m] if run.size % 2 else (run[m - 1] + run[m]) / 2)
 
 
 def refine_box(depth_m: np.ndarray, bbox: tuple[int, int, int, int], camera: CameraModel,

@@ -62,6 +62,8 @@ def nms_boxes(boxes: list[tuple[tuple[int, int, int, int], float]], iou_threshol
 
 # Lowest calibrated network confidence a box needs to be shown to the verifier.
 CANDIDATE_FLOOR = 0.02
+# Boxes of different scales overlapping this much are one candidate (the more confident).
+DEDUPE_IOU = 0.7
 
 # Box size (sqrt of area, px) at which a size-aware calibration's size term is zero.
 SIZE_REF_PX = 30.0
@@ -121,7 +123,8 @@ class OnnxDetector:
                  nms_iou: float = 0.5, intra_op_threads: int = 2,
                  providers: Sequence[str] = ("CPUExecutionProvider",), max_boxes: int = 50,
                  calibrated: bool = True, scales: Sequence[int] = (1, 2), refine_boxes: bool = True,
-                 verifier: str | Path | None = "auto", candidate_floor: float = CANDIDATE_FLOOR):
+                 verifier: str | Path | None = "auto", candidate_floor: float = CANDIDATE_FLOOR,
+                 dedupe_iou: float = DEDUPE_IOU):
         self.model_path = Path(model_path)
         self.confidence = float(confidence)
         self.nms_iou = float(nms_iou)
@@ -148,6 +151,7 @@ class OnnxDetector:
         self.metadata = dict(meta)
         self._cal = self._calibration(meta) if calibrated else None
         self.candidate_floor = float(candidate_floor)
+        self.dedupe_iou = float(dedupe_iou)
         if verifier == "auto":  # the shipped verifier was trained on the shipped model's boxes
             verifier = DEFAULT_VERIFIER if self.model_path.resolve() == DEFAULT_MODEL.resolve() else None
         self.verifier = (Verifier(verifier, threads=intra_op_threads, providers=providers)
@@ -194,12 +198,14 @@ class OnnxDetector:
     def pool_for(self, fx_px: float) -> int:
         return max(1, int(round(fx_px / self.reference_fx_px)))
 
-    def raw(self, frame: DepthFrame, scale: int = 1) -> tuple[np.ndarray, np.ndarray, enc.GridSpec]:
+    def raw(self, frame: DepthFrame, scale: int = 1, inv: np.ndarray | None = None
+            ) -> tuple[np.ndarray, np.ndarray, enc.GridSpec]:
         """Network outputs for a frame already validated: heat (Hg x Wg), reg (4 x Hg x Wg).
         `scale` > 1 reduces the input that much more, so a drone too near (too many pixels)
-        for the trained scale looks like one at `scale` times the range."""
+        for the trained scale looks like one at `scale` times the range. `inv`: the frame's
+        `models.encoding.inverse_depth`, if already computed (see `models.encoding.encode`)."""
         pool = self.pool_for(frame.camera.fx) * int(scale)
-        x = enc.encode(frame.depth_m, self.encoding, pool, self.multiple)[None]
+        x = enc.encode(frame.depth_m, self.encoding, pool, self.multiple, inv)[None]
         heat, reg = self._sess.run(None, {self._input: x})
         grid = enc.GridSpec(pool=enc.input_pool(self.encoding, pool), stride=self.stride)
         return heat[0, 0], reg[0], grid
@@ -214,9 +220,14 @@ class OnnxDetector:
         wh = (frame.camera.width, frame.camera.height)
         raw_floor = self._raw_floor(floor, wh)
         boxes = []
+        # the inverse-depth encodings share one full-resolution inverse depth over the scales
+        inv = enc.inverse_depth(frame.depth_m) if self.encoding in ("inv1", "invs2d") else None
         for scale in self.scales:
-            heat, reg, grid = self.raw(frame, scale)
+            heat, reg, grid = self.raw(frame, scale, inv)
             boxes += enc.decode_heatmap(heat, reg, grid, raw_floor, wh, self.max_boxes)
+        if len(self.scales) > 1 and self.dedupe_iou < 1.0:
+            # the scales see one drone twice: refine (and verify) one of two near-identical boxes
+            boxes = nms_boxes(boxes, self.dedupe_iou)
         if self.refine_boxes:
             boxes = [(refine_box(frame.depth_m, b, frame.camera), c) for b, c in boxes]
         if self._cal is not None and boxes:

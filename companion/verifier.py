@@ -3,13 +3,13 @@
 The single-stage network boxes most drones (on its validation set 70-88 % of them at IoU >= 0.5
 above confidence 0.05) but ranks them poorly against clutter: it sees a drone at 3 m as 50 px
 and at 18 m as 9 px, with one small receptive field for both. The verifier sees every
-candidate at one size: a square window twice the box's larger side, resampled to
-`PATCH_PX` x `PATCH_PX`, with depth expressed relative to the object's own depth (so a drone
+candidate at one size: a square window twice the box's larger side, resampled to a small
+square patch, with depth expressed relative to the object's own depth (so a drone
 at 3 m and one at 18 m look alike apart from the noise, whose level it is told by `log Z`).
 
 Crop encoding (`crop_features`, the one home for it; models.train_verifier uses it too):
-- channel 0: z_ref / Z clipped to [0, 3] (1 = at the object's depth, < 1 behind it, > 1 in
-  front of it), 0 where there is no depth or outside the image;
+- channel 0 (`patch_px` square, 24 by default): z_ref / Z clipped to [0, 3] (1 = at the
+  object's depth, < 1 behind it, > 1 in front of it), 0 where there is no depth or outside the image;
 - channel 1: 1 valid depth, 0 no depth, -1 outside the image (a drone cut by the frame edge);
 - scalars: log(z_ref / 10 m), the box's fraction of valid pixels, and whether the box touches
   the image edge. Not the box's size in pixels or metres: trained on one airframe, a size
@@ -33,7 +33,7 @@ import numpy as np
 from companion.box_refine import nearest_dense_depth
 from companion.types import CameraModel
 
-PATCH_PX = 32
+PATCH_PX = 24  # default patch side; a verifier's own is read from its ONNX input shape
 CONTEXT = 2.0  # window side / the box's larger side
 MIN_WINDOW_PX = 12
 N_SCALARS = 3
@@ -78,9 +78,9 @@ def box_from_window(frac: np.ndarray, window: tuple[int, int, int], width: int, 
     return (x0, y0, x1, y1) if x1 > x0 and y1 > y0 else None
 
 
-def crop_features(depth_m: np.ndarray, bbox: tuple[int, int, int, int], camera: CameraModel
-                  ) -> tuple[np.ndarray, np.ndarray]:
-    """(2 x PATCH_PX x PATCH_PX float32 patch, N_SCALARS float32 scalars) for one box."""
+def crop_features(depth_m: np.ndarray, bbox: tuple[int, int, int, int], camera: CameraModel,
+                  patch_px: int = PATCH_PX) -> tuple[np.ndarray, np.ndarray]:
+    """(2 x patch_px x patch_px float32 patch, N_SCALARS float32 scalars) for one box."""
     height, width = depth_m.shape
     wx0, wy0, n = crop_window(bbox)
     x0, y0, x1, y1 = bbox
@@ -91,24 +91,24 @@ def crop_features(depth_m: np.ndarray, bbox: tuple[int, int, int, int], camera: 
     if sx1 > sx0 and sy1 > sy0:
         win = depth_m[sy0:sy1, sx0:sx1]
         ok = camera.valid_depth(win)
-        ref = z_ref if z_ref is not None else 1.0
-        with np.errstate(divide="ignore", invalid="ignore"):
-            rel = np.where(ok, np.clip(ref / np.where(ok, win, 1.0), 0.0, 3.0), 0.0)
-        inv[sy0 - wy0:sy1 - wy0, sx0 - wx0:sx1 - wx0] = rel
+        ref = np.float32(z_ref if z_ref is not None else 1.0)
+        dst = inv[sy0 - wy0:sy1 - wy0, sx0 - wx0:sx1 - wx0]
+        np.divide(ref, win, out=dst, where=ok)  # elsewhere stays 0
+        np.clip(dst, 0.0, 3.0, out=dst)
         state[sy0 - wy0:sy1 - wy0, sx0 - wx0:sx1 - wx0] = ok
-    patch = np.stack([cv2.resize(c, (PATCH_PX, PATCH_PX), interpolation=cv2.INTER_AREA)
+    patch = np.stack([cv2.resize(c, (patch_px, patch_px), interpolation=cv2.INTER_AREA)
                       for c in (inv, state)])
     edge = float(x0 <= 0 or y0 <= 0 or x1 >= width or y1 >= height)
     log_z = float(np.log((z_ref if z_ref is not None else 10.0) / 10.0))
     return patch.astype(np.float32), np.array([log_z, valid_frac, edge], np.float32)
 
 
-def crop_batch(depth_m: np.ndarray, boxes: Sequence[tuple[int, int, int, int]], camera: CameraModel
-               ) -> tuple[np.ndarray, np.ndarray]:
+def crop_batch(depth_m: np.ndarray, boxes: Sequence[tuple[int, int, int, int]], camera: CameraModel,
+               patch_px: int = PATCH_PX) -> tuple[np.ndarray, np.ndarray]:
     """`crop_features` of every box, stacked: (n x 2 x P x P, n x N_SCALARS)."""
-    feats = [crop_features(depth_m, b, camera) for b in boxes]
+    feats = [crop_features(depth_m, b, camera, patch_px) for b in boxes]
     if not feats:
-        return (np.zeros((0, 2, PATCH_PX, PATCH_PX), np.float32), np.zeros((0, N_SCALARS), np.float32))
+        return (np.zeros((0, 2, patch_px, patch_px), np.float32), np.zeros((0, N_SCALARS), np.float32))
     return np.stack([f[0] for f in feats]), np.stack([f[1] for f in feats])
 
 
@@ -130,11 +130,15 @@ class Verifier:
 
         self.path = Path(path)
         self._sess = _session(self.path, threads, providers)
-        names = sorted(i.name for i in self._sess.get_inputs())
+        inputs = {i.name: i.shape for i in self._sess.get_inputs()}
         outs = [o.name for o in self._sess.get_outputs()]
-        if names != ["patch", "scalars"] or outs != ["logit", "box"]:
+        if sorted(inputs) != ["patch", "scalars"] or outs != ["logit", "box"]:
             raise ModelError(f"{self.path}: a verifier takes 'patch', 'scalars' and gives 'logit', 'box'; "
-                             f"this one takes {names} and gives {outs}")
+                             f"this one takes {sorted(inputs)} and gives {outs}")
+        shape = inputs["patch"]
+        if len(shape) != 4 or not isinstance(shape[2], int) or shape[2] != shape[3] or shape[1] != 2:
+            raise ModelError(f"{self.path}: 'patch' must be n x 2 x P x P, got {shape}")
+        self.patch_px = int(shape[2])
         meta = self._sess.get_modelmeta().custom_metadata_map
         try:
             c = json.loads(meta["combine"])
@@ -150,7 +154,7 @@ class Verifier:
             ) -> tuple[np.ndarray, list[tuple[int, int, int, int]]]:
         """The verifier's logit and its box (image px; the input box where the regressed one
         is empty) for each box."""
-        patch, scalars = crop_batch(depth_m, boxes, camera)
+        patch, scalars = crop_batch(depth_m, boxes, camera, self.patch_px)
         if len(patch) == 0:
             return np.zeros(0), []
         logit, frac = self._sess.run(None, {"patch": patch, "scalars": scalars})

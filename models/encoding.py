@@ -123,10 +123,13 @@ def max_pool(a: np.ndarray, pool: int, fill: float) -> np.ndarray:
     return out
 
 
-def encode(depth_m: np.ndarray, encoding: str, pool: int, multiple: int) -> np.ndarray:
+def encode(depth_m: np.ndarray, encoding: str, pool: int, multiple: int,
+           inv: np.ndarray | None = None) -> np.ndarray:
     """Full-resolution depth (H x W metres) -> network input (C x H' x W' float32).
 
     `pool` is the total reduction (see `pool_for`), `multiple` what H' and W' are padded to.
+    `inv`: `inverse_depth(depth_m)` when the caller already has it (the inverse-depth
+    encodings then skip recomputing it: one frame encoded at several scales).
     """
     d = np.asarray(depth_m)
     if d.ndim != 2 or d.size == 0:
@@ -134,7 +137,7 @@ def encode(depth_m: np.ndarray, encoding: str, pool: int, multiple: int) -> np.n
     pool = input_pool(encoding, pool)
     hin, win = input_shape(d.shape[0], d.shape[1], pool, multiple)
     if encoding in ("inv1", "invs2d"):
-        x = max_pool(inverse_depth(d), pool, INVALID_VALUE)
+        x = max_pool(inverse_depth(d) if inv is None else inv, pool, INVALID_VALUE)
         return _pad_to(x, hin, win, INVALID_VALUE)[None]
     if encoding == "u8x3":
         d = np.asarray(d, dtype=np.float32)

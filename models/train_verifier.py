@@ -42,10 +42,11 @@ class VerifierConfig:
     batch: int = 256
     lr: float = 2e-3
     weight_decay: float = 1e-4
-    width: int = 24
+    width: int = 16
     seed: int = 0
     jitter: float = 0.15
     candidate_floor: float = CANDIDATE_FLOOR
+    patch_px: int = PATCH_PX
     positive_iou: float = 0.5  # a crop whose box overlaps a drone this much is "a drone" (the eval's rule)
     negative_iou: float = 0.3  # ... this little, "no drone"; in between the class loss ignores it
     box_iou: float = 0.3  # crops overlapping a drone this much learn to re-box it
@@ -97,7 +98,7 @@ def mine(frame_dirs: list[Path], detector, cfg: VerifierConfig, limit: int | Non
                 kept += [j for j in (_jitter_box(b, rng, cfg.jitter, d.shape[1], d.shape[0]) for b in gt)
                          if j is not None]
                 if kept:
-                    pa, sc = crop_batch(d, kept, camera)
+                    pa, sc = crop_batch(d, kept, camera, cfg.patch_px)
                     patches.append(pa.astype(np.float16))
                     scalars.append(sc)
                     for b in kept:
@@ -126,9 +127,9 @@ def build_net(width: int):
         def __init__(self):
             super().__init__()
             w = width
-            self.body = nn.Sequential(conv_bn(2, w), conv_bn(w, w), nn.MaxPool2d(2),        # 16
-                                      conv_bn(w, 2 * w), nn.MaxPool2d(2),                   # 8
-                                      conv_bn(2 * w, 4 * w), nn.MaxPool2d(2),               # 4
+            self.body = nn.Sequential(conv_bn(2, w), nn.MaxPool2d(2),             # P/2
+                                      conv_bn(w, 2 * w), nn.MaxPool2d(2),         # P/4
+                                      conv_bn(2 * w, 4 * w), nn.MaxPool2d(2),     # P/8
                                       conv_bn(4 * w, 4 * w))
             self.fc = nn.Sequential(nn.Linear(8 * w + N_SCALARS, 64), nn.ReLU(inplace=True), nn.Linear(64, 5))
             with torch.no_grad():  # start by keeping the input box (1/4 .. 3/4 of the window)
@@ -185,13 +186,13 @@ def train_net(data: dict[str, np.ndarray], cfg: VerifierConfig):
     return net.eval()
 
 
-def export(net, path: Path, metadata: dict) -> None:
+def export(net, path: Path, metadata: dict, patch_px: int) -> None:
     """ONNX with inputs patch (n x 2 x P x P), scalars (n x N_SCALARS), outputs logit (n), box (n x 4)."""
     import onnx
     import torch
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    torch.onnx.export(net, (torch.zeros(1, 2, PATCH_PX, PATCH_PX), torch.zeros(1, N_SCALARS)), str(path),
+    torch.onnx.export(net, (torch.zeros(1, 2, patch_px, patch_px), torch.zeros(1, N_SCALARS)), str(path),
                       input_names=["patch", "scalars"], output_names=["logit", "box"], opset_version=17,
                       dynamo=False, dynamic_axes={"patch": {0: "n"}, "scalars": {0: "n"}, "logit": {0: "n"},
                                                   "box": {0: "n"}})
@@ -202,8 +203,9 @@ def export(net, path: Path, metadata: dict) -> None:
     onnx.save(model, str(path))
 
 
-def fit_combine(detector, verifier_path: Path, val_dir: Path, floor: float) -> dict:
-    """Fit the logistic map (detector logit, verifier logit) -> true positive on `val_dir`."""
+def fit_combine(detector, verifier_path: Path, val_dirs: list[Path], floor: float) -> dict:
+    """Fit the logistic map (detector logit, verifier logit) -> true positive on `val_dirs`
+    (pooled)."""
     from companion.detector_onnx import nms_keep
     from companion.eval_detector import score_frame
     from companion.frameset import iter_frames, read_camera
@@ -211,40 +213,41 @@ def fit_combine(detector, verifier_path: Path, val_dir: Path, floor: float) -> d
     from companion.verifier import Verifier
     from models.train import fit_logistic
 
-    camera, _ = read_camera(val_dir)
     ver = Verifier(verifier_path)  # with the placeholder map export() wrote; only its logits are used
     xs, ys = [], []
-    for k, f in enumerate(iter_frames(val_dir)):
-        cands = detector.candidates(DepthFrame(t_ns=k, depth_m=f.depth_m, camera=camera, seq=k), floor)
-        if not cands:
-            continue
-        logit, boxes = ver.run(f.depth_m, [b for b, _ in cands], camera)
-        # scored as the runtime reports them: the verifier's boxes after NMS (ranked by the
-        # verifier's logit, as the map to be fitted is not known yet); a duplicate NMS would
-        # drop must not count as a false positive
-        keep = nms_keep(boxes, logit, detector.nms_iou)
-        preds = [(boxes[i], float(logit[i])) for i in keep]
-        r = score_frame(f.name, f.depth_m, [(d.bbox, d.center_m[2], d.model) for d in f.drones], preds,
-                        [tuple(b) for b in f.extra.get("ignore", [])], False)
-        q = np.clip([cands[i][1] for i in keep], 1e-6, 1 - 1e-6)
-        lv_kept = logit[keep]
-        for lq, lv, j, ign in zip(np.log(q / (1 - q)), lv_kept, r.pred_match, r.pred_ignored, strict=True):
-            if j is not None or not ign:
-                xs.append((lq, lv))
-                ys.append(float(j is not None))
+    for val_dir in val_dirs:
+        camera, _ = read_camera(val_dir)
+        for k, f in enumerate(iter_frames(val_dir)):
+            cands = detector.candidates(DepthFrame(t_ns=k, depth_m=f.depth_m, camera=camera, seq=k), floor)
+            if not cands:
+                continue
+            logit, boxes = ver.run(f.depth_m, [b for b, _ in cands], camera)
+            # scored as the runtime reports them: the verifier's boxes after NMS (ranked by the
+            # verifier's logit, as the map to be fitted is not known yet); a duplicate NMS would
+            # drop must not count as a false positive
+            keep = nms_keep(boxes, logit, detector.nms_iou)
+            preds = [(boxes[i], float(logit[i])) for i in keep]
+            r = score_frame(f.name, f.depth_m, [(d.bbox, d.center_m[2], d.model) for d in f.drones], preds,
+                            [tuple(b) for b in f.extra.get("ignore", [])], False)
+            q = np.clip([cands[i][1] for i in keep], 1e-6, 1 - 1e-6)
+            for lq, lv, j, ign in zip(np.log(q / (1 - q)), logit[keep], r.pred_match, r.pred_ignored,
+                                      strict=True):
+                if j is not None or not ign:
+                    xs.append((lq, lv))
+                    ys.append(float(j is not None))
     if not ys or min(ys) == max(ys):
-        raise ValueError(f"{val_dir}: the combination needs both true and false positives")
+        raise ValueError(f"{val_dirs}: the combination needs both true and false positives")
     w_det, w_ver, b = fit_logistic(np.asarray(xs), np.asarray(ys))
     return {"w_det": max(0.0, float(w_det)), "w_ver": float(w_ver), "b": float(b), "boxes": len(ys),
-            "true_positives": int(sum(ys)), "fitted_on": str(val_dir)}
+            "true_positives": int(sum(ys)), "fitted_on": [str(d) for d in val_dirs]}
 
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="companion train-verifier", description=__doc__.splitlines()[0])
     p.add_argument("--data", type=Path, nargs="+", default=[Path("data/train"), Path("data/train-sgbm")],
                    help="training frame-set folders to mine")
-    p.add_argument("--val", type=Path, default=Path("data/val"),
-                   help="frame-set the combination is fitted on")
+    p.add_argument("--val", type=Path, nargs="+", default=[Path("data/val"), Path("data/val-sgbm")],
+                   help="frame-sets the combination is fitted on")
     p.add_argument("--detector", type=Path, default=None, help="detector ONNX (default: the shipped one)")
     p.add_argument("--out", type=Path, default=Path("models/verifier.onnx"))
     p.add_argument("--limit", type=int, default=None, help="use only the first N frames of each folder")
@@ -252,7 +255,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="npz of mined crops: reused if present, else written")
     p.add_argument("--threads", type=int, default=1, help="torch and onnxruntime threads")
     p.add_argument("--refit", action="store_true", help="only refit the combination of the verifier at --out")
-    for f in ("passes", "epochs", "batch", "width", "seed"):
+    for f in ("passes", "epochs", "batch", "width", "seed", "patch_px"):
         p.add_argument(f"--{f}", type=int, default=getattr(VerifierConfig, f))
     p.add_argument("--lr", type=float, default=VerifierConfig.lr)
     return p
@@ -270,7 +273,7 @@ def main(argv: list[str] | None = None) -> int:
     from companion.detector_onnx import DEFAULT_MODEL, OnnxDetector
 
     cfg = VerifierConfig(passes=args.passes, epochs=args.epochs, batch=args.batch, width=args.width,
-                         seed=args.seed, lr=args.lr)
+                         seed=args.seed, lr=args.lr, patch_px=args.patch_px)
     det = OnnxDetector(args.detector or DEFAULT_MODEL, intra_op_threads=args.threads, verifier=None)
     if not args.refit:
         data = _crops(args, det, cfg)
@@ -279,7 +282,7 @@ def main(argv: list[str] | None = None) -> int:
                 "detector": str(det.model_path), "crops": int(len(data["iou"])),
                 "positives": int((data["iou"] >= cfg.positive_iou).sum()),
                 "combine": {"w_det": 1.0, "w_ver": 1.0, "b": 0.0}}
-        export(net, args.out, meta)
+        export(net, args.out, meta, cfg.patch_px)
     comb = fit_combine(det, args.out, args.val, cfg.candidate_floor)
     log.info("combination fitted on %s: %s", args.val, comb)
     store_combine(args.out, comb)

@@ -83,6 +83,19 @@ def test_u8x3_encodes_linear_depth_with_zero_for_no_depth():
     assert x[0, 0, 400] == 1.0  # 30 m saturates at the 20 m range
 
 
+@settings(max_examples=30, deadline=None)
+@given(st.integers(20, 90), st.integers(20, 90), st.sampled_from([1, 2, 4]),
+       st.sampled_from(["inv1", "invs2d"]),
+       st.integers(0, 2**31 - 1))
+def test_a_shared_inverse_depth_encodes_alike(h, w, pool, encoding, seed):
+    """One inverse depth reused over scales gives exactly what encoding from depth gives."""
+    rng = np.random.default_rng(seed)
+    d = rng.uniform(0.2, 30.0, (h, w)).astype(np.float32)
+    d[rng.random((h, w)) < 0.2] = np.nan
+    inv = enc.inverse_depth(d)
+    np.testing.assert_array_equal(enc.encode(d, encoding, pool, 16, inv), enc.encode(d, encoding, pool, 16))
+
+
 def test_encode_rejects_bad_arrays():
     with pytest.raises(ValueError):
         enc.encode(np.zeros((3, 4, 5), np.float32), "inv1", 2, 16)
