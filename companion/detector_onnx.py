@@ -95,6 +95,9 @@ def _session(path: Path, threads: int, providers: Sequence[str]):
     so = ort.SessionOptions()
     so.intra_op_num_threads = int(threads)
     so.inter_op_num_threads = 1
+    # idle pool threads sleep instead of spinning: with two cores, a spinning thread starves the
+    # Python post-processing and the verifier that run between the network calls
+    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     so.log_severity_level = 3
     available = set(ort.get_available_providers())
     chosen = [p for p in providers if p in available]
@@ -154,8 +157,9 @@ class OnnxDetector:
         self.dedupe_iou = float(dedupe_iou)
         if verifier == "auto":  # the shipped verifier was trained on the shipped model's boxes
             verifier = DEFAULT_VERIFIER if self.model_path.resolve() == DEFAULT_MODEL.resolve() else None
-        self.verifier = (Verifier(verifier, threads=intra_op_threads, providers=providers)
-                         if verifier is not None else None)
+        # one thread: its batch is a few 24 x 24 crops, and a second thread pool beside the
+        # detector's made it 3x slower on two cores (onnxruntime's idle threads spin)
+        self.verifier = Verifier(verifier, threads=1, providers=providers) if verifier is not None else None
 
     def _calibration(self, meta: dict) -> tuple[float, float, float, float] | None:
         """(a, b, c, size_ref_px) of the model's calibration; c = 0 for a score-only one."""

@@ -37,8 +37,8 @@ CANDIDATE_FLOOR = 0.02
 
 @dataclass
 class VerifierConfig:
-    passes: int = 2
-    epochs: int = 12
+    passes: int = 4
+    epochs: int = 6
     batch: int = 256
     lr: float = 2e-3
     weight_decay: float = 1e-4
