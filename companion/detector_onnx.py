@@ -157,8 +157,7 @@ class OnnxDetector:
         self.dedupe_iou = float(dedupe_iou)
         if verifier == "auto":  # the shipped verifier was trained on the shipped model's boxes
             verifier = DEFAULT_VERIFIER if self.model_path.resolve() == DEFAULT_MODEL.resolve() else None
-        # one thread: its batch is a few 24 x 24 crops, and a second thread pool beside the
-        # detector's made it 3x slower on two cores (onnxruntime's idle threads spin)
+        # one thread: its batch is a few 24 x 24 crops, too small to split
         self.verifier = Verifier(verifier, threads=1, providers=providers) if verifier is not None else None
 
     def _calibration(self, meta: dict) -> tuple[float, float, float, float] | None:

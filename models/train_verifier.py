@@ -18,6 +18,7 @@ Deterministic for a seed. Needs the `train` extra (torch, onnx).
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import logging
 import math
@@ -279,7 +280,9 @@ def main(argv: list[str] | None = None) -> int:
         data = _crops(args, det, cfg)
         net = train_net(data, cfg)
         meta = {"train_config": asdict(cfg), "trained_on": [str(d) for d in args.data],
-                "detector": str(det.model_path), "crops": int(len(data["iou"])),
+                "detector": det.model_path.name,
+                "detector_sha256": hashlib.sha256(det.model_path.read_bytes()).hexdigest(),
+                "crops": int(len(data["iou"])),
                 "positives": int((data["iou"] >= cfg.positive_iou).sum()),
                 "combine": {"w_det": 1.0, "w_ver": 1.0, "b": 0.0}}
         export(net, args.out, meta, cfg.patch_px)
