@@ -1,4 +1,4 @@
-"""Second-stage verifier: re-score each detector box from a scale-normalised depth crop.
+"""Second-stage verifier: re-score and re-box each detector box from a scale-normalised depth crop.
 
 The single-stage network boxes most drones (on its validation set 70-88 % of them at IoU >= 0.5
 above confidence 0.05) but ranks them poorly against clutter: it sees a drone at 3 m as 50 px
@@ -9,15 +9,17 @@ at 3 m and one at 18 m look alike apart from the noise, whose level it is told b
 
 Crop encoding (`crop_features`, the one home for it; models.train_verifier uses it too):
 - channel 0 (`patch_px` square, 24 by default): z_ref / Z clipped to [0, 3] (1 = at the
-  object's depth, < 1 behind it, > 1 in front of it), 0 where there is no depth or outside the image;
+  object's depth, < 1 behind it, > 1 in front of it), 0 where there is no depth or outside
+  the image;
 - channel 1: 1 valid depth, 0 no depth, -1 outside the image (a drone cut by the frame edge);
 - scalars: log(z_ref / 10 m), the box's fraction of valid pixels, and whether the box touches
   the image edge. Not the box's size in pixels or metres: trained on one airframe, a size
   input would teach the quad's size.
 
-z_ref is the box's nearest dense depth (`box_refine.nearest_dense_depth`), the depth the
-localizer would choose. The final confidence combines the detector's calibrated confidence
-and the verifier's logit by a logistic map fitted on validation frames (models.train_verifier),
+z_ref is the box's nearest dense depth (`box_refine.nearest_dense_depth`). The verifier gives
+a logit and the object's box as fractions of the window (`box_to_window`); the box replaces
+the detector's. The final confidence combines the detector's calibrated confidence and the
+verifier's logit by a logistic map fitted on validation frames (models.train_verifier),
 stored in the verifier's metadata as ``{"w_det", "w_ver", "b"}``.
 """
 

@@ -1,16 +1,17 @@
 """`companion train-verifier`: mine detector candidates, train and export the second-stage verifier.
 
-1. Mining: the shipped detector (calibrated, with its runtime post-processing) runs on
-   augmented training frames (the detector's own augmentation: flips, zoom, stretch, world
-   scale, appendages, holes) at the candidate floor; each box it reports is labelled by the
-   FRAMESET.md rules (true positive: IoU >= 0.5 with a drone; boxes inside "ignore" regions are
-   dropped). Each labelled drone also gives one jittered box (IoU >= 0.5 kept), so the verifier
-   sees drones the detector boxed imprecisely or scored under the floor.
-2. Training: `VerifierNet` on the crops of companion.verifier.crop_features, binary
-   cross-entropy, AdamW with cosine decay, horizontal flips.
-3. Combination: on the validation frame-set (never trained on), a logistic map of the
-   detector's calibrated logit and the verifier's logit to "is a true positive", stored in
-   the ONNX metadata (`combine`).
+1. Mining: the shipped network (calibrated, with its runtime post-processing:
+   `OnnxDetector.candidates`) runs on augmented training frames (the network's own
+   augmentation: flips, zoom, stretch, world scale, appendages, holes) at the candidate
+   floor; each candidate not inside an "ignore" region becomes a crop with its best IoU with
+   a drone and that drone's box. Each drone also gives one jittered box (IoU >= 0.5), so the
+   verifier sees drones the network boxed imprecisely or scored under the floor.
+2. Training: `VerifierNet` on the crops of companion.verifier.crop_features. Class target:
+   IoU >= 0.5 (the FRAMESET.md rule) 1, < 0.3 0, in between not scored; box target (L1, in
+   window fractions) for every crop with IoU >= 0.3. AdamW with cosine decay, horizontal flips.
+3. Combination: on validation frame-sets (never trained on), a logistic map of the network's
+   calibrated logit and the verifier's logit to "is a true positive" after NMS, stored in the
+   ONNX metadata (`combine`).
 
 Deterministic for a seed. Needs the `train` extra (torch, onnx).
 """
@@ -29,11 +30,10 @@ from pathlib import Path
 
 import numpy as np
 
+from companion.detector_onnx import CANDIDATE_FLOOR
 from companion.verifier import N_SCALARS, PATCH_PX, box_to_window, crop_batch, crop_window
 
 log = logging.getLogger("models.train_verifier")
-
-CANDIDATE_FLOOR = 0.02
 
 
 @dataclass
@@ -79,7 +79,7 @@ def mine(frame_dirs: list[Path], detector, cfg: VerifierConfig, limit: int | Non
     from companion.types import DepthFrame
     from models.train import TrainConfig, augment, load_frameset
 
-    aug = TrainConfig(appendage_p=0.5, zoom_max=2.5)
+    aug = TrainConfig(appendage_p=0.5, zoom_max=2.5)  # the v2/v3 network's training augmentation
     rng = np.random.default_rng(cfg.seed)
     patches, scalars, best_iou, targets = [], [], [], []
     n_frames = 0
@@ -112,6 +112,8 @@ def mine(frame_dirs: list[Path], detector, cfg: VerifierConfig, limit: int | Non
                 if n_frames % 500 == 0:
                     log.info("mined %d frames (%s pass %d), %d crops, %.0f s", n_frames, dir_, p,
                              len(best_iou), time.time() - t0)
+    if not patches:
+        raise ValueError(f"{[str(d) for d in frame_dirs]}: no candidates and no drones to learn from")
     return {"patch": np.concatenate(patches), "scalars": np.concatenate(scalars),
             "iou": np.asarray(best_iou, np.float32), "box": np.asarray(targets, np.float32)}
 
