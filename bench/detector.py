@@ -4,8 +4,8 @@ Both run in this one process, with the same onnxruntime thread count, on the sam
 frames, interleaved frame by frame so that load from other processes hits both alike.
 
 - shipped: `OnnxDetector.detect` end to end (encoding, inference, decoding, box refinement,
-  the second-stage verifier, NMS) on the
-  672 x 376 frame; `also_ms.without_verifier` is the same without the verifier;
+  the second-stage verifier, NMS) on the 672 x 376 frame; `also_ms.without_verifier` is the
+  same detector without the verifier;
 - paper: Tiny YOLOv2 (VOC layout: 16-512 channel 3x3 convolutions with 2x2 max-pools, a
   stride-1 max-pool, two 1024-channel 3x3 convolutions, a 1x1 to 5 anchors x 6 outputs for
   one class) at 672 x 672 with random weights (batch norm folded), fed the paper's 8-bit
