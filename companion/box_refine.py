@@ -35,15 +35,26 @@ def nearest_dense_depth(z: np.ndarray, min_count: int) -> float | None:
     return float(run[m] if run.size % 2 else (run[m - 1] + run[m]) / 2)
 
 
+def box_reference_depth(depth_m: np.ndarray, bbox: tuple[int, int, int, int], camera: CameraModel
+                        ) -> tuple[float | None, float]:
+    """(nearest dense depth in the box, or None; fraction of the box's pixels with depth). The
+    box is clipped at the image's top-left (the bottom-right clips itself by slicing)."""
+    x0, y0, x1, y1 = (int(v) for v in bbox)
+    inner = depth_m[max(0, y0):max(0, y1), max(0, x0):max(0, x1)]
+    if inner.size == 0:
+        return None, 0.0
+    ok = camera.valid_depth(inner)
+    z = inner[ok]
+    return nearest_dense_depth(z, max(3, z.size // 20)), float(ok.mean())
+
+
 def refine_box(depth_m: np.ndarray, bbox: tuple[int, int, int, int], camera: CameraModel,
                *, grow: float = 1.5) -> tuple[int, int, int, int]:
     """The box of the depth silhouette around `bbox`, or `bbox` itself when none is plausible."""
     height, width = depth_m.shape
     x0, y0, x1, y1 = bbox
     bw, bh = max(1, x1 - x0), max(1, y1 - y0)
-    inner = depth_m[y0:y1, x0:x1]
-    valid_inner = inner[camera.valid_depth(inner)]
-    z_ref = nearest_dense_depth(valid_inner, max(3, valid_inner.size // 20))
+    z_ref, _ = box_reference_depth(depth_m, bbox, camera)
     if z_ref is None:
         return bbox
     tol = DEPTH_EXTENT_M + 3.0 * float(camera.depth_sigma_m(z_ref))

@@ -66,6 +66,12 @@ def clip_bbox(bbox: tuple[int, int, int, int], width: int, height: int
     return x0, y0, x1, y1
 
 
+def logit(p: np.ndarray | float) -> np.ndarray:
+    """log(p / (1 - p)) of a confidence, clipped to (1e-6, 1 - 1e-6) so 0 and 1 stay finite."""
+    q = np.clip(np.asarray(p, dtype=np.float64), 1e-6, 1 - 1e-6)
+    return np.log(q / (1 - q))
+
+
 def iou(a: tuple[int, int, int, int], b: tuple[int, int, int, int]) -> float:
     """Intersection over union of two pixel boxes (x1, y1 exclusive)."""
     iw = min(a[2], b[2]) - max(a[0], b[0])

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from companion.box_refine import refine_box
-from companion.detector import validate_frame
+from companion.detector import logit, validate_frame
 from companion.types import DepthFrame, Detection
 from companion.verifier import DEFAULT_VERIFIER, Verifier
 from models import encoding as enc
@@ -79,8 +79,7 @@ def calibration_features(p: np.ndarray, size_px: np.ndarray, size_ref_px: float 
     """The calibration's inputs: logit of the heat peak (clipped to (1e-6, 1 - 1e-6)) and
     log(size / size_ref); one home for both, so the fit (models.train.calibrate) and its use
     here read a box the same way."""
-    q = np.clip(np.asarray(p, dtype=np.float64), 1e-6, 1 - 1e-6)
-    return np.log(q / (1 - q)), np.log(np.maximum(np.asarray(size_px, dtype=np.float64), 1.0) / size_ref_px)
+    return logit(p), np.log(np.maximum(np.asarray(size_px, dtype=np.float64), 1.0) / size_ref_px)
 
 
 class ModelError(RuntimeError):
@@ -195,8 +194,7 @@ class OnnxDetector:
         a, b, c, ref = self._cal
         size = float(np.sqrt(image_wh[0] * image_wh[1])) if c > 0 else 1.0
         boost = c * np.log(size / ref)
-        f = min(max(floor, 1e-6), 1 - 1e-6)
-        return float(1.0 / (1.0 + np.exp(-((np.log(f / (1 - f)) - b - boost) / a))))
+        return float(1.0 / (1.0 + np.exp(-((logit(floor) - b - boost) / a))))
 
     def pool_for(self, fx_px: float) -> int:
         return max(1, int(round(fx_px / self.reference_fx_px)))

@@ -32,7 +32,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from companion.box_refine import nearest_dense_depth
+from companion.box_refine import box_reference_depth
+from companion.detector import logit
 from companion.types import CameraModel
 
 PATCH_PX = 24  # default patch side; a verifier's own is read from its ONNX input shape
@@ -40,18 +41,6 @@ CONTEXT = 2.0  # window side / the box's larger side
 MIN_WINDOW_PX = 12
 N_SCALARS = 3
 DEFAULT_VERIFIER = Path(__file__).resolve().parent.parent / "models" / "verifier.onnx"
-
-
-def box_reference_depth(depth_m: np.ndarray, bbox: tuple[int, int, int, int], camera: CameraModel
-                        ) -> tuple[float | None, float]:
-    """(nearest dense depth in the box or None, fraction of the box's pixels with depth)."""
-    x0, y0, x1, y1 = (int(v) for v in bbox)
-    inner = depth_m[max(0, y0):max(0, y1), max(0, x0):max(0, x1)]
-    if inner.size == 0:
-        return None, 0.0
-    ok = camera.valid_depth(inner)
-    z = inner[ok]
-    return nearest_dense_depth(z, max(3, z.size // 20)), float(ok.mean())
 
 
 def crop_window(bbox: tuple[float, float, float, float]) -> tuple[int, int, int]:
@@ -116,8 +105,7 @@ def crop_batch(depth_m: np.ndarray, boxes: Sequence[tuple[int, int, int, int]], 
 
 def combine(det_conf: np.ndarray, ver_logit: np.ndarray, w_det: float, w_ver: float, b: float) -> np.ndarray:
     """Final confidence: sigmoid(w_det logit(det_conf) + w_ver ver_logit + b)."""
-    q = np.clip(np.asarray(det_conf, np.float64), 1e-6, 1 - 1e-6)
-    z = w_det * np.log(q / (1 - q)) + w_ver * np.asarray(ver_logit, np.float64) + b
+    z = w_det * logit(det_conf) + w_ver * np.asarray(ver_logit, np.float64) + b
     return 1.0 / (1.0 + np.exp(-z))
 
 

@@ -395,7 +395,6 @@ def train(samples: list[Sample], cfg: TrainConfig, pool: int, checkpoint: Path |
 
 def export_onnx(net, cfg: TrainConfig, path: Path, metadata: dict) -> None:
     """Write the ONNX model (dynamic H, W) with everything the runtime needs in its metadata."""
-    import onnx
     import torch
 
     from models.net import Exported
@@ -407,11 +406,22 @@ def export_onnx(net, cfg: TrainConfig, path: Path, metadata: dict) -> None:
                       output_names=["heat", "reg"], opset_version=17, dynamo=False,
                       dynamic_axes={"input": {2: "h", 3: "w"}, "heat": {2: "hg", 3: "wg"},
                                     "reg": {2: "hg", 3: "wg"}})
+    set_metadata(path, {"encoding": cfg.encoding, "stride": str(net.stride), "multiple": str(net.multiple),
+                        "reference_fx_px": str(enc.REFERENCE_FX_PX), "arch": cfg.arch,
+                        "train_config": json.dumps(asdict(cfg)), **{k: str(v) for k, v in metadata.items()}})
+
+
+def set_metadata(path: Path, props: dict) -> None:
+    """Set (add or replace) metadata entries of the ONNX file at `path`; values that are not
+    strings are stored as JSON."""
+    import onnx
+
     model = onnx.load(str(path))
-    meta = {"encoding": cfg.encoding, "stride": str(net.stride), "multiple": str(net.multiple),
-            "reference_fx_px": str(enc.REFERENCE_FX_PX), "arch": cfg.arch,
-            "train_config": json.dumps(asdict(cfg)), **{k: str(v) for k, v in metadata.items()}}
-    for k, v in meta.items():
+    values = {k: v if isinstance(v, str) else json.dumps(v) for k, v in props.items()}
+    kept = [p for p in model.metadata_props if p.key not in values]
+    del model.metadata_props[:]
+    model.metadata_props.extend(kept)
+    for k, v in values.items():
         p = model.metadata_props.add()
         p.key, p.value = k, v
     onnx.save(model, str(path))
@@ -445,7 +455,6 @@ def calibrate(model_path: Path, val_dir: Path, threads: int) -> dict:
     well (v2 on 400 held-out frames: AP50 0.247 -> 0.274, recall 0-5 m at 0.7 2 -> 12 %, with the
     map fitted on the training airframe's validation set). Increasing in the score for every size.
     """
-    import onnx
 
     from companion.detector_onnx import SIZE_REF_PX, OnnxDetector, box_size_px, calibration_features
     from companion.eval_detector import score_frame
@@ -472,13 +481,7 @@ def calibrate(model_path: Path, val_dir: Path, threads: int) -> dict:
     a, c, b = fit_logistic(np.asarray(xs), np.asarray(ys))
     cal = {"a": float(a), "b": float(b), "c_log_size": float(c), "size_ref_px": SIZE_REF_PX,
            "boxes": len(xs), "true_positives": int(sum(ys)), "fitted_on": str(val_dir)}
-    model = onnx.load(str(model_path))
-    props = [p for p in model.metadata_props if p.key != "calibration"]
-    del model.metadata_props[:]
-    model.metadata_props.extend(props)
-    p = model.metadata_props.add()
-    p.key, p.value = "calibration", json.dumps(cal)
-    onnx.save(model, str(model_path))
+    set_metadata(model_path, {"calibration": cal})
     return cal
 
 

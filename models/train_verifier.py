@@ -32,6 +32,7 @@ import numpy as np
 
 from companion.detector_onnx import CANDIDATE_FLOOR
 from companion.verifier import N_SCALARS, PATCH_PX, box_to_window, crop_batch, crop_window
+from models.train import set_metadata
 
 log = logging.getLogger("models.train_verifier")
 
@@ -94,8 +95,7 @@ def mine(frame_dirs: list[Path], detector, cfg: VerifierConfig, limit: int | Non
                 frame = DepthFrame(t_ns=k, depth_m=d, camera=camera, seq=k)
                 preds = detector.candidates(frame, cfg.candidate_floor)
                 r = score_frame("", d, [(b, 10.0, "") for b in gt], preds, ignore, False)
-                kept = [b for (b, _), j, ign in zip(preds, r.pred_match, r.pred_ignored, strict=True)
-                        if j is not None or not ign]
+                kept = [b for (b, _), ign in zip(preds, r.pred_ignored, strict=True) if not ign]
                 kept += [j for j in (_jitter_box(b, rng, cfg.jitter, d.shape[1], d.shape[0]) for b in gt)
                          if j is not None]
                 if kept:
@@ -191,7 +191,6 @@ def train_net(data: dict[str, np.ndarray], cfg: VerifierConfig):
 
 def export(net, path: Path, metadata: dict, patch_px: int) -> None:
     """ONNX with inputs patch (n x 2 x P x P), scalars (n x N_SCALARS), outputs logit (n), box (n x 4)."""
-    import onnx
     import torch
 
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -199,16 +198,13 @@ def export(net, path: Path, metadata: dict, patch_px: int) -> None:
                       input_names=["patch", "scalars"], output_names=["logit", "box"], opset_version=17,
                       dynamo=False, dynamic_axes={"patch": {0: "n"}, "scalars": {0: "n"}, "logit": {0: "n"},
                                                   "box": {0: "n"}})
-    model = onnx.load(str(path))
-    for k, v in metadata.items():
-        p = model.metadata_props.add()
-        p.key, p.value = k, v if isinstance(v, str) else json.dumps(v)
-    onnx.save(model, str(path))
+    set_metadata(path, metadata)
 
 
 def fit_combine(detector, verifier_path: Path, val_dirs: list[Path], floor: float) -> dict:
     """Fit the logistic map (detector logit, verifier logit) -> true positive on `val_dirs`
     (pooled)."""
+    from companion.detector import logit as confidence_logit
     from companion.detector_onnx import nms_keep
     from companion.eval_detector import score_frame
     from companion.frameset import iter_frames, read_camera
@@ -232,10 +228,9 @@ def fit_combine(detector, verifier_path: Path, val_dirs: list[Path], floor: floa
             preds = [(boxes[i], float(logit[i])) for i in keep]
             r = score_frame(f.name, f.depth_m, [(d.bbox, d.center_m[2], d.model) for d in f.drones], preds,
                             [tuple(b) for b in f.extra.get("ignore", [])], False)
-            q = np.clip([cands[i][1] for i in keep], 1e-6, 1 - 1e-6)
-            for lq, lv, j, ign in zip(np.log(q / (1 - q)), logit[keep], r.pred_match, r.pred_ignored,
-                                      strict=True):
-                if j is not None or not ign:
+            det_logit = confidence_logit([cands[i][1] for i in keep])
+            for lq, lv, j, ign in zip(det_logit, logit[keep], r.pred_match, r.pred_ignored, strict=True):
+                if not ign:  # score_frame marks only unmatched boxes as ignored
                     xs.append((lq, lv))
                     ys.append(float(j is not None))
     if not ys or min(ys) == max(ys):
@@ -290,7 +285,7 @@ def main(argv: list[str] | None = None) -> int:
         export(net, args.out, meta, cfg.patch_px)
     comb = fit_combine(det, args.out, args.val, cfg.candidate_floor)
     log.info("combination fitted on %s: %s", args.val, comb)
-    store_combine(args.out, comb)
+    set_metadata(args.out, {"combine": comb})
     print(json.dumps({"out": str(args.out), "combine": comb}))
     return 0
 
@@ -306,17 +301,6 @@ def _crops(args, det, cfg: VerifierConfig) -> dict[str, np.ndarray]:
         args.cache.parent.mkdir(parents=True, exist_ok=True)
         np.savez(args.cache, **data)
     return data
-
-
-def store_combine(path: Path, comb: dict) -> None:
-    """Write the fitted combination into the verifier's ONNX metadata."""
-    import onnx
-
-    model = onnx.load(str(path))
-    for prop in model.metadata_props:
-        if prop.key == "combine":
-            prop.value = json.dumps(comb)
-    onnx.save(model, str(path))
 
 
 if __name__ == "__main__":
