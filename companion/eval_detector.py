@@ -17,6 +17,11 @@ reproduce the numbers:
 - Negatives: frames with no drone; "with distractors" are those whose labels list a
   non-empty ``"distractors"`` key.
 - Latency: wall time of the detector's call per frame (perf_counter), after one warm-up.
+- Depth-visible drones (an extra, not a FRAMESET rule): where a frame has a segmentation
+  mask, each drone is also judged by `companion.visibility` (did it leave a trace in the depth
+  map that stands out from its background?), and ``"depth_visible"`` reports the recall on
+  those drones alone, overall and per range bin, and the share of drones that are. Everything
+  else counts every labelled drone.
 """
 
 from __future__ import annotations
@@ -34,6 +39,7 @@ import numpy as np
 from companion.detector import iou
 from companion.frameset import RANGE_BINS_M, iter_frames, range_bin, read_camera, write_predictions
 from companion.types import DepthFrame
+from companion.visibility import frame_visibility
 
 log = logging.getLogger(__name__)
 
@@ -54,6 +60,7 @@ class FrameResult:
     pred_bin: list[int | None]
     pred_ignored: list[bool]
     distractors: bool
+    gt_visible: list[bool | None] | None = None  # depth-visible per drone; None: no mask
 
 
 def match(gt: list[tuple[int, int, int, int]], preds: list[tuple[tuple[int, int, int, int], float]]
@@ -93,7 +100,7 @@ def _box_range_m(depth_m: np.ndarray, box: tuple[int, int, int, int]) -> float:
 
 def score_frame(name: str, depth_m: np.ndarray, gt: list[tuple[tuple[int, int, int, int], float, str]],
                 preds: list[tuple[tuple[int, int, int, int], float]], ignore: list[tuple[float, ...]],
-                distractors: bool) -> FrameResult:
+                distractors: bool, gt_visible: list[bool | None] | None = None) -> FrameResult:
     """Match one frame's predictions (bbox, confidence) against its drones (bbox, Z, model)."""
     m = match([g[0] for g in gt], preds)
     bins: list[int | None] = []
@@ -106,7 +113,7 @@ def score_frame(name: str, depth_m: np.ndarray, gt: list[tuple[tuple[int, int, i
             bins.append(range_bin(_box_range_m(depth_m, box)))
             ignored.append(any(_inside_fraction(box, r) >= 0.5 for r in ignore))
     return FrameResult(name, [g[1] for g in gt], [g[2] for g in gt], [p[1] for p in preds], m, bins,
-                       ignored, distractors)
+                       ignored, distractors, gt_visible)
 
 
 def average_precision(results: list[FrameResult]) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
@@ -144,6 +151,8 @@ def summarize(results: list[FrameResult], threshold: float = CONF_REPORT) -> dic
     bin_tp, bin_fp, bin_gt, bin_found = [0] * nb, [0] * nb, [0] * nb, [0] * nb
     model_gt: dict[str, int] = {}
     model_found: dict[str, int] = {}
+    vis_gt, vis_found = [0] * nb, [0] * nb
+    vis = {"judged": 0, "visible": 0, "found": 0}
     for r in results:
         found: set[int] = set()
         frame_fp = 0
@@ -168,6 +177,15 @@ def summarize(results: list[FrameResult], threshold: float = CONF_REPORT) -> dic
                 bin_found[b] += j in found
             model_gt[mdl] = model_gt.get(mdl, 0) + 1
             model_found[mdl] = model_found.get(mdl, 0) + (j in found)
+            v = r.gt_visible[j] if r.gt_visible is not None else None
+            if v is not None:
+                vis["judged"] += 1
+                if v:
+                    vis["visible"] += 1
+                    vis["found"] += j in found
+                    if b is not None:
+                        vis_gt[b] += 1
+                        vis_found[b] += j in found
         if not r.gt_z_m:
             c["neg"] += 1
             c["neg_fp"] += frame_fp
@@ -178,7 +196,7 @@ def summarize(results: list[FrameResult], threshold: float = CONF_REPORT) -> dic
             for i, (lo, hi) in enumerate(RANGE_BINS_M)}
     n_gt = sum(len(r.gt_z_m) for r in results)
     ap, _, _, _ = average_precision(results)
-    return {
+    out = {
         "frames": len(results), "drones": n_gt, "threshold": threshold,
         "precision": _ratio(c["tp"], c["tp"] + c["fp"]), "recall": _ratio(c["tp"], n_gt),
         "ap50": round(ap, 5), "tp": c["tp"], "fp": c["fp"], "by_range_m": bins,
@@ -190,6 +208,13 @@ def summarize(results: list[FrameResult], threshold: float = CONF_REPORT) -> dic
         "negative_frames_with_distractors": c["negd"],
         "fp_per_negative_frame_with_distractors": _ratio(c["negd_fp"], c["negd"]),
     }
+    if vis["judged"]:
+        out["depth_visible"] = {
+            "judged": vis["judged"], "visible_share": _ratio(vis["visible"], vis["judged"]),
+            "drones": vis["visible"], "recall": _ratio(vis["found"], vis["visible"]),
+            "by_range_m": {f"{lo:g}-{hi:g}": {"drones": vis_gt[i], "recall": _ratio(vis_found[i], vis_gt[i])}
+                           for i, (lo, hi) in enumerate(RANGE_BINS_M)}}
+    return out
 
 
 def _make_detector(name: str, model: Path | None, threads: int, verifier: str = "auto"):
@@ -236,8 +261,9 @@ def evaluate(dir_: str | Path, detector, threshold: float = CONF_REPORT, floor: 
             predictions[f.name] = [{"bbox": list(b), "confidence": c} for b, c in preds]
         gt = [(d.bbox, d.center_m[2], d.model) for d in f.drones]
         ignore = [tuple(b) for b in f.extra.get("ignore", [])]
+        seen = frame_visibility(f.depth_m, f.seg, f.drones, camera.fx, camera.baseline_m)
         results.append(score_frame(f.name, f.depth_m, gt, preds, ignore,
-                                   bool(f.extra.get("distractors"))))
+                                   bool(f.extra.get("distractors")), seen))
     if not results:
         raise ValueError(f"{dir_}: no readable frames")
     out = summarize(results, threshold)

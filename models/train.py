@@ -66,23 +66,40 @@ class TrainConfig:
     world_scale_min: float = 0.8
     world_scale_max: float = 1.25
     appendage_p: float = 0.0
+    ignore_invisible: bool = False
     extra: dict = field(default_factory=dict)
 
 
-def load_frameset(dir_: str | Path, limit: int | None = None) -> tuple[list[Sample], float]:
-    """All frames of a FRAMESET folder as `Sample`s, and the camera's fx."""
+def load_frameset(dir_: str | Path, limit: int | None = None, ignore_invisible: bool = False
+                  ) -> tuple[list[Sample], float]:
+    """All frames of a FRAMESET folder as `Sample`s, and the camera's fx.
+
+    With `ignore_invisible`, a drone its frame's segmentation mask shows to have left no trace
+    in the depth map (companion.visibility) becomes an "ignore" box instead of a target: the
+    network is neither taught to fire on the background there nor punished for doing so.
+    Frames without a mask keep all their drones."""
     from companion.frameset import iter_frames, read_camera
+    from companion.visibility import frame_visibility
 
     camera, unit = read_camera(dir_)
     out: list[Sample] = []
+    n_hidden = 0
     for f in iter_frames(dir_):
         u16 = np.rint(np.nan_to_num(f.depth_m, nan=0.0, posinf=0.0) / unit).clip(0, 65535)
         ign = [tuple(float(v) for v in b) for b in f.extra.get("ignore", [])]
-        out.append(Sample(u16.astype(np.uint16), unit, [tuple(map(float, d.bbox)) for d in f.drones], ign))
+        boxes = [tuple(map(float, d.bbox)) for d in f.drones]
+        if ignore_invisible and f.drones:
+            seen = frame_visibility(f.depth_m, f.seg, f.drones, camera.fx, camera.baseline_m)
+            ign += [b for b, v in zip(boxes, seen, strict=True) if v is False]
+            n_hidden += sum(v is False for v in seen)
+            boxes = [b for b, v in zip(boxes, seen, strict=True) if v is not False]
+        out.append(Sample(u16.astype(np.uint16), unit, boxes, ign))
         if limit is not None and len(out) >= limit:
             break
     if not out:
         raise ValueError(f"{dir_}: no readable frames")
+    if ignore_invisible:
+        log.info("%s: %d drones not visible in depth set to ignore", dir_, n_hidden)
     return out, camera.fx
 
 
@@ -522,6 +539,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="probability per frame of growing bars (wings, legs, masts) on its drones")
     p.add_argument("--zoom-max", type=float, default=1.5, help="largest consistent zoom (nearer drones)")
     p.add_argument("--full-frame-p", type=float, default=0.25, help="share of whole-frame steps")
+    p.add_argument("--ignore-invisible", action="store_true",
+                   help="drones that left no trace in the depth map (segmentation mask) are ignore boxes")
     p.add_argument("--init", type=Path, default=None,
                    help="start from the weights of this checkpoint (fresh optimiser and schedule)")
     p.add_argument("--seed", type=int, default=0, help="training seed (init, sampling, augmentation)")
@@ -555,10 +574,10 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(calibrate(args.out, args.val, args.threads)))
         return 0
     ensure_frameset(args.data, args.frames, args.data_seed, args.models, args.camera)
-    samples, fx = load_frameset(args.data, args.limit)
+    samples, fx = load_frameset(args.data, args.limit, args.ignore_invisible)
     groups = [0] * len(samples)
     for extra_dir in args.extra_data:
-        more, fx_more = load_frameset(extra_dir)
+        more, fx_more = load_frameset(extra_dir, ignore_invisible=args.ignore_invisible)
         if abs(fx_more - fx) > 1e-6:
             raise ValueError(f"{extra_dir}: camera fx {fx_more} differs from {args.data}'s {fx}")
         samples += more
@@ -566,7 +585,8 @@ def main(argv: list[str] | None = None) -> int:
     pool = enc.pool_for(fx)
     cfg = TrainConfig(arch=args.arch, encoding=args.encoding, width=args.width, steps=args.steps,
                       batch=args.batch, lr=args.lr, seed=args.seed, appendage_p=args.appendage_p,
-                      zoom_max=args.zoom_max, full_frame_p=args.full_frame_p)
+                      zoom_max=args.zoom_max, full_frame_p=args.full_frame_p,
+                      ignore_invisible=args.ignore_invisible)
     if args.init is not None:
         cfg.extra["init"] = str(args.init)
     if args.extra_data:

@@ -53,6 +53,7 @@ class VerifierConfig:
     negative_iou: float = 0.3  # ... this little, "no drone"; in between the class loss ignores it
     box_iou: float = 0.3  # crops overlapping a drone this much learn to re-box it
     box_weight: float = 5.0
+    ignore_invisible: bool = False  # drones that left no trace in depth are ignore boxes (models.train)
 
 
 def _jitter_box(b, rng: np.random.Generator, amount: float, w: int, h: int):
@@ -87,7 +88,7 @@ def mine(frame_dirs: list[Path], detector, cfg: VerifierConfig, limit: int | Non
     t0 = time.time()
     for dir_ in frame_dirs:
         camera, _ = read_camera(dir_)
-        samples, _ = load_frameset(dir_, limit)
+        samples, _ = load_frameset(dir_, limit, cfg.ignore_invisible)
         for p in range(cfg.passes):
             for k, s in enumerate(samples):
                 d, boxes, ignore = augment(s, aug, rng)
@@ -256,6 +257,8 @@ def _parser() -> argparse.ArgumentParser:
     for f in ("passes", "epochs", "batch", "width", "seed", "patch_px"):
         p.add_argument(f"--{f}", type=int, default=getattr(VerifierConfig, f))
     p.add_argument("--lr", type=float, default=VerifierConfig.lr)
+    p.add_argument("--ignore-invisible", action="store_true",
+                   help="mine drones that left no trace in the depth map as ignore boxes")
     return p
 
 
@@ -271,7 +274,8 @@ def main(argv: list[str] | None = None) -> int:
     from companion.detector_onnx import DEFAULT_MODEL, OnnxDetector
 
     cfg = VerifierConfig(passes=args.passes, epochs=args.epochs, batch=args.batch, width=args.width,
-                         seed=args.seed, lr=args.lr, patch_px=args.patch_px)
+                         seed=args.seed, lr=args.lr, patch_px=args.patch_px,
+                         ignore_invisible=args.ignore_invisible)
     det = OnnxDetector(args.detector or DEFAULT_MODEL, intra_op_threads=args.threads, verifier=None)
     if not args.refit:
         data = _crops(args, det, cfg)

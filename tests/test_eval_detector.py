@@ -125,3 +125,34 @@ def test_cli_writes_predictions_plot_and_json(tmp_path, capsys, monkeypatch):
 def test_cli_reports_a_missing_frameset(tmp_path, capsys):
     assert ev.main([str(tmp_path / "nope"), "--detector", "classical"]) == 2
     assert "missing" in capsys.readouterr().err
+
+
+def test_depth_visible_recall_counts_only_drones_the_depth_map_shows():
+    frames = [
+        ev.score_frame("a", np.full((376, 672), 30.0, np.float32),
+                       [(BOX_A, 3.0, "quad"), (BOX_B, 12.0, "quad")], [(BOX_A, 0.9)], [], False,
+                       [True, False]),
+        _frame("b", [(BOX_A, 12.0, "quad")], []),  # no mask: not judged
+    ]
+    s = ev.summarize(frames, 0.7)
+    assert s["recall"] == pytest.approx(1 / 3, abs=1e-4)
+    dv = s["depth_visible"]
+    assert (dv["judged"], dv["drones"], dv["visible_share"], dv["recall"]) == (2, 1, 0.5, 1.0)
+    assert dv["by_range_m"]["0-5"] == {"drones": 1, "recall": 1.0}
+    assert dv["by_range_m"]["10-15"] == {"drones": 0, "recall": None}
+    assert "depth_visible" not in ev.summarize(frames[1:], 0.7)
+
+
+def test_evaluate_judges_visibility_from_the_segmentation_mask(tmp_path):
+    cam = camera_preset("zed-vga")
+    write_camera(tmp_path, cam)
+    x0, y0, x1, y1 = BOX_A
+    for i, drone_depth in enumerate((4.0, 0.0)):  # frame 1: the drone left no depth
+        d = np.zeros((cam.height, cam.width), np.float32)
+        d[y0:y1, x0:x1] = drone_depth
+        seg = np.zeros(d.shape, np.uint8)
+        seg[y0:y1, x0:x1] = 1
+        write_frame(tmp_path, f"{i:06d}", d, [DroneLabel(BOX_A, (0.0, 0.0, 4.0))], seg=seg)
+    r = ev.evaluate(tmp_path, _Oracle({}))
+    assert r["depth_visible"]["judged"] == 2 and r["depth_visible"]["drones"] == 1
+    assert r["depth_visible"]["recall"] == 0.0

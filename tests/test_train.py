@@ -119,3 +119,24 @@ def test_fit_logistic_recovers_a_size_term():
     y = (rng.random(len(z)) < 1 / (1 + np.exp(-z))).astype(float)
     w = tr.fit_logistic(x, y)
     np.testing.assert_allclose(w, [1.5, 0.6, -0.5], atol=0.08)
+
+
+def test_load_frameset_can_ignore_drones_the_depth_map_lost(tmp_path):
+    from companion.frameset import DroneLabel, write_camera, write_frame
+    from companion.types import camera_preset
+
+    cam = camera_preset("zed-vga")
+    write_camera(tmp_path, cam)
+    d = np.zeros((cam.height, cam.width), np.float32)
+    seg = np.zeros(d.shape, np.uint8)
+    seen, lost = (100, 100, 130, 115), (300, 200, 330, 215)
+    d[100:115, 100:130] = 6.0      # drone 1 has depth; drone 2's pixels have none
+    seg[100:115, 100:130] = 1
+    seg[200:215, 300:330] = 2
+    write_frame(tmp_path, "000000", d, [DroneLabel(seen, (0.0, 0.0, 6.0)), DroneLabel(lost, (0.0, 0.0, 6.0))],
+                seg=seg, extra={"ignore": [[0, 0, 5, 5]]})
+    kept, _ = tr.load_frameset(tmp_path)
+    assert len(kept[0].boxes) == 2 and kept[0].ignore == [(0.0, 0.0, 5.0, 5.0)]
+    s, _ = tr.load_frameset(tmp_path, ignore_invisible=True)
+    assert s[0].boxes == [tuple(map(float, seen))]
+    assert s[0].ignore == [(0.0, 0.0, 5.0, 5.0), tuple(map(float, lost))]
