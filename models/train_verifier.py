@@ -40,11 +40,11 @@ log = logging.getLogger("models.train_verifier")
 @dataclass
 class VerifierConfig:
     passes: int = 4
-    epochs: int = 6
+    epochs: int = 12
     batch: int = 256
     lr: float = 2e-3
     weight_decay: float = 1e-4
-    width: int = 16
+    width: int = 24
     seed: int = 0
     jitter: float = 0.15
     candidate_floor: float = CANDIDATE_FLOOR
@@ -53,7 +53,7 @@ class VerifierConfig:
     negative_iou: float = 0.3  # ... this little, "no drone"; in between the class loss ignores it
     box_iou: float = 0.3  # crops overlapping a drone this much learn to re-box it
     box_weight: float = 5.0
-    ignore_invisible: bool = False  # drones that left no trace in depth are ignore boxes (models.train)
+    ignore_invisible: bool = True  # drones that left no trace in depth are ignore boxes (models.train)
 
 
 def _jitter_box(b, rng: np.random.Generator, amount: float, w: int, h: int):
@@ -243,7 +243,9 @@ def fit_combine(detector, verifier_path: Path, val_dirs: list[Path], floor: floa
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="companion train-verifier", description=__doc__.splitlines()[0])
-    p.add_argument("--data", type=Path, nargs="+", default=[Path("data/train"), Path("data/train-sgbm")],
+    p.add_argument("--data", type=Path, nargs="+",
+                   default=[Path(d) for d in ("data/train", "data/train-sgbm", "data/train-sgbm-5",
+                                              "data/train-sgbm-6")],
                    help="training frame-set folders to mine")
     p.add_argument("--val", type=Path, nargs="+", default=[Path("data/val"), Path("data/val-sgbm")],
                    help="frame-sets the combination is fitted on")
@@ -257,7 +259,8 @@ def _parser() -> argparse.ArgumentParser:
     for f in ("passes", "epochs", "batch", "width", "seed", "patch_px"):
         p.add_argument(f"--{f}", type=int, default=getattr(VerifierConfig, f))
     p.add_argument("--lr", type=float, default=VerifierConfig.lr)
-    p.add_argument("--ignore-invisible", action="store_true",
+    p.add_argument("--ignore-invisible", action=argparse.BooleanOptionalAction,
+                   default=VerifierConfig.ignore_invisible,
                    help="mine drones that left no trace in the depth map as ignore boxes")
     return p
 
