@@ -11,6 +11,7 @@ pixels. No state between frames, no clock, no I/O after construction.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 from collections.abc import Sequence
@@ -158,6 +159,20 @@ class OnnxDetector:
             verifier = DEFAULT_VERIFIER if self.model_path.resolve() == DEFAULT_MODEL.resolve() else None
         # one thread: its batch is a few 24 x 24 crops, too small to split
         self.verifier = Verifier(verifier, threads=1, providers=providers) if verifier is not None else None
+        if self.verifier is not None:
+            self._check_pairing()
+
+    def _check_pairing(self) -> None:
+        """Warn when the verifier was mined on another network's candidates (its metadata holds
+        that network's sha256): it still runs, but its combination was fitted for that network."""
+        want = self.verifier.metadata.get("detector_sha256")
+        if want is None:
+            return
+        have = hashlib.sha256(self.model_path.read_bytes()).hexdigest()
+        if have != want:
+            log.warning("verifier %s was trained on the candidates of another network (%s), not %s; "
+                        "its scores may be miscalibrated", self.verifier.path,
+                        self.verifier.metadata.get("detector", "?"), self.model_path)
 
     def _calibration(self, meta: dict) -> tuple[float, float, float, float] | None:
         """(a, b, c, size_ref_px) of the model's calibration; c = 0 for a score-only one."""

@@ -117,3 +117,16 @@ def test_verifier_changes_scores_not_the_interface():
     dets = with_v.detect_all(frame, 0.05)
     assert all(0.05 <= d.confidence <= 1.0 for d in dets)
     assert with_v.detect(frame) == with_v.detect(frame)
+
+
+def test_the_shipped_pair_matches_and_another_network_is_warned_about(caplog):
+    import hashlib
+
+    with caplog.at_level("WARNING", logger="companion.detector_onnx"):
+        det = OnnxDetector(intra_op_threads=1)
+    assert det.verifier.metadata["detector_sha256"] == hashlib.sha256(DEFAULT_MODEL.read_bytes()).hexdigest()
+    assert "another network" not in caplog.text
+    det.verifier.metadata["detector_sha256"] = "0" * 64  # as if mined on another network
+    with caplog.at_level("WARNING", logger="companion.detector_onnx"):
+        det._check_pairing()
+    assert "another network" in caplog.text
