@@ -4,8 +4,10 @@
    `OnnxDetector.candidates`) runs on augmented training frames (the network's own
    augmentation: flips, zoom, stretch, world scale, appendages, holes) at the candidate
    floor; each candidate not inside an "ignore" region becomes a crop with its best IoU with
-   a drone and that drone's box. Each drone also gives one jittered box (IoU >= 0.5), so the
-   verifier sees drones the network boxed imprecisely or scored under the floor.
+   a drone and that drone's box. Drones that left no trace in the depth map
+   (companion.visibility) are "ignore" regions too unless `--no-ignore-invisible`. Each drone
+   also gives one jittered box (IoU >= 0.5), so the verifier sees drones the network boxed
+   imprecisely or scored under the floor.
 2. Training: `VerifierNet` on the crops of companion.verifier.crop_features. Class target:
    IoU >= 0.5 (the FRAMESET.md rule) 1, < 0.3 0, in between not scored; box target (L1, in
    window fractions) for every crop with IoU >= 0.3. AdamW with cosine decay, horizontal flips.
