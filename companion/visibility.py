@@ -49,25 +49,39 @@ class Visibility:
                 and self.background_frac >= MIN_BACKGROUND)
 
 
+def disparity_px(depth_m: np.ndarray, fx_px: float, baseline_m: float) -> np.ndarray:
+    """f B / Z per pixel (float64), 0 where there is no depth (0, negative or not finite)."""
+    valid = np.isfinite(depth_m) & (depth_m > 0)
+    disp = np.zeros(depth_m.shape, np.float64)
+    disp[valid] = float(fx_px) * float(baseline_m) / depth_m[valid]
+    return disp
+
+
 def drone_visibility(depth_m: np.ndarray, seg: np.ndarray, k: int, z_m: float,
-                     bbox: tuple[int, int, int, int], fx_px: float, baseline_m: float) -> Visibility:
-    """The `Visibility` of drone `k` (1-based mask value) whose centre is `z_m` ahead."""
+                     bbox: tuple[int, int, int, int], fx_px: float, baseline_m: float,
+                     disp: np.ndarray | None = None) -> Visibility:
+    """The `Visibility` of drone `k` (1-based mask value) whose centre is `z_m` ahead. `disp`:
+    the frame's `disparity_px`, when the caller judges several drones of one frame."""
     mask = seg == k
     n_mask = int(mask.sum())
     if n_mask == 0 or not np.isfinite(z_m) or z_m <= 0:
         return Visibility(n_mask, 0, 0.0)
     fb = float(fx_px) * float(baseline_m)
-    valid = np.isfinite(depth_m) & (depth_m > 0)
-    disp = np.zeros(depth_m.shape, np.float64)
-    disp[valid] = fb / depth_m[valid]
+    if disp is None:
+        disp = disparity_px(depth_m, fx_px, baseline_m)
     d_c = fb / z_m
     band = max(BAND_MIN_PX, fb * EXTENT_M / z_m**2)
-    on_drone = int((mask & valid & (np.abs(disp - d_c) <= band)).sum())
     r = max(3, int(0.5 * max(bbox[2] - bbox[0], bbox[3] - bbox[1])))
-    grown = cv2.dilate(mask.astype(np.uint8), np.ones((2 * r + 1, 2 * r + 1), np.uint8)).astype(bool)
-    ring = grown & (seg == 0)
+    # everything below lies within r px of the mask: work on that window, not the whole frame
+    ys, xs = np.nonzero(mask)
+    win = (slice(max(0, ys.min() - r), ys.max() + r + 1), slice(max(0, xs.min() - r), xs.max() + r + 1))
+    m, d = mask[win], disp[win]
+    valid = d > 0
+    on_drone = int((m & valid & (np.abs(d - d_c) <= band)).sum())
+    grown = cv2.dilate(m.astype(np.uint8), np.ones((2 * r + 1, 2 * r + 1), np.uint8)).astype(bool)
+    ring = grown & (seg[win] == 0)
     n_ring = int(ring.sum())
-    behind = ring & (~valid | (disp < d_c - band))
+    behind = ring & (~valid | (d < d_c - band))
     return Visibility(n_mask, on_drone, float(behind.sum()) / n_ring if n_ring else 1.0)
 
 
@@ -78,5 +92,8 @@ def frame_visibility(depth_m: np.ndarray, seg: np.ndarray | None, drones, fx_px:
     depth map's."""
     if seg is None or seg.shape != depth_m.shape:
         return [None] * len(drones)
+    if not drones:
+        return []
+    disp = disparity_px(depth_m, fx_px, baseline_m)
     return [drone_visibility(depth_m, seg, j + 1, float(d.center_m[2]), tuple(d.bbox), fx_px,
-                             baseline_m).visible for j, d in enumerate(drones)]
+                             baseline_m, disp).visible for j, d in enumerate(drones)]
