@@ -83,6 +83,11 @@ def calibration_features(p: np.ndarray, size_px: np.ndarray, size_ref_px: float 
     return logit(p), np.log(np.maximum(np.asarray(size_px, dtype=np.float64), 1.0) / size_ref_px)
 
 
+def model_sha256(path: Path) -> str:
+    """Identity of a network file: what a verifier records of the network it was mined on."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
 class ModelError(RuntimeError):
     """The model file is missing, unreadable or not a detector this module understands."""
 
@@ -168,8 +173,7 @@ class OnnxDetector:
         want = self.verifier.metadata.get("detector_sha256")
         if want is None:
             return
-        have = hashlib.sha256(self.model_path.read_bytes()).hexdigest()
-        if have != want:
+        if model_sha256(self.model_path) != want:
             log.warning("verifier %s was trained on the candidates of another network (%s), not %s; "
                         "its scores may be miscalibrated", self.verifier.path,
                         self.verifier.metadata.get("detector", "?"), self.model_path)

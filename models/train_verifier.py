@@ -21,7 +21,6 @@ Deterministic for a seed. Needs the `train` extra (torch, onnx).
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import logging
 import math
@@ -32,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.detector_onnx import CANDIDATE_FLOOR
+from companion.detector_onnx import CANDIDATE_FLOOR, model_sha256
 from companion.verifier import N_SCALARS, PATCH_PX, box_to_window, crop_batch, crop_window
 from models.train import set_metadata
 
@@ -287,7 +286,7 @@ def main(argv: list[str] | None = None) -> int:
         net = train_net(data, cfg)
         meta = {"train_config": asdict(cfg), "trained_on": [str(d) for d in args.data],
                 "detector": det.model_path.name,
-                "detector_sha256": hashlib.sha256(det.model_path.read_bytes()).hexdigest(),
+                "detector_sha256": model_sha256(det.model_path),
                 "crops": int(len(data["iou"])),
                 "positives": int((data["iou"] >= cfg.positive_iou).sum()),
                 "combine": {"w_det": 1.0, "w_ver": 1.0, "b": 0.0}}
