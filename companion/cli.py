@@ -16,6 +16,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "dataset": ("companion.dataset_cli", "make, import or export labelled depth frame-sets"),
     "train": ("models.train", "generate data, train and export the ONNX detector (needs the train extra)"),
     "train-verifier": ("models.train_verifier", "train and export the second-stage box verifier"),
+    "make-model": ("models.recipe", "the shipped detector from nothing: data, network, verifier"),
     "eval-detector": ("companion.eval_detector", "score a detector on a frame-set"),
     "eval-localizer": ("companion.eval_localizer", "score 3D localization on a frame-set"),
     "eval-tracker": ("companion.eval_tracker", "score the tracker on simulated multi-intruder scenarios"),

@@ -1,0 +1,171 @@
+"""`companion make-model`: the shipped detector from nothing, in one command.
+
+Stages, in order; each is skipped when its output is already complete, so a stopped run
+resumes when rerun with the same arguments (the network stage also resumes from its
+checkpoint, mid-training):
+
+1. frame-sets (training airframe only, like the paper): `train` (noise model, seed 1),
+   `val` (seed 2), `train-sgbm` (real semi-global matching on the renderer's stereo pair,
+   seed 3) and `val-sgbm` (seed 4), under `--data-dir`;
+2. the network (`companion train`, from random weights), calibrated on `val`;
+3. the verifier (`companion train-verifier`) mined on that network's candidates, its
+   combination fitted on `val` + `val-sgbm`.
+
+Writes `OUT_DIR/depthnet.onnx`, `OUT_DIR/verifier.onnx` and `OUT_DIR/recipe.json` (every stage's
+command and wall time). The default `--out-dir models` replaces the shipped pair.
+
+Needs the `train` extra (torch, onnx).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+log = logging.getLogger("models.recipe")
+
+
+@dataclass(frozen=True)
+class FramesetSpec:
+    name: str
+    frames: int
+    seed: int
+    depth: str  # sitl.dataset depth source: "model" (noise model) or "sgbm"
+
+
+FRAMESETS = (
+    FramesetSpec("train", 5000, 1, "model"),
+    FramesetSpec("val", 300, 2, "model"),
+    FramesetSpec("train-sgbm", 3000, 3, "sgbm"),
+    FramesetSpec("val-sgbm", 300, 4, "sgbm"),
+)
+
+
+def network_args(data: Path, out: Path, ckpt: Path, steps: int, threads: int) -> list[str]:
+    """`companion train` arguments of the shipped network (see models/MODEL_CARD.md)."""
+    return ["--out", str(out), "--data", str(data / "train"), "--frames", "5000", "--data-seed", "1",
+            "--extra-data", str(data / "train-sgbm"), "--extra-share", "0.5",
+            "--val", str(data / "val"), "--val-frames", "300", "--val-seed", "2",
+            "--arch", "depthnet", "--encoding", "inv1", "--steps", str(steps), "--batch", "16",
+            "--lr", "3e-3", "--threads", str(threads), "--appendage-p", "0.5", "--zoom-max", "2.5",
+            "--full-frame-p", "0.35", "--ignore-invisible",
+            "--checkpoint", str(ckpt), "--checkpoint-every", "500"]
+
+
+def verifier_args(data: Path, detector: Path, out: Path, cache: Path, threads: int) -> list[str]:
+    """`companion train-verifier` arguments of the shipped verifier."""
+    return ["--detector", str(detector), "--out", str(out), "--cache", str(cache),
+            "--data", str(data / "train"), str(data / "train-sgbm"),
+            "--val", str(data / "val"), str(data / "val-sgbm"),
+            "--passes", "3", "--threads", str(threads)]
+
+
+def _frameset_done(dir_: Path, frames: int) -> bool:
+    from companion.frameset import frame_names
+
+    return (dir_ / "camera.json").is_file() and len(frame_names(dir_)) >= frames
+
+
+def _onnx_metadata(path: Path) -> dict[str, str]:
+    import onnxruntime as ort
+
+    return dict(ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+                .get_modelmeta().custom_metadata_map)
+
+
+def _network_done(path: Path) -> bool:
+    """True when `path` is an exported network whose calibration was fitted (its last step)."""
+    return path.is_file() and "calibration" in _onnx_metadata(path)
+
+
+def _verifier_done(path: Path) -> bool:
+    """True when `path` is a verifier whose combination was fitted (its last step)."""
+    return path.is_file() and "fitted_on" in json.loads(_onnx_metadata(path).get("combine", "{}"))
+
+
+def _stage(record: dict, name: str, command: str, run) -> None:
+    """Run one stage, timing it into `record` (a stage already done records 0 s and "reused")."""
+    t0 = time.monotonic()
+    status = run()
+    record["stages"].append({"stage": name, "command": command, "status": status,
+                             "wall_s": round(time.monotonic() - t0, 1)})
+    log.info("stage %s: %s in %.0f s", name, status, time.monotonic() - t0)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="companion make-model", description=__doc__.splitlines()[0])
+    p.add_argument("--out-dir", type=Path, default=Path("models"), help="where the ONNX pair goes")
+    p.add_argument("--data-dir", type=Path, default=Path("data"), help="where the frame-sets go")
+    p.add_argument("--work-dir", type=Path, default=Path("runs/make-model"),
+                   help="checkpoint and mined crops (what a rerun resumes from)")
+    p.add_argument("--steps", type=int, default=20000, help="network training steps")
+    p.add_argument("--threads", type=int, default=1, help="torch / onnxruntime threads")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        print("companion make-model needs the train extra: pip install -e '.[train]'", file=sys.stderr)
+        return 2
+    from models import train, train_verifier
+    from sitl.dataset import make_frameset
+
+    args.out_dir.mkdir(parents=True, exist_ok=True)
+    args.work_dir.mkdir(parents=True, exist_ok=True)
+    record: dict = {"stages": []}
+    t0 = time.monotonic()
+    for spec in FRAMESETS:
+        dir_ = args.data_dir / spec.name
+        cmd = f"companion dataset make {dir_} --frames {spec.frames} --seed {spec.seed} --depth {spec.depth}"
+
+        def make(dir_=dir_, spec=spec) -> str:
+            if _frameset_done(dir_, spec.frames):
+                return "reused"
+            make_frameset(dir_, frames=spec.frames, seed=spec.seed, depth_source=spec.depth)
+            return "made"
+        _stage(record, f"data {spec.name}", cmd, make)
+
+    net_out = args.work_dir / "depthnet.onnx"
+    net_argv = network_args(args.data_dir, net_out, args.work_dir / "depthnet.ckpt", args.steps, args.threads)
+
+    def network() -> str:
+        if _network_done(net_out):
+            return "reused"
+        rc = train.main(net_argv)
+        if rc != 0:
+            raise SystemExit(rc)
+        return "trained"
+    _stage(record, "network", "companion train " + " ".join(net_argv), network)
+
+    ver_out = args.work_dir / "verifier.onnx"
+    ver_argv = verifier_args(args.data_dir, net_out, ver_out, args.work_dir / "mined.npz", args.threads)
+
+    def verifier() -> str:
+        if _verifier_done(ver_out):
+            return "reused"
+        rc = train_verifier.main(ver_argv)
+        if rc != 0:
+            raise SystemExit(rc)
+        return "trained"
+    _stage(record, "verifier", "companion train-verifier " + " ".join(ver_argv), verifier)
+
+    # the pair goes out together: a verifier belongs to the network it was mined on
+    for src, name in ((net_out, "depthnet.onnx"), (ver_out, "verifier.onnx")):
+        (args.out_dir / name).write_bytes(src.read_bytes())
+    record["total_wall_s"] = round(time.monotonic() - t0, 1)
+    (args.out_dir / "recipe.json").write_text(json.dumps(record, indent=1) + "\n")
+    print(json.dumps(record))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,96 @@
+"""models.recipe (`companion make-model`): its commands parse as the real trainers', its stages
+run in order, write the pair together and are skipped on a rerun. The trainers themselves
+need torch; here they are stand-ins that write the shipped files."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+import types
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from companion.frameset import write_camera, write_frame
+from companion.types import CameraModel
+from models import recipe, train, train_verifier
+
+SHIPPED = Path(__file__).resolve().parents[1] / "models"
+
+
+def _frames(dir_: Path, n: int) -> None:
+    """A frame-set of `n` empty 64 x 48 frames."""
+    write_camera(dir_, CameraModel("tiny", 64, 48, 30.0, 30.0, 32.0, 24.0, 0.12))
+    for k in range(n):
+        write_frame(dir_, f"{k:06d}", np.full((48, 64), 5.0, np.float32), [])
+
+
+def test_network_and_verifier_commands_parse_as_the_trainers_do(tmp_path):
+    net = train._parser().parse_args(recipe.network_args(tmp_path, tmp_path / "n.onnx", tmp_path / "n.ckpt",
+                                                         1234, 1))
+    assert net.steps == 1234 and net.ignore_invisible and net.extra_share == 0.5
+    assert net.data == tmp_path / "train" and net.extra_data == [tmp_path / "train-sgbm"]
+    assert net.val == tmp_path / "val" and net.checkpoint == tmp_path / "n.ckpt"
+    ver = train_verifier._parser().parse_args(
+        recipe.verifier_args(tmp_path, tmp_path / "n.onnx", tmp_path / "v.onnx", tmp_path / "c.npz", 1))
+    assert ver.detector == tmp_path / "n.onnx" and ver.cache == tmp_path / "c.npz"
+    assert ver.data == [tmp_path / "train", tmp_path / "train-sgbm"]
+    assert ver.val == [tmp_path / "val", tmp_path / "val-sgbm"] and ver.ignore_invisible
+
+
+def test_done_checks_read_the_last_step_of_each_stage(tmp_path):
+    assert recipe._network_done(SHIPPED / "depthnet.onnx")  # calibrated
+    assert recipe._verifier_done(SHIPPED / "verifier.onnx")  # combination fitted
+    assert not recipe._verifier_done(SHIPPED / "depthnet.onnx")
+    assert not recipe._network_done(tmp_path / "missing.onnx")
+    _frames(tmp_path / "fs", 3)
+    assert recipe._frameset_done(tmp_path / "fs", 3) and not recipe._frameset_done(tmp_path / "fs", 4)
+
+
+def test_make_model_runs_every_stage_once_and_ships_the_pair(tmp_path, monkeypatch):
+    calls: list[str] = []
+    specs = tuple(recipe.FramesetSpec(s.name, 2, s.seed, s.depth) for s in recipe.FRAMESETS)
+    monkeypatch.setattr(recipe, "FRAMESETS", specs)
+
+    def fake_make(dir_, *, frames, seed, depth_source, **_):
+        calls.append(f"data {Path(dir_).name} {seed} {depth_source}")
+        _frames(Path(dir_), frames)
+
+    def fake_trainer(name: str, shipped: str):
+        def main(argv):
+            calls.append(name)
+            out = Path(argv[argv.index("--out") + 1])
+            shutil.copy(SHIPPED / shipped, out)
+            return 0
+        return main
+
+    monkeypatch.setattr("sitl.dataset.make_frameset", fake_make)
+    monkeypatch.setattr(train, "main", fake_trainer("network", "depthnet.onnx"))
+    monkeypatch.setattr(train_verifier, "main", fake_trainer("verifier", "verifier.onnx"))
+    if "torch" not in sys.modules:
+        monkeypatch.setitem(sys.modules, "torch", types.ModuleType("torch"))
+    argv = ["--data-dir", str(tmp_path / "data"), "--out-dir", str(tmp_path / "out"),
+            "--work-dir", str(tmp_path / "work"), "--steps", "10"]
+    assert recipe.main(argv) == 0
+    assert calls == ["data train 1 model", "data val 2 model", "data train-sgbm 3 sgbm",
+                     "data val-sgbm 4 sgbm", "network", "verifier"]
+    for name in ("depthnet.onnx", "verifier.onnx"):
+        assert (tmp_path / "out" / name).read_bytes() == (SHIPPED / name).read_bytes()
+    rec = json.loads((tmp_path / "out" / "recipe.json").read_text())
+    assert [s["status"] for s in rec["stages"]] == ["made"] * 4 + ["trained"] * 2
+    assert "--steps 10" in rec["stages"][4]["command"]
+    calls.clear()
+    assert recipe.main(argv) == 0  # a rerun finds every stage done
+    assert calls == []
+    rec = json.loads((tmp_path / "out" / "recipe.json").read_text())
+    assert {s["status"] for s in rec["stages"]} == {"reused"}
+
+
+def test_make_model_without_torch_says_what_to_install(tmp_path, monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "torch", None)  # import torch -> ImportError
+    assert recipe.main(["--out-dir", str(tmp_path)]) == 2
+    assert "pip install -e '.[train]'" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        recipe._parser().parse_args(["--steps", "x"])
