@@ -177,6 +177,7 @@ def _parser() -> argparse.ArgumentParser:
     m.add_argument("--camera", default="zed-vga", choices=CAMERA_PRESETS)
     m.add_argument("--depth", default="model", choices=("model", "sgbm"),
                    help="depth source: parametric stereo noise (model) or SGBM on a rendered pair")
+    m.add_argument("--workers", type=int, default=1, help="processes rendering frames (same files)")
     m.add_argument("--no-progress", action="store_true")
     i = sub.add_parser("import", help="depth + segmentation images from another simulator")
     i.add_argument("src", type=Path)
@@ -202,7 +203,8 @@ def main(argv: list[str] | None = None) -> int:
             from sitl.dataset import make_frameset
 
             make_frameset(args.out, frames=args.frames, seed=args.seed, models=args.models,
-                          camera=args.camera, progress=not args.no_progress, depth_source=args.depth)
+                          camera=args.camera, progress=not args.no_progress, depth_source=args.depth,
+                          workers=args.workers)
             summary = {"out": str(args.out), "frames": args.frames}
         elif args.cmd == "import":
             n = import_folder(args.src, args.out, _camera(args.camera), args.depth_unit,

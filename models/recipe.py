@@ -105,6 +105,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="checkpoint and mined crops (what a rerun resumes from)")
     p.add_argument("--steps", type=int, default=20000, help="network training steps")
     p.add_argument("--threads", type=int, default=1, help="torch / onnxruntime threads")
+    p.add_argument("--workers", type=int, default=2, help="processes rendering the frame-sets")
     return p
 
 
@@ -126,11 +127,13 @@ def main(argv: list[str] | None = None) -> int:
     for spec in FRAMESETS:
         dir_ = args.data_dir / spec.name
         cmd = f"companion dataset make {dir_} --frames {spec.frames} --seed {spec.seed} --depth {spec.depth}"
+        cmd += f" --workers {args.workers}"
 
         def make(dir_=dir_, spec=spec) -> str:
             if _frameset_done(dir_, spec.frames):
                 return "reused"
-            make_frameset(dir_, frames=spec.frames, seed=spec.seed, depth_source=spec.depth)
+            make_frameset(dir_, frames=spec.frames, seed=spec.seed, depth_source=spec.depth,
+                          workers=args.workers)
             return "made"
         _stage(record, f"data {spec.name}", cmd, make)
 

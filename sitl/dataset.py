@@ -228,13 +228,16 @@ def _draw(rng: np.random.Generator, renderer: DepthRenderer, models: tuple[str, 
 
 def make_frameset(out_dir: str | Path, *, frames: int, seed: int, models: list[str] | None = None,
                   camera: str | CameraModel = "zed-vga", progress: bool = True,
-                  depth_source: str = "model") -> Path:
+                  depth_source: str = "model", workers: int = 1) -> Path:
     """Write `frames` frames to `out_dir` (FRAMESET v1); frames already there are kept.
-    `depth_source`: "model" (parametric stereo noise) or "sgbm" (real matching)."""
+    `depth_source`: "model" (parametric stereo noise) or "sgbm" (real matching). Frame i draws
+    from its own generator (seed, i), so `workers` processes write the same files as one."""
     from tqdm import tqdm
 
     if frames < 0:
         raise ValueError("frames must be >= 0")
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
     if depth_source not in DEPTH_SOURCES:
         raise ValueError(f"depth source must be one of {', '.join(DEPTH_SOURCES)}, got {depth_source!r}")
     cam = camera_preset(camera) if isinstance(camera, str) else camera
@@ -243,13 +246,48 @@ def make_frameset(out_dir: str | Path, *, frames: int, seed: int, models: list[s
         DroneInstance(m, np.zeros(3), np.eye(3))  # fail early, with the list of known models
     out = Path(out_dir)
     write_camera(out, cam)
-    renderer = DepthRenderer(cam)
-    for i in tqdm(range(frames), disable=not progress, desc=f"dataset {out.name}", file=sys.stderr,
-                  mininterval=2.0):
-        name = f"{i:06d}"
-        if (out / "frames" / f"{name}.json").is_file():
-            continue
-        f = sample_frame(np.random.default_rng([seed, i]), renderer, models_t, depth_source)
-        # The depth PNG is written before the labels, so a frame counts only once complete.
-        write_frame(out, name, f.depth_m, f.drones, seg=f.seg, extra=f.extra)
+    todo = [i for i in range(frames) if not (out / "frames" / f"{i:06d}.json").is_file()]
+    job = _FrameJob(out, cam, models_t, depth_source, seed)
+    bar = tqdm(total=frames, initial=frames - len(todo), disable=not progress, desc=f"dataset {out.name}",
+               file=sys.stderr, mininterval=2.0)
+    if workers == 1 or len(todo) < 2:
+        for i in todo:
+            job(i)
+            bar.update(1)
+    else:
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            for _ in pool.map(job, todo, chunksize=8):
+                bar.update(1)
+    bar.close()
     return out
+
+
+@dataclass
+class _FrameJob:
+    """Renders and writes frame i of a frame-set (picklable, one renderer per process)."""
+
+    out: Path
+    cam: CameraModel
+    models: tuple[str, ...]
+    depth_source: str
+    seed: int
+
+    def __call__(self, i: int) -> None:
+        renderer = _renderer(self.cam)
+        f = sample_frame(np.random.default_rng([self.seed, i]), renderer, self.models, self.depth_source)
+        # The depth PNG is written before the labels, so a frame counts only once complete.
+        write_frame(self.out, f"{i:06d}", f.depth_m, f.drones, seg=f.seg, extra=f.extra)
+
+
+_RENDERERS: dict[tuple, DepthRenderer] = {}
+
+
+def _renderer(cam: CameraModel) -> DepthRenderer:
+    """This process's renderer for `cam` (kept: building one per frame would waste its caches)."""
+    key = (cam.name, cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy, cam.baseline_m)
+    if key not in _RENDERERS:
+        _RENDERERS.clear()
+        _RENDERERS[key] = DepthRenderer(cam)
+    return _RENDERERS[key]

@@ -59,6 +59,17 @@ def test_make_frameset_is_resumable_and_readable(tmp_path):
     assert len(list(iter_frames(out))) == 4
 
 
+def test_workers_write_the_same_files_as_one_process(tmp_path):
+    ds.make_frameset(tmp_path / "one", frames=6, seed=9, progress=False)
+    ds.make_frameset(tmp_path / "two", frames=6, seed=9, progress=False, workers=2)
+    a, b = tmp_path / "one" / "frames", tmp_path / "two" / "frames"
+    names = sorted(p.name for p in a.iterdir())
+    assert names == sorted(p.name for p in b.iterdir())
+    assert all((a / n).read_bytes() == (b / n).read_bytes() for n in names)
+    with pytest.raises(ValueError, match="workers"):
+        ds.make_frameset(tmp_path / "bad", frames=1, seed=1, progress=False, workers=0)
+
+
 def test_unknown_model_fails_early(tmp_path):
     with pytest.raises(ValueError, match="unknown drone model"):
         ds.make_frameset(tmp_path, frames=1, seed=1, models=["blimp"], progress=False)
