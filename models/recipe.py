@@ -6,7 +6,7 @@ checkpoint, mid-training):
 
 1. frame-sets (training airframe only, like the paper): `train` (noise model, seed 1),
    `val` (seed 2), `train-sgbm` (real semi-global matching on the renderer's stereo pair,
-   seed 3) and `val-sgbm` (seed 4), under `--data-dir`;
+   seed 3) and `val-sgbm` (seed 4), under `--data-dir` (default data/recipe);
 2. the network (`companion train`, from random weights), calibrated on `val`;
 3. the verifier (`companion train-verifier`) mined on that network's candidates, its
    combination fitted on `val` + `val-sgbm`.
@@ -100,7 +100,8 @@ def _stage(record: dict, name: str, command: str, run) -> None:
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="companion make-model", description=__doc__.splitlines()[0])
     p.add_argument("--out-dir", type=Path, default=Path("models"), help="where the ONNX pair goes")
-    p.add_argument("--data-dir", type=Path, default=Path("data"), help="where the frame-sets go")
+    p.add_argument("--data-dir", type=Path, default=Path("data/recipe"),
+                   help="where the frame-sets go (its own: older sets elsewhere are never reused)")
     p.add_argument("--work-dir", type=Path, default=Path("runs/make-model"),
                    help="checkpoint and mined crops (what a rerun resumes from)")
     p.add_argument("--steps", type=int, default=20000, help="network training steps")
