@@ -46,11 +46,16 @@ FRAMESETS = (
 )
 
 
+def _spec(name: str) -> FramesetSpec:
+    return next(s for s in FRAMESETS if s.name == name)
+
+
 def network_args(data: Path, out: Path, ckpt: Path, steps: int, threads: int) -> list[str]:
     """`companion train` arguments of the shipped network (see models/MODEL_CARD.md)."""
-    return ["--out", str(out), "--data", str(data / "train"), "--frames", "5000", "--data-seed", "1",
-            "--extra-data", str(data / "train-sgbm"), "--extra-share", "0.5",
-            "--val", str(data / "val"), "--val-frames", "300", "--val-seed", "2",
+    train, val = _spec("train"), _spec("val")
+    return ["--out", str(out), "--data", str(data / "train"), "--frames", str(train.frames),
+            "--data-seed", str(train.seed), "--extra-data", str(data / "train-sgbm"), "--extra-share", "0.5",
+            "--val", str(data / "val"), "--val-frames", str(val.frames), "--val-seed", str(val.seed),
             "--arch", "depthnet", "--encoding", "inv1", "--steps", str(steps), "--batch", "16",
             "--lr", "3e-3", "--threads", str(threads), "--appendage-p", "0.5", "--zoom-max", "2.5",
             "--full-frame-p", "0.35", "--ignore-invisible",

@@ -247,47 +247,45 @@ def make_frameset(out_dir: str | Path, *, frames: int, seed: int, models: list[s
     out = Path(out_dir)
     write_camera(out, cam)
     todo = [i for i in range(frames) if not (out / "frames" / f"{i:06d}.json").is_file()]
-    job = _FrameJob(out, cam, models_t, depth_source, seed)
     bar = tqdm(total=frames, initial=frames - len(todo), disable=not progress, desc=f"dataset {out.name}",
                file=sys.stderr, mininterval=2.0)
     if workers == 1 or len(todo) < 2:
+        job = _FrameJob(out, models_t, depth_source, seed, DepthRenderer(cam))
         for i in todo:
             job(i)
             bar.update(1)
     else:
         from concurrent.futures import ProcessPoolExecutor
 
-        with ProcessPoolExecutor(max_workers=workers) as pool:
+        job = _FrameJob(out, models_t, depth_source, seed)
+        with ProcessPoolExecutor(max_workers=workers, initializer=_init_worker, initargs=(cam,)) as pool:
             for _ in pool.map(job, todo, chunksize=8):
                 bar.update(1)
     bar.close()
     return out
 
 
+_worker_renderer: DepthRenderer | None = None  # a pool worker's own renderer (_init_worker)
+
+
+def _init_worker(cam: CameraModel) -> None:
+    global _worker_renderer
+    _worker_renderer = DepthRenderer(cam)
+
+
 @dataclass
 class _FrameJob:
-    """Renders and writes frame i of a frame-set (picklable, one renderer per process)."""
+    """Renders and writes frame i of a frame-set, with `renderer` or, in a pool worker, the
+    worker's own one (a renderer is built once per process: it keeps caches)."""
 
     out: Path
-    cam: CameraModel
     models: tuple[str, ...]
     depth_source: str
     seed: int
+    renderer: DepthRenderer | None = None
 
     def __call__(self, i: int) -> None:
-        renderer = _renderer(self.cam)
+        renderer = self.renderer or _worker_renderer
         f = sample_frame(np.random.default_rng([self.seed, i]), renderer, self.models, self.depth_source)
         # The depth PNG is written before the labels, so a frame counts only once complete.
         write_frame(self.out, f"{i:06d}", f.depth_m, f.drones, seg=f.seg, extra=f.extra)
-
-
-_RENDERERS: dict[tuple, DepthRenderer] = {}
-
-
-def _renderer(cam: CameraModel) -> DepthRenderer:
-    """This process's renderer for `cam` (kept: building one per frame would waste its caches)."""
-    key = (cam.name, cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy, cam.baseline_m)
-    if key not in _RENDERERS:
-        _RENDERERS.clear()
-        _RENDERERS[key] = DepthRenderer(cam)
-    return _RENDERERS[key]
