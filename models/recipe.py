@@ -24,8 +24,11 @@ import json
 import logging
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+
+from models import train_extra_missing
 
 log = logging.getLogger("models.recipe")
 
@@ -93,6 +96,18 @@ def _verifier_done(path: Path) -> bool:
     return path.is_file() and "fitted_on" in json.loads(_onnx_metadata(path).get("combine", "{}"))
 
 
+def _train(done: Callable[[Path], bool], out: Path, trainer: Callable[[list[str]], int],
+           argv: list[str]) -> str:
+    """A training stage: "reused" when `out` is already complete, else run `trainer(argv)`
+    (a command's `main`), which must write `out`; a failing command stops the recipe."""
+    if done(out):
+        return "reused"
+    rc = trainer(argv)
+    if rc != 0:
+        raise SystemExit(rc)
+    return "trained"
+
+
 def _stage(record: dict, name: str, command: str, run) -> None:
     """Run one stage, timing it into `record` (a stage already done records 0 s and "reused")."""
     t0 = time.monotonic()
@@ -118,10 +133,7 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    try:
-        import torch  # noqa: F401
-    except ImportError:
-        print("companion make-model needs the train extra: pip install -e '.[train]'", file=sys.stderr)
+    if train_extra_missing("make-model"):
         return 2
     from models import train, train_verifier
     from sitl.dataset import make_frameset
@@ -146,26 +158,14 @@ def main(argv: list[str] | None = None) -> int:
     net_out = args.work_dir / "depthnet.onnx"
     net_argv = network_args(args.data_dir, net_out, args.work_dir / "depthnet.ckpt", args.steps, args.threads)
 
-    def network() -> str:
-        if _network_done(net_out):
-            return "reused"
-        rc = train.main(net_argv)
-        if rc != 0:
-            raise SystemExit(rc)
-        return "trained"
-    _stage(record, "network", "companion train " + " ".join(net_argv), network)
+    _stage(record, "network", "companion train " + " ".join(net_argv),
+           lambda: _train(_network_done, net_out, train.main, net_argv))
 
     ver_out = args.work_dir / "verifier.onnx"
     ver_argv = verifier_args(args.data_dir, net_out, ver_out, args.work_dir / "mined.npz", args.threads)
 
-    def verifier() -> str:
-        if _verifier_done(ver_out):
-            return "reused"
-        rc = train_verifier.main(ver_argv)
-        if rc != 0:
-            raise SystemExit(rc)
-        return "trained"
-    _stage(record, "verifier", "companion train-verifier " + " ".join(ver_argv), verifier)
+    _stage(record, "verifier", "companion train-verifier " + " ".join(ver_argv),
+           lambda: _train(_verifier_done, ver_out, train_verifier.main, ver_argv))
 
     # the pair goes out together: a verifier belongs to the network it was mined on
     for src, name in ((net_out, "depthnet.onnx"), (ver_out, "verifier.onnx")):

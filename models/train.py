@@ -24,6 +24,7 @@ import cv2
 import numpy as np
 
 from models import encoding as enc
+from models import train_extra_missing
 
 log = logging.getLogger("models.train")
 
@@ -561,11 +562,10 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    try:
-        import torch
-    except ImportError:
-        print("companion train needs the train extra: pip install -e '.[train]'", file=sys.stderr)
+    if train_extra_missing("train"):
         return 2
+    import torch
+
     torch.set_num_threads(args.threads)
     if args.calibrate_only:
         if args.val is None:

@@ -33,6 +33,7 @@ import numpy as np
 
 from companion.detector_onnx import CANDIDATE_FLOOR, model_sha256
 from companion.verifier import N_SCALARS, PATCH_PX, box_to_window, crop_batch, crop_window
+from models import train_extra_missing
 from models.train import set_metadata
 
 log = logging.getLogger("models.train_verifier")
@@ -269,11 +270,10 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     args = _parser().parse_args(argv)
-    try:
-        import torch
-    except ImportError:
-        print("companion train-verifier needs the train extra: pip install -e '.[train]'", file=sys.stderr)
+    if train_extra_missing("train-verifier"):
         return 2
+    import torch
+
     torch.set_num_threads(args.threads)
     from companion.detector_onnx import DEFAULT_MODEL, OnnxDetector
 
