@@ -5,8 +5,9 @@ resumes when rerun with the same arguments (the network stage also resumes from 
 checkpoint, mid-training):
 
 1. frame-sets (training airframe only, like the paper): `train` (noise model, seed 1),
-   `val` (seed 2), `train-sgbm` (real semi-global matching on the renderer's stereo pair,
-   seed 3) and `val-sgbm` (seed 4), under `--data-dir` (default data/recipe);
+   `val` (seed 2), `train-sgbm`, `train-sgbm-5` and `train-sgbm-6` (6000 frames of real
+   semi-global matching on the renderer's stereo pair, seeds 3, 5, 6) and `val-sgbm` (seed 4),
+   under `--data-dir` (default data/recipe);
 2. the network (`companion train`, from random weights), calibrated on `val`;
 3. the verifier (`companion train-verifier`) mined on that network's candidates, its
    combination fitted on `val` + `val-sgbm`.
@@ -46,7 +47,11 @@ FRAMESETS = (
     FramesetSpec("val", 300, 2, "model"),
     FramesetSpec("train-sgbm", 3000, 3, "sgbm"),
     FramesetSpec("val-sgbm", 300, 4, "sgbm"),
+    FramesetSpec("train-sgbm-5", 1500, 5, "sgbm"),
+    FramesetSpec("train-sgbm-6", 1500, 6, "sgbm"),
 )
+# the real-stereo training sets: half of the network's draws, and verifier mining data
+SGBM_TRAIN = tuple(s.name for s in FRAMESETS if s.name.startswith("train-sgbm"))
 
 
 def _spec(name: str) -> FramesetSpec:
@@ -57,7 +62,8 @@ def network_args(data: Path, out: Path, ckpt: Path, steps: int, threads: int) ->
     """`companion train` arguments of the shipped network (see models/MODEL_CARD.md)."""
     train, val = _spec("train"), _spec("val")
     return ["--out", str(out), "--data", str(data / "train"), "--frames", str(train.frames),
-            "--data-seed", str(train.seed), "--extra-data", str(data / "train-sgbm"), "--extra-share", "0.5",
+            "--data-seed", str(train.seed), "--extra-data", *(str(data / n) for n in SGBM_TRAIN),
+            "--extra-share", "0.5",
             "--val", str(data / "val"), "--val-frames", str(val.frames), "--val-seed", str(val.seed),
             "--arch", "depthnet", "--encoding", "inv1", "--steps", str(steps), "--batch", "16",
             "--lr", "3e-3", "--threads", str(threads), "--appendage-p", "0.5", "--zoom-max", "2.5",
@@ -68,7 +74,7 @@ def network_args(data: Path, out: Path, ckpt: Path, steps: int, threads: int) ->
 def verifier_args(data: Path, detector: Path, out: Path, cache: Path, threads: int) -> list[str]:
     """`companion train-verifier` arguments of the shipped verifier."""
     return ["--detector", str(detector), "--out", str(out), "--cache", str(cache),
-            "--data", str(data / "train"), str(data / "train-sgbm"),
+            "--data", str(data / "train"), *(str(data / n) for n in SGBM_TRAIN),
             "--val", str(data / "val"), str(data / "val-sgbm"),
             "--passes", "3", "--threads", str(threads)]
 
@@ -124,8 +130,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="where the frame-sets go (its own: older sets elsewhere are never reused)")
     p.add_argument("--work-dir", type=Path, default=Path("runs/make-model"),
                    help="checkpoint and mined crops (what a rerun resumes from)")
-    p.add_argument("--steps", type=int, default=20000, help="network training steps")
-    p.add_argument("--threads", type=int, default=1, help="torch / onnxruntime threads")
+    p.add_argument("--steps", type=int, default=30000, help="network training steps")
+    # 2 threads: 12.4 against 9.7 training steps/s with 1 on this 2-core machine
+    p.add_argument("--threads", type=int, default=2, help="torch / onnxruntime threads")
     p.add_argument("--workers", type=int, default=2, help="processes rendering the frame-sets")
     return p
 

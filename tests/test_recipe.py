@@ -31,12 +31,13 @@ def test_network_and_verifier_commands_parse_as_the_trainers_do(tmp_path):
     net = train._parser().parse_args(recipe.network_args(tmp_path, tmp_path / "n.onnx", tmp_path / "n.ckpt",
                                                          1234, 1))
     assert net.steps == 1234 and net.ignore_invisible and net.extra_share == 0.5
-    assert net.data == tmp_path / "train" and net.extra_data == [tmp_path / "train-sgbm"]
+    sgbm = [tmp_path / n for n in ("train-sgbm", "train-sgbm-5", "train-sgbm-6")]
+    assert net.data == tmp_path / "train" and net.extra_data == sgbm
     assert net.val == tmp_path / "val" and net.checkpoint == tmp_path / "n.ckpt"
     ver = train_verifier._parser().parse_args(
         recipe.verifier_args(tmp_path, tmp_path / "n.onnx", tmp_path / "v.onnx", tmp_path / "c.npz", 1))
     assert ver.detector == tmp_path / "n.onnx" and ver.cache == tmp_path / "c.npz"
-    assert ver.data == [tmp_path / "train", tmp_path / "train-sgbm"]
+    assert ver.data == [tmp_path / "train", *sgbm]
     assert ver.val == [tmp_path / "val", tmp_path / "val-sgbm"] and ver.ignore_invisible
 
 
@@ -75,12 +76,13 @@ def test_make_model_runs_every_stage_once_and_ships_the_pair(tmp_path, monkeypat
             "--work-dir", str(tmp_path / "work"), "--steps", "10"]
     assert recipe.main(argv) == 0
     assert calls == ["data train 1 model", "data val 2 model", "data train-sgbm 3 sgbm",
-                     "data val-sgbm 4 sgbm", "network", "verifier"]
+                     "data val-sgbm 4 sgbm", "data train-sgbm-5 5 sgbm", "data train-sgbm-6 6 sgbm",
+                     "network", "verifier"]
     for name in ("depthnet.onnx", "verifier.onnx"):
         assert (tmp_path / "out" / name).read_bytes() == (SHIPPED / name).read_bytes()
     rec = json.loads((tmp_path / "out" / "recipe.json").read_text())
-    assert [s["status"] for s in rec["stages"]] == ["made"] * 4 + ["trained"] * 2
-    assert "--steps 10" in rec["stages"][4]["command"]
+    assert [s["status"] for s in rec["stages"]] == ["made"] * 6 + ["trained"] * 2
+    assert "--steps 10" in rec["stages"][6]["command"]
     calls.clear()
     assert recipe.main(argv) == 0  # a rerun finds every stage done
     assert calls == []
