@@ -61,8 +61,13 @@ def nms_boxes(boxes: list[tuple[tuple[int, int, int, int], float]], iou_threshol
     return [boxes[i] for i in nms_keep([b for b, _ in boxes], [c for _, c in boxes], iou_threshold)]
 
 
-# Lowest calibrated network confidence a box needs to be shown to the verifier.
-CANDIDATE_FLOOR = 0.02
+# Lowest calibrated network confidence a box needs to be shown to the verifier at run time.
+# 0.1 (session 7): 24 % less time per frame than 0.02 with v6, selection AP50 mean 0.441
+# against 0.450 (models/MODEL_CARD.md, "Session 7").
+CANDIDATE_FLOOR = 0.1
+# Lowest network confidence of the candidates a verifier is trained and its combination
+# fitted on: below the run-time floor, so the verifier also learns from weak candidates.
+MINING_FLOOR = 0.02
 # Boxes of different scales overlapping this much are one candidate (the more confident).
 DEDUPE_IOU = 0.7
 

@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.detector_onnx import CANDIDATE_FLOOR, model_sha256
+from companion.detector_onnx import MINING_FLOOR, model_sha256
 from companion.verifier import N_SCALARS, PATCH_PX, box_to_window, crop_batch, crop_window
 from models import train_extra_missing
 from models.train import set_metadata
@@ -49,7 +49,7 @@ class VerifierConfig:
     width: int = 24
     seed: int = 0
     jitter: float = 0.15
-    candidate_floor: float = CANDIDATE_FLOOR
+    candidate_floor: float = MINING_FLOOR
     patch_px: int = PATCH_PX
     positive_iou: float = 0.5  # a crop whose box overlaps a drone this much is "a drone" (the eval's rule)
     negative_iou: float = 0.3  # ... this little, "no drone"; in between the class loss ignores it
