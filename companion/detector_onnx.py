@@ -62,9 +62,9 @@ def nms_boxes(boxes: list[tuple[tuple[int, int, int, int], float]], iou_threshol
 
 
 # Lowest calibrated network confidence a box needs to be shown to the verifier at run time.
-# 0.1 (session 7): 24 % less time per frame than 0.02 with v6, selection AP50 mean 0.441
-# against 0.450 (models/MODEL_CARD.md, "Session 7").
-CANDIDATE_FLOOR = 0.1
+# 0.05 (session 7): faster than 0.02 at selection AP50 mean 0.441 against 0.450 with v6; 0.1
+# lost more (0.427). models/MODEL_CARD.md, "Session 7".
+CANDIDATE_FLOOR = 0.05
 # Lowest network confidence of the candidates a verifier is trained and its combination
 # fitted on: below the run-time floor, so the verifier also learns from weak candidates.
 MINING_FLOOR = 0.02
@@ -262,11 +262,14 @@ class OnnxDetector:
         return boxes
 
     def detect_all(self, frame: DepthFrame, floor: float) -> list[Detection]:
-        """Every box at or above `floor` after the verifier and NMS (for threshold sweeps)."""
+        """Every box at or above `floor` after the verifier and NMS (for threshold sweeps).
+
+        With a verifier, only candidates at or above `candidate_floor` are shown to it, whatever
+        `floor` is, so a sweep scores at every threshold what `detect` reports at it."""
         if self.verifier is None:
             boxes = self.candidates(frame, floor)
         else:
-            boxes = self.candidates(frame, min(floor, self.candidate_floor))
+            boxes = self.candidates(frame, self.candidate_floor)
             if boxes:
                 conf, fitted = self.verifier.rescore(frame.depth_m, [b for b, _ in boxes],
                                                      np.array([c for _, c in boxes]), frame.camera)

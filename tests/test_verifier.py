@@ -130,3 +130,18 @@ def test_the_shipped_pair_matches_and_another_network_is_warned_about(caplog):
     with caplog.at_level("WARNING", logger="companion.detector_onnx"):
         det._check_pairing()
     assert "another network" in caplog.text
+
+
+def test_a_sweep_scores_what_detect_reports_at_each_threshold():
+    """detect_all's low floor must not widen the verifier's candidates past the run-time floor,
+    or eval-detector would score a detector the companion does not run."""
+    det = OnnxDetector(DEFAULT_MODEL, intra_op_threads=1)
+    frame = DepthFrame(t_ns=0, depth_m=_scene(), camera=CAM)
+    floors: list[float] = []
+    network_boxes = det.candidates
+    det.candidates = lambda f, floor: floors.append(floor) or network_boxes(f, floor)
+    swept = det.detect_all(frame, 0.01)
+    assert floors == [det.candidate_floor]
+    for t in (det.candidate_floor, 0.3, 0.7):
+        det.confidence = t
+        assert det.detect(frame) == [d for d in swept if d.confidence >= t]
