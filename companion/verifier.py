@@ -12,6 +12,12 @@ Crop encoding (`crop_features`, the one home for it; models.train_verifier uses 
   object's depth, < 1 behind it, > 1 in front of it), 0 where there is no depth or outside
   the image;
 - channel 1: 1 valid depth, 0 no depth, -1 outside the image (a drone cut by the frame edge);
+- channel 2 (relief, session 8): (Z - z_ref) / s clipped to [-1, 1], s being the box's larger
+  side in metres at z_ref; 1 where there is no depth or outside the image. Channel 0 squeezes
+  an object's own depth relief into a few hundredths (a 0.3 m ball at 10 m spans 1 to 0.985);
+  here it spans the channel whatever the range, so a dome, a flat frame and rotors above arms
+  differ where the depth noise allows (near). A verifier exported with 2 channels (sessions
+  4-7) is given channels 0 and 1 only;
 - scalars: log(z_ref / 10 m), the box's fraction of valid pixels, and whether the box touches
   the image edge. Not the box's size in pixels or metres: trained on one airframe, a size
   input would teach the quad's size.
@@ -40,6 +46,7 @@ PATCH_PX = 24  # default patch side; a verifier's own is read from its ONNX inpu
 CONTEXT = 2.0  # window side / the box's larger side
 MIN_WINDOW_PX = 12
 N_SCALARS = 3
+PATCH_CHANNELS = 3  # what crop_features computes; a verifier's own count is read from its ONNX input
 DEFAULT_VERIFIER = Path(__file__).resolve().parent.parent / "models" / "verifier.onnx"
 
 
@@ -71,13 +78,14 @@ def box_from_window(frac: np.ndarray, window: tuple[int, int, int], width: int, 
 
 def crop_features(depth_m: np.ndarray, bbox: tuple[int, int, int, int], camera: CameraModel,
                   patch_px: int = PATCH_PX) -> tuple[np.ndarray, np.ndarray]:
-    """(2 x patch_px x patch_px float32 patch, N_SCALARS float32 scalars) for one box."""
+    """(PATCH_CHANNELS x patch_px x patch_px float32 patch, N_SCALARS float32 scalars) for one box."""
     height, width = depth_m.shape
     wx0, wy0, n = crop_window(bbox)
     x0, y0, x1, y1 = bbox
     z_ref, valid_frac = box_reference_depth(depth_m, bbox, camera)
     inv = np.zeros((n, n), np.float32)
     state = np.full((n, n), -1.0, np.float32)
+    relief = np.ones((n, n), np.float32)
     sx0, sy0, sx1, sy1 = max(0, wx0), max(0, wy0), min(width, wx0 + n), min(height, wy0 + n)
     if sx1 > sx0 and sy1 > sy0:
         win = depth_m[sy0:sy1, sx0:sx1]
@@ -87,8 +95,12 @@ def crop_features(depth_m: np.ndarray, bbox: tuple[int, int, int, int], camera: 
         np.divide(ref, win, out=dst, where=ok)  # elsewhere stays 0
         np.clip(dst, 0.0, 3.0, out=dst)
         state[sy0 - wy0:sy1 - wy0, sx0 - wx0:sx1 - wx0] = ok
+        side_m = max(1, x1 - x0, y1 - y0) * float(ref) / camera.fx
+        rel = relief[sy0 - wy0:sy1 - wy0, sx0 - wx0:sx1 - wx0]
+        np.divide(win - ref, np.float32(side_m), out=rel, where=ok)  # elsewhere stays 1
+        np.clip(rel, -1.0, 1.0, out=rel)
     patch = np.stack([cv2.resize(c, (patch_px, patch_px), interpolation=cv2.INTER_AREA)
-                      for c in (inv, state)])
+                      for c in (inv, state, relief)])
     edge = float(x0 <= 0 or y0 <= 0 or x1 >= width or y1 >= height)
     log_z = float(np.log((z_ref if z_ref is not None else 10.0) / 10.0))
     return patch.astype(np.float32), np.array([log_z, valid_frac, edge], np.float32)
@@ -96,10 +108,11 @@ def crop_features(depth_m: np.ndarray, bbox: tuple[int, int, int, int], camera: 
 
 def crop_batch(depth_m: np.ndarray, boxes: Sequence[tuple[int, int, int, int]], camera: CameraModel,
                patch_px: int = PATCH_PX) -> tuple[np.ndarray, np.ndarray]:
-    """`crop_features` of every box, stacked: (n x 2 x P x P, n x N_SCALARS)."""
+    """`crop_features` of every box, stacked: (n x PATCH_CHANNELS x P x P, n x N_SCALARS)."""
     feats = [crop_features(depth_m, b, camera, patch_px) for b in boxes]
     if not feats:
-        return (np.zeros((0, 2, patch_px, patch_px), np.float32), np.zeros((0, N_SCALARS), np.float32))
+        return (np.zeros((0, PATCH_CHANNELS, patch_px, patch_px), np.float32),
+                np.zeros((0, N_SCALARS), np.float32))
     return np.stack([f[0] for f in feats]), np.stack([f[1] for f in feats])
 
 
@@ -111,7 +124,8 @@ def combine(det_conf: np.ndarray, ver_logit: np.ndarray, w_det: float, w_ver: fl
 
 class Verifier:
     """onnxruntime session around a verifier exported by models.train_verifier: inputs
-    ``patch`` (n x 2 x P x P) and ``scalars`` (n x N_SCALARS), outputs ``logit`` (n) and ``box``
+    ``patch`` (n x C x P x P: the first C of `crop_features`' channels, C = 2 or 3) and ``scalars``
+    (n x N_SCALARS), outputs ``logit`` (n) and ``box``
     (n x 4, the object's box as fractions of the crop window, see `box_to_window`)."""
 
     def __init__(self, path: str | Path = DEFAULT_VERIFIER, *, threads: int = 1,
@@ -126,9 +140,12 @@ class Verifier:
             raise ModelError(f"{self.path}: a verifier takes 'patch', 'scalars' and gives 'logit', 'box'; "
                              f"this one takes {sorted(inputs)} and gives {outs}")
         shape = inputs["patch"]
-        if len(shape) != 4 or not isinstance(shape[2], int) or shape[2] != shape[3] or shape[1] != 2:
-            raise ModelError(f"{self.path}: 'patch' must be n x 2 x P x P, got {shape}")
+        if (len(shape) != 4 or not isinstance(shape[2], int) or shape[2] != shape[3]
+                or shape[1] not in range(2, PATCH_CHANNELS + 1)):
+            raise ModelError(f"{self.path}: 'patch' must be n x C x P x P with C 2..{PATCH_CHANNELS}, "
+                             f"got {shape}")
         self.patch_px = int(shape[2])
+        self.channels = int(shape[1])
         meta = self._sess.get_modelmeta().custom_metadata_map
         try:
             c = json.loads(meta["combine"])
@@ -147,6 +164,7 @@ class Verifier:
         patch, scalars = crop_batch(depth_m, boxes, camera, self.patch_px)
         if len(patch) == 0:
             return np.zeros(0), []
+        patch = np.ascontiguousarray(patch[:, :self.channels])
         logit, frac = self._sess.run(None, {"patch": patch, "scalars": scalars})
         h, w = depth_m.shape
         out = []

@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from companion.detector_onnx import MINING_FLOOR, model_sha256
-from companion.verifier import N_SCALARS, PATCH_PX, box_to_window, crop_batch, crop_window
+from companion.verifier import N_SCALARS, PATCH_CHANNELS, PATCH_PX, box_to_window, crop_batch, crop_window
 from models import train_extra_missing
 from models.train import set_metadata
 
@@ -51,6 +51,7 @@ class VerifierConfig:
     jitter: float = 0.15
     candidate_floor: float = MINING_FLOOR
     patch_px: int = PATCH_PX
+    channels: int = PATCH_CHANNELS  # the first this many of crop_features' channels (2: sessions 4-7)
     positive_iou: float = 0.5  # a crop whose box overlaps a drone this much is "a drone" (the eval's rule)
     negative_iou: float = 0.3  # ... this little, "no drone"; in between the class loss ignores it
     box_iou: float = 0.3  # crops overlapping a drone this much learn to re-box it
@@ -121,7 +122,7 @@ def mine(frame_dirs: list[Path], detector, cfg: VerifierConfig, limit: int | Non
             "iou": np.asarray(best_iou, np.float32), "box": np.asarray(targets, np.float32)}
 
 
-def build_net(width: int):
+def build_net(width: int, channels: int = PATCH_CHANNELS):
     """A small CNN on the 2-channel crop, with the scalars joined before the last layers; it gives
     a logit and the object's box as fractions of the window."""
     import torch
@@ -133,7 +134,7 @@ def build_net(width: int):
         def __init__(self):
             super().__init__()
             w = width
-            self.body = nn.Sequential(conv_bn(2, w), nn.MaxPool2d(2),             # P/2
+            self.body = nn.Sequential(conv_bn(channels, w), nn.MaxPool2d(2),             # P/2
                                       conv_bn(w, 2 * w), nn.MaxPool2d(2),         # P/4
                                       conv_bn(2 * w, 4 * w), nn.MaxPool2d(2),     # P/8
                                       conv_bn(4 * w, 4 * w))
@@ -155,7 +156,7 @@ def train_net(data: dict[str, np.ndarray], cfg: VerifierConfig):
 
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed + 1)
-    net = build_net(cfg.width)
+    net = build_net(cfg.width, cfg.channels)
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     n = len(data["iou"])
     steps = cfg.epochs * max(1, n // cfg.batch)
@@ -167,7 +168,7 @@ def train_net(data: dict[str, np.ndarray], cfg: VerifierConfig):
         for g in opt.param_groups:
             g["lr"] = cfg.lr * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * step / steps)))
         idx = rng.integers(0, n, cfg.batch)
-        patch = data["patch"][idx].astype(np.float32)
+        patch = data["patch"][idx, :cfg.channels].astype(np.float32)
         box = data["box"][idx].copy()
         flip = rng.random(cfg.batch) < 0.5
         patch[flip] = patch[flip][..., ::-1]
@@ -192,12 +193,14 @@ def train_net(data: dict[str, np.ndarray], cfg: VerifierConfig):
     return net.eval()
 
 
-def export(net, path: Path, metadata: dict, patch_px: int) -> None:
-    """ONNX with inputs patch (n x 2 x P x P), scalars (n x N_SCALARS), outputs logit (n), box (n x 4)."""
+def export(net, path: Path, metadata: dict, patch_px: int, channels: int = PATCH_CHANNELS) -> None:
+    """ONNX with inputs patch (n x channels x P x P), scalars (n x N_SCALARS), outputs logit (n),
+    box (n x 4)."""
     import torch
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    torch.onnx.export(net, (torch.zeros(1, 2, patch_px, patch_px), torch.zeros(1, N_SCALARS)), str(path),
+    example = (torch.zeros(1, channels, patch_px, patch_px), torch.zeros(1, N_SCALARS))
+    torch.onnx.export(net, example, str(path),
                       input_names=["patch", "scalars"], output_names=["logit", "box"], opset_version=17,
                       dynamo=False, dynamic_axes={"patch": {0: "n"}, "scalars": {0: "n"}, "logit": {0: "n"},
                                                   "box": {0: "n"}})
@@ -258,7 +261,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="npz of mined crops: reused if present, else written")
     p.add_argument("--threads", type=int, default=1, help="torch and onnxruntime threads")
     p.add_argument("--refit", action="store_true", help="only refit the combination of the verifier at --out")
-    for f in ("passes", "epochs", "batch", "width", "seed", "patch_px"):
+    for f in ("passes", "epochs", "batch", "width", "seed", "patch_px", "channels"):
         p.add_argument(f"--{f}", type=int, default=getattr(VerifierConfig, f))
     p.add_argument("--lr", type=float, default=VerifierConfig.lr)
     p.add_argument("--ignore-invisible", action=argparse.BooleanOptionalAction,
@@ -278,7 +281,7 @@ def main(argv: list[str] | None = None) -> int:
     from companion.detector_onnx import DEFAULT_MODEL, OnnxDetector
 
     cfg = VerifierConfig(passes=args.passes, epochs=args.epochs, batch=args.batch, width=args.width,
-                         seed=args.seed, lr=args.lr, patch_px=args.patch_px,
+                         seed=args.seed, lr=args.lr, patch_px=args.patch_px, channels=args.channels,
                          ignore_invisible=args.ignore_invisible)
     det = OnnxDetector(args.detector or DEFAULT_MODEL, intra_op_threads=args.threads, verifier=None)
     if not args.refit:
@@ -290,7 +293,7 @@ def main(argv: list[str] | None = None) -> int:
                 "crops": int(len(data["iou"])),
                 "positives": int((data["iou"] >= cfg.positive_iou).sum()),
                 "combine": {"w_det": 1.0, "w_ver": 1.0, "b": 0.0}}
-        export(net, args.out, meta, cfg.patch_px)
+        export(net, args.out, meta, cfg.patch_px, cfg.channels)
     comb = fit_combine(det, args.out, args.val, cfg.candidate_floor)
     log.info("combination fitted on %s: %s", args.val, comb)
     set_metadata(args.out, {"combine": comb})
@@ -303,6 +306,9 @@ def _crops(args, det, cfg: VerifierConfig) -> dict[str, np.ndarray]:
     if args.cache is not None and args.cache.is_file():
         data = dict(np.load(args.cache))
         log.info("reusing %s (%d crops)", args.cache, len(data["iou"]))
+        if data["patch"].shape[1] < cfg.channels:
+            raise ValueError(f"{args.cache}: its crops have {data['patch'].shape[1]} channels, "
+                             f"--channels {cfg.channels} needs more; mine again (another --cache)")
         return data
     data = mine(args.data, det, cfg, args.limit)
     if args.cache is not None:

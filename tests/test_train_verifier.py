@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 
 from companion.detector import iou
 from companion.detector_onnx import OnnxDetector
-from companion.verifier import PATCH_PX, box_from_window, box_to_window, crop_window
+from companion.verifier import PATCH_CHANNELS, PATCH_PX, box_from_window, box_to_window, crop_window
 from models import train_verifier as tv
 
 
@@ -32,7 +32,8 @@ def test_mining_labels_every_crop_and_targets_the_drone(tmp_path):
     cfg = tv.VerifierConfig(passes=1)
     data = tv.mine([tmp_path / "fs"], det, cfg)
     n = len(data["iou"])
-    assert n > 0 and data["patch"].shape == (n, 2, PATCH_PX, PATCH_PX) and data["box"].shape == (n, 4)
+    assert n > 0 and data["patch"].shape == (n, PATCH_CHANNELS, PATCH_PX, PATCH_PX)
+    assert data["box"].shape == (n, 4)
     assert np.all((data["iou"] >= 0) & (data["iou"] <= 1)) and np.all(np.isfinite(data["scalars"]))
     # the jittered boxes alone make positives in frames with drones; a positive's target is a
     # box inside (or near) its window

@@ -13,6 +13,7 @@ from companion.types import DepthFrame, camera_preset
 from companion.verifier import (
     DEFAULT_VERIFIER,
     N_SCALARS,
+    PATCH_CHANNELS,
     PATCH_PX,
     Verifier,
     box_from_window,
@@ -34,13 +35,44 @@ def _scene(z_obj=8.0, z_bg=20.0, box=(300, 180, 320, 190)):
 
 def test_object_at_its_own_depth_reads_one_and_background_reads_its_ratio():
     patch, scalars = crop_features(_scene(), (300, 180, 320, 190), CAM)
-    assert patch.shape == (2, PATCH_PX, PATCH_PX) and scalars.shape == (N_SCALARS,)
+    assert patch.shape == (PATCH_CHANNELS, PATCH_PX, PATCH_PX) and scalars.shape == (N_SCALARS,)
     c = PATCH_PX // 2
     assert patch[0, c, c] == pytest.approx(1.0, abs=1e-3)          # the object
     assert patch[0, 1, 1] == pytest.approx(8.0 / 20.0, abs=1e-3)   # the background behind it
     assert np.all(patch[1] == 1.0)                                  # all valid, all inside
     assert scalars[0] == pytest.approx(np.log(0.8), abs=1e-3)
     assert scalars[1] == pytest.approx(1.0) and scalars[2] == 0.0
+    assert patch[2, c, c] == pytest.approx(0.0, abs=1e-3)          # relief: at the object's depth
+    assert patch[2, 1, 1] == pytest.approx(1.0)                     # 12 m behind a 0.57 m box: clipped
+
+
+def _dome(z_m: float, box: tuple[int, int, int, int], z_bg: float = 40.0) -> np.ndarray:
+    """A sphere filling `box` (its depth rising to the limb) in front of a far wall."""
+    d = np.full((CAM.height, CAM.width), z_bg, np.float32)
+    x0, y0, x1, y1 = box
+    r_px = (x1 - x0) / 2
+    r_m = r_px * z_m / CAM.fx
+    yy, xx = np.mgrid[y0:y1, x0:x1]
+    rho = np.hypot(xx + 0.5 - (x0 + x1) / 2, yy + 0.5 - (y0 + y1) / 2) / r_px
+    inside = rho < 1
+    d[y0:y1, x0:x1] = np.where(inside, z_m + r_m * (1 - np.sqrt(np.clip(1 - rho**2, 0, 1))), z_bg)
+    return d
+
+
+def test_relief_tells_a_dome_from_a_flat_disc_at_any_range():
+    """Channel 0 barely moves across a sphere's face; the relief channel spans it, and reads the
+    same for the same sphere twice as far and half as big."""
+    near_box, far_box = (276, 148, 356, 228), (296, 168, 336, 208)
+    near, _ = crop_features(_dome(5.0, near_box), near_box, CAM)
+    far, _ = crop_features(_dome(10.0, far_box), far_box, CAM)
+    flat = _dome(5.0, near_box)
+    flat[(flat < 39.0)] = 5.0
+    disc, _ = crop_features(flat, near_box, CAM)
+    c, ring = PATCH_PX // 2, PATCH_PX // 2 + PATCH_PX // 4 - 2   # centre and inside the limb
+    assert near[0, c, c] - near[0, c, ring] < 0.15                  # inverse depth: a few hundredths
+    assert near[2, c, ring] - near[2, c, c] > 0.15                  # relief: the limb lies behind
+    assert abs(disc[2, c, ring] - disc[2, c, c]) < 0.02             # a flat disc has none
+    assert np.abs(near[2] - far[2]).mean() < 0.05                   # scale-normalised
 
 
 def test_crop_is_scale_normalised():
@@ -55,6 +87,7 @@ def test_outside_the_image_and_missing_depth_are_marked():
     d[100:105, 0:10] = 0.0  # half the object without depth
     patch, scalars = crop_features(d, (0, 100, 10, 110), CAM)
     assert patch[1, PATCH_PX // 2, 0] == -1.0      # left of the image
+    assert patch[2, PATCH_PX // 2, 0] == 1.0       # no relief there: "far behind"
     assert scalars[2] == 1.0                       # touches the edge
     assert scalars[1] == pytest.approx(0.5)
 
@@ -66,8 +99,9 @@ def test_any_box_gives_finite_features(x0, y0, w, h, fill):
     d = _scene()
     d[::7, ::5] = fill
     patch, scalars = crop_features(d, (x0, y0, x0 + w, y0 + h), CAM)
-    assert patch.shape == (2, PATCH_PX, PATCH_PX)
+    assert patch.shape == (PATCH_CHANNELS, PATCH_PX, PATCH_PX)
     assert np.all(np.isfinite(patch)) and np.all(np.isfinite(scalars))
+    assert np.all(np.abs(patch[2]) <= 1.0 + 1e-5)  # resampling may round past the clip
 
 
 def test_combination_rises_with_both_scores():
