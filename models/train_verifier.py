@@ -123,8 +123,8 @@ def mine(frame_dirs: list[Path], detector, cfg: VerifierConfig, limit: int | Non
 
 
 def build_net(width: int, channels: int = PATCH_CHANNELS):
-    """A small CNN on the 2-channel crop, with the scalars joined before the last layers; it gives
-    a logit and the object's box as fractions of the window."""
+    """A small CNN on the crop's first `channels` channels, with the scalars joined before the last
+    layers; it gives a logit and the object's box as fractions of the window."""
     import torch
     from torch import nn
 
