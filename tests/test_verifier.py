@@ -179,3 +179,24 @@ def test_a_sweep_scores_what_detect_reports_at_each_threshold():
     for t in (det.candidate_floor, 0.3, 0.7):
         det.confidence = t
         assert det.detect(frame) == [d for d in swept if d.confidence >= t]
+
+
+def test_a_two_channel_verifier_is_given_the_first_two_channels():
+    """Verifiers of sessions 4-7 take channels 0-1 of crop_features; the slice reaches them."""
+    ver = Verifier(DEFAULT_VERIFIER)
+    seen = []
+
+    class TwoChannelSession:
+        def run(self, _outputs, feeds):
+            seen.append(feeds["patch"])
+            n = len(feeds["patch"])
+            return np.zeros((n, 1), np.float32), np.tile(np.float32([0.25, 0.25, 0.75, 0.75]), (n, 1))
+
+    ver._sess, ver.channels = TwoChannelSession(), 2
+    box = (300, 180, 320, 190)
+    logit, out = ver.run(_scene(), [box], CAM)
+    full, _ = crop_features(_scene(), box, CAM)
+    assert seen[0].shape == (1, 2, PATCH_PX, PATCH_PX) and seen[0].flags["C_CONTIGUOUS"]
+    np.testing.assert_array_equal(seen[0][0], full[:2])
+    frac = np.float32([0.25, 0.25, 0.75, 0.75])
+    assert out == [box_from_window(frac, crop_window(box), CAM.width, CAM.height)] and logit.tolist() == [0.0]
