@@ -134,7 +134,7 @@ def build_net(width: int, channels: int = PATCH_CHANNELS):
         def __init__(self):
             super().__init__()
             w = width
-            self.body = nn.Sequential(conv_bn(channels, w), nn.MaxPool2d(2),             # P/2
+            self.body = nn.Sequential(conv_bn(channels, w), nn.MaxPool2d(2),      # P/2
                                       conv_bn(w, 2 * w), nn.MaxPool2d(2),         # P/4
                                       conv_bn(2 * w, 4 * w), nn.MaxPool2d(2),     # P/8
                                       conv_bn(4 * w, 4 * w))
@@ -272,7 +272,10 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
-    args = _parser().parse_args(argv)
+    parser = _parser()
+    args = parser.parse_args(argv)
+    if not 2 <= args.channels <= PATCH_CHANNELS:
+        parser.error(f"--channels must be 2..{PATCH_CHANNELS} (crop_features' channels), got {args.channels}")
     if train_extra_missing("train-verifier"):
         return 2
     import torch

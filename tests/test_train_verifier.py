@@ -4,6 +4,7 @@ the verifier needs torch and is not run in CI.)"""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -48,3 +49,10 @@ def test_a_window_target_maps_back_to_the_drone_box():
     cand = (104, 52, 128, 60)
     win = crop_window(cand)
     assert box_from_window(box_to_window(drone, win), win, 672, 376) == drone
+
+
+def test_a_channel_count_the_crops_lack_is_refused(capsys):
+    for bad in ("1", str(PATCH_CHANNELS + 1)):
+        with pytest.raises(SystemExit):
+            tv.main(["--channels", bad])
+        assert "--channels must be" in capsys.readouterr().err
