@@ -10,7 +10,12 @@ FRAMESET.md folder it records:
 - `own_box`: the drone's labelled box itself, through the verifier and the combination (with
   the confidence of the best candidate at IoU >= 0.3, else the candidate floor), scores >=
   `--threshold`: the ranking's ceiling if the candidates were perfect;
-- `own_box_reboxed_iou50`: the verifier's box for the labelled box keeps IoU >= 0.5.
+- `own_box_reboxed_iou50`: the verifier's box for the labelled box keeps IoU >= 0.5;
+- `own_box_verifier_alone`: the verifier's own probability for the labelled box (its logit
+  through a sigmoid, without the combination) is >= `--threshold`;
+- `network_at_threshold`: the best candidate at IoU >= 0.3 has a calibrated network
+  confidence >= `--threshold`. The combination needs both stages to agree, so these two say
+  which one holds a drone back.
 
 Fractions per range bin and per airframe. Prints one JSON object as the last line.
 Usage: python bench/detector_losses.py --frames DIR [--threshold 0.7] [--verifier PATH]
@@ -34,7 +39,7 @@ from companion.verifier import combine
 from companion.visibility import frame_visibility
 
 KEYS = ("candidate_iou50", "candidate_iou30", "final", "final_given_candidate", "own_box",
-        "own_box_reboxed_iou50")
+        "own_box_reboxed_iou50", "own_box_verifier_alone", "network_at_threshold")
 
 
 def drone_outcomes(det: OnnxDetector, frame: DepthFrame, boxes: list[tuple[int, int, int, int]],
@@ -52,7 +57,9 @@ def drone_outcomes(det: OnnxDetector, frame: DepthFrame, boxes: list[tuple[int, 
         found = any(iou(d.bbox, g) >= 0.5 for d in finals)
         out.append({"candidate_iou50": best >= 0.5, "candidate_iou30": best >= 0.3, "final": found,
                     "final_given_candidate": found if best >= 0.5 else None,
-                    "own_box": own >= threshold, "own_box_reboxed_iou50": iou(rb, g) >= 0.5})
+                    "own_box": own >= threshold, "own_box_reboxed_iou50": iou(rb, g) >= 0.5,
+                    "own_box_verifier_alone": 1.0 / (1.0 + np.exp(-lv)) >= threshold,
+                    "network_at_threshold": conf30 >= threshold})
     return out
 
 

@@ -24,7 +24,8 @@ def test_fractions_are_consistent(tmp_path, capsys):
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     g = out["fractions"]["all"]
     assert out["depth_visible_drones"] == g["n"] > 0
-    for k in ("candidate_iou50", "candidate_iou30", "final", "own_box", "own_box_reboxed_iou50"):
+    for k in ("candidate_iou50", "candidate_iou30", "final", "own_box", "own_box_reboxed_iou50",
+              "own_box_verifier_alone", "network_at_threshold"):
         assert 0.0 <= g[k] <= 1.0
     assert g["candidate_iou30"] >= g["candidate_iou50"]
 
