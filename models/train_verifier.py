@@ -264,6 +264,8 @@ def _parser() -> argparse.ArgumentParser:
     for f in ("passes", "epochs", "batch", "width", "seed", "patch_px", "channels"):
         p.add_argument(f"--{f}", type=int, default=getattr(VerifierConfig, f))
     p.add_argument("--lr", type=float, default=VerifierConfig.lr)
+    p.add_argument("--box-weight", type=float, default=VerifierConfig.box_weight,
+                   help="weight of the box L1 loss against the class loss")
     p.add_argument("--ignore-invisible", action=argparse.BooleanOptionalAction,
                    default=VerifierConfig.ignore_invisible,
                    help="mine drones that left no trace in the depth map as ignore boxes")
@@ -285,6 +287,7 @@ def main(argv: list[str] | None = None) -> int:
 
     cfg = VerifierConfig(passes=args.passes, epochs=args.epochs, batch=args.batch, width=args.width,
                          seed=args.seed, lr=args.lr, patch_px=args.patch_px, channels=args.channels,
+                         box_weight=args.box_weight,
                          ignore_invisible=args.ignore_invisible)
     det = OnnxDetector(args.detector or DEFAULT_MODEL, intra_op_threads=args.threads, verifier=None)
     if not args.refit:
