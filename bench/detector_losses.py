@@ -31,9 +31,9 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.detector import iou
+from companion.detector import iou, logit
 from companion.detector_onnx import OnnxDetector
-from companion.frameset import iter_frames, range_bin, read_camera
+from companion.frameset import RANGE_BINS_M, iter_frames, range_bin, read_camera
 from companion.types import DepthFrame
 from companion.verifier import combine
 from companion.visibility import frame_visibility
@@ -58,7 +58,7 @@ def drone_outcomes(det: OnnxDetector, frame: DepthFrame, boxes: list[tuple[int, 
         out.append({"candidate_iou50": best >= 0.5, "candidate_iou30": best >= 0.3, "final": found,
                     "final_given_candidate": found if best >= 0.5 else None,
                     "own_box": own >= threshold, "own_box_reboxed_iou50": iou(rb, g) >= 0.5,
-                    "own_box_verifier_alone": 1.0 / (1.0 + np.exp(-lv)) >= threshold,
+                    "own_box_verifier_alone": lv >= logit(threshold),
                     "network_at_threshold": conf30 >= threshold})
     return out
 
@@ -66,7 +66,7 @@ def drone_outcomes(det: OnnxDetector, frame: DepthFrame, boxes: list[tuple[int, 
 def summarize(rows: list[tuple[str, float, dict]]) -> dict:
     """{group: {n, key: fraction}} over all drones, each range bin and each airframe."""
     groups: dict[str, list[dict]] = defaultdict(list)
-    labels = ("0-5 m", "5-10 m", "10-15 m", "15-20 m")
+    labels = tuple(f"{lo:g}-{hi:g} m" for lo, hi in RANGE_BINS_M)
     for model, z, r in rows:
         groups["all"].append(r)
         b = range_bin(z)
