@@ -72,12 +72,11 @@ def network_args(data: Path, out: Path, ckpt: Path, steps: int, threads: int) ->
 
 
 def verifier_args(data: Path, detector: Path, out: Path, cache: Path, threads: int) -> list[str]:
-    """`companion train-verifier` arguments of the shipped verifier (box-loss weight 2 since
-    session 9: more of the gradient for the class loss, see models/MODEL_CARD.md)."""
+    """`companion train-verifier` arguments of the shipped verifier."""
     return ["--detector", str(detector), "--out", str(out), "--cache", str(cache),
             "--data", str(data / "train"), *(str(data / n) for n in SGBM_TRAIN),
             "--val", str(data / "val"), str(data / "val-sgbm"),
-            "--passes", "3", "--box-weight", "2", "--threads", str(threads)]
+            "--passes", "3", "--threads", str(threads)]
 
 
 def _frameset_done(dir_: Path, frames: int) -> bool:
