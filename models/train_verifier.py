@@ -11,6 +11,8 @@
 2. Training: `VerifierNet` on the crops of companion.verifier.crop_features. Class target:
    IoU >= 0.5 (the FRAMESET.md rule) 1, < 0.3 0, in between not scored; box target (L1, in
    window fractions) for every crop with IoU >= 0.3. AdamW with cosine decay, horizontal flips.
+   With `--members K`, K such nets (seeds seed .. seed+K-1, the same crops) are exported as
+   one ONNX that averages their logits and boxes: one training run's own spread is large.
 3. Combination: on validation frame-sets (never trained on), a logistic map of the network's
    calibrated logit and the verifier's logit to "is a true positive" after NMS, stored in the
    ONNX metadata (`combine`).
@@ -56,6 +58,7 @@ class VerifierConfig:
     negative_iou: float = 0.3  # ... this little, "no drone"; in between the class loss ignores it
     box_iou: float = 0.3  # crops overlapping a drone this much learn to re-box it
     box_weight: float = 5.0
+    members: int = 1  # nets averaged in the exported ONNX, trained with seeds seed .. seed+members-1
     ignore_invisible: bool = True  # drones that left no trace in depth are ignore boxes (models.train)
 
 
@@ -148,6 +151,32 @@ def build_net(width: int, channels: int = PATCH_CHANNELS):
             return g[:, 0], g[:, 1:]
 
     return VerifierNet()
+
+
+def average_nets(nets: list):
+    """One module whose logit and box are the mean of `nets`' (each a `build_net` net)."""
+    import torch
+    from torch import nn
+
+    class AveragedVerifier(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.members = nn.ModuleList(nets)
+
+        def forward(self, patch: torch.Tensor, scalars: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            outs = [m(patch, scalars) for m in self.members]
+            return torch.stack([o[0] for o in outs]).mean(0), torch.stack([o[1] for o in outs]).mean(0)
+
+    return AveragedVerifier().eval()
+
+
+def train_members(data: dict[str, np.ndarray], cfg: VerifierConfig):
+    """`cfg.members` nets trained by `train_net` with seeds cfg.seed, cfg.seed + 1, ...; the
+    net itself when there is one (so a one-member export is the pre-ensemble graph)."""
+    from dataclasses import replace
+
+    nets = [train_net(data, replace(cfg, seed=cfg.seed + i)) for i in range(cfg.members)]
+    return nets[0] if len(nets) == 1 else average_nets(nets)
 
 
 def train_net(data: dict[str, np.ndarray], cfg: VerifierConfig):
@@ -261,7 +290,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="npz of mined crops: reused if present, else written")
     p.add_argument("--threads", type=int, default=1, help="torch and onnxruntime threads")
     p.add_argument("--refit", action="store_true", help="only refit the combination of the verifier at --out")
-    for f in ("passes", "epochs", "batch", "width", "seed", "patch_px", "channels"):
+    for f in ("passes", "epochs", "batch", "width", "seed", "patch_px", "channels", "members"):
         p.add_argument(f"--{f}", type=int, default=getattr(VerifierConfig, f))
     p.add_argument("--lr", type=float, default=VerifierConfig.lr)
     p.add_argument("--box-weight", type=float, default=VerifierConfig.box_weight,
@@ -276,6 +305,8 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     parser = _parser()
     args = parser.parse_args(argv)
+    if args.members < 1:
+        parser.error(f"--members must be at least 1, got {args.members}")
     if not 2 <= args.channels <= PATCH_CHANNELS:
         parser.error(f"--channels must be 2..{PATCH_CHANNELS} (crop_features' channels), got {args.channels}")
     if train_extra_missing("train-verifier"):
@@ -287,12 +318,12 @@ def main(argv: list[str] | None = None) -> int:
 
     cfg = VerifierConfig(passes=args.passes, epochs=args.epochs, batch=args.batch, width=args.width,
                          seed=args.seed, lr=args.lr, patch_px=args.patch_px, channels=args.channels,
-                         box_weight=args.box_weight,
+                         box_weight=args.box_weight, members=args.members,
                          ignore_invisible=args.ignore_invisible)
     det = OnnxDetector(args.detector or DEFAULT_MODEL, intra_op_threads=args.threads, verifier=None)
     if not args.refit:
         data = _crops(args, det, cfg)
-        net = train_net(data, cfg)
+        net = train_members(data, cfg)
         meta = {"train_config": asdict(cfg), "trained_on": [str(d) for d in args.data],
                 "detector": det.model_path.name,
                 "detector_sha256": model_sha256(det.model_path),

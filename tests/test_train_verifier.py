@@ -56,3 +56,34 @@ def test_a_channel_count_the_crops_lack_is_refused(capsys):
         with pytest.raises(SystemExit):
             tv.main(["--channels", bad])
         assert "--channels must be" in capsys.readouterr().err
+
+
+def test_a_member_count_below_one_is_refused(capsys):
+    with pytest.raises(SystemExit):
+        tv.main(["--members", "0"])
+    assert "--members must be" in capsys.readouterr().err
+
+
+def test_an_averaged_verifier_exports_the_mean_of_its_members(tmp_path):
+    """Needs torch (the `train` extra): skipped in CI."""
+    torch = pytest.importorskip("torch")
+    from companion.verifier import N_SCALARS, Verifier
+
+    rng = np.random.default_rng(0)
+    n = 64
+    data = {"patch": rng.normal(size=(n, PATCH_CHANNELS, PATCH_PX, PATCH_PX)).astype(np.float16),
+            "scalars": rng.normal(size=(n, N_SCALARS)).astype(np.float32),
+            "iou": rng.uniform(0, 1, n).astype(np.float32),
+            "box": rng.uniform(0, 1, (n, 4)).astype(np.float32)}
+    cfg = tv.VerifierConfig(epochs=2, batch=16, width=4, members=2)
+    avg = tv.train_members(data, cfg)
+    one = tv.train_members(data, tv.VerifierConfig(epochs=2, batch=16, width=4, seed=1))
+    assert len(avg.members) == 2 and not hasattr(one, "members")  # one member: the plain net
+    path = tmp_path / "v.onnx"
+    tv.export(avg, path, {"combine": {"w_det": 1.0, "w_ver": 1.0, "b": 0.0}}, PATCH_PX)
+    x, s = torch.from_numpy(data["patch"][:5].astype(np.float32)), torch.from_numpy(data["scalars"][:5])
+    with torch.no_grad():
+        want = torch.stack([m(x, s)[0] for m in avg.members]).mean(0).numpy()
+        assert np.allclose(one(x, s)[0].numpy(), avg.members[1](x, s)[0].numpy(), atol=1e-6)  # seed + 1
+    got = Verifier(path)._sess.run(["logit"], {"patch": x.numpy(), "scalars": s.numpy()})[0]
+    assert np.allclose(got, want, atol=1e-5)
