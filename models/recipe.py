@@ -72,12 +72,11 @@ def network_args(data: Path, out: Path, ckpt: Path, steps: int, threads: int) ->
 
 
 def verifier_args(data: Path, detector: Path, out: Path, cache: Path, threads: int) -> list[str]:
-    """`companion train-verifier` arguments of the shipped verifier (since session 9 three nets,
-    seeds 0-2 on the same crops, averaged in one ONNX; see models/MODEL_CARD.md)."""
+    """`companion train-verifier` arguments of the shipped verifier."""
     return ["--detector", str(detector), "--out", str(out), "--cache", str(cache),
             "--data", str(data / "train"), *(str(data / n) for n in SGBM_TRAIN),
             "--val", str(data / "val"), str(data / "val-sgbm"),
-            "--passes", "3", "--members", "3", "--threads", str(threads)]
+            "--passes", "3", "--threads", str(threads)]
 
 
 def _frameset_done(dir_: Path, frames: int) -> bool:
