@@ -6,7 +6,7 @@ Reads two predictions files (FRAMESET.md "Predictions file", as `companion eval-
 and B: a paired test). With several frame-sets, each is resampled on its own and the figure is
 the mean over the sets, as the model card's selection rules use it.
 
-Reports, for AP at IoU 0.5 and recall at `--threshold`: A's and B's value on the frames as they
+Reports, for AP at IoU 0.5 and recall and precision at `--threshold`: A's and B's value on the frames as they
 are, B - A, its 95 % interval over the resamples, and the share of resamples in which B - A is
 not above 0. Assumes the frames of a set are independent draws (the generator draws each frame
 from its own seed) and that both files hold every box above the same floor.
@@ -46,16 +46,25 @@ def score_file(frames_dir: Path, predictions: Path) -> list[FrameResult]:
     return out
 
 
-def _recall(results: list[FrameResult], threshold: float) -> float:
+def _recall_precision(results: list[FrameResult], threshold: float) -> tuple[float, float]:
+    """Recall and precision of the boxes at or above `threshold` (ignored boxes left out; no
+    box at all counts as precision 1)."""
     n_gt = sum(len(r.gt_z_m) for r in results)
-    found = sum(1 for r in results for c, j in zip(r.pred_conf, r.pred_match, strict=True)
-                if j is not None and c >= threshold)
-    return found / n_gt if n_gt else 0.0
+    tp = fp = 0
+    for r in results:
+        for c, j, ign in zip(r.pred_conf, r.pred_match, r.pred_ignored, strict=True):
+            if c >= threshold and not ign:
+                tp += j is not None
+                fp += j is None
+    return (tp / n_gt if n_gt else 0.0), (tp / (tp + fp) if tp + fp else 1.0)
+
+
+METRICS = ("ap50", "recall", "precision")
 
 
 def metrics(results: list[FrameResult], threshold: float) -> np.ndarray:
-    """(AP50, recall at `threshold`) of a list of scored frames."""
-    return np.array([average_precision(results)[0], _recall(results, threshold)])
+    """(AP50, recall, precision at `threshold`) of a list of scored frames."""
+    return np.array([average_precision(results)[0], *_recall_precision(results, threshold)])
 
 
 def paired_bootstrap(sets_a: list[list[FrameResult]], sets_b: list[list[FrameResult]], n: int,
@@ -67,7 +76,7 @@ def paired_bootstrap(sets_a: list[list[FrameResult]], sets_b: list[list[FrameRes
             raise ValueError("A and B must be scored on the same frames")
     value_a = np.mean([metrics(a, threshold) for a in sets_a], axis=0)
     value_b = np.mean([metrics(b, threshold) for b in sets_b], axis=0)
-    diffs = np.zeros((n, 2))
+    diffs = np.zeros((n, len(METRICS)))
     for k in range(n):
         per_set = []
         for a, b in zip(sets_a, sets_b, strict=True):
@@ -75,7 +84,7 @@ def paired_bootstrap(sets_a: list[list[FrameResult]], sets_b: list[list[FrameRes
             per_set.append(metrics([b[i] for i in idx], threshold) - metrics([a[i] for i in idx], threshold))
         diffs[k] = np.mean(per_set, axis=0)
     out = {}
-    for m, name in enumerate(("ap50", f"recall_at_{threshold:g}")):
+    for m, name in enumerate(METRICS):
         lo, hi = np.percentile(diffs[:, m], [2.5, 97.5])
         out[name] = {"a": round(float(value_a[m]), 5), "b": round(float(value_b[m]), 5),
                      "b_minus_a": round(float(value_b[m] - value_a[m]), 5),
@@ -104,8 +113,9 @@ def main(argv: list[str] | None = None) -> int:
     except (OSError, ValueError, KeyError) as e:
         print(f"compare_detectors: {e}", file=sys.stderr)
         return 2
-    report.update({"frames": [str(d) for d in args.frames], "a": [str(f) for f in args.a],
-                   "b": [str(f) for f in args.b], "resamples": args.n, "seed": args.seed})
+    report.update({"threshold": args.threshold, "frames": [str(d) for d in args.frames],
+                   "a": [str(f) for f in args.a], "b": [str(f) for f in args.b],
+                   "resamples": args.n, "seed": args.seed})
     print(json.dumps(report))
     return 0
 

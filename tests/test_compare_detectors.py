@@ -64,8 +64,9 @@ def test_a_perfect_detector_beats_an_empty_one_in_every_resample(frames, tmp_pat
     f = _files(frames, tmp_path)
     r = _run(capsys, "--frames", str(frames), str(frames), "--a", str(f["empty"]), str(f["half"]),
              "--b", str(f["perfect"]), str(f["perfect"]), "--n", "100")
-    assert r["ap50"]["b"] == pytest.approx(1.0) and r["recall_at_0.7"]["b"] == pytest.approx(1.0)
-    assert r["ap50"]["a"] == pytest.approx(r["recall_at_0.7"]["a"])  # half found at 0.9, no false box
+    assert r["ap50"]["b"] == pytest.approx(1.0) and r["recall"]["b"] == pytest.approx(1.0)
+    assert r["precision"]["a"] == r["precision"]["b"] == 1.0  # no false box; nothing found counts 1
+    assert r["ap50"]["a"] == pytest.approx(r["recall"]["a"])  # half found at 0.9, no false box
     lo, hi = r["ap50"]["ci95"]
     assert 0 < lo <= r["ap50"]["b_minus_a"] <= hi <= 1.0
     assert r["ap50"]["share_not_better"] == 0.0
@@ -80,7 +81,9 @@ def test_the_ap_is_eval_detectors_on_its_own_predictions(frames, tmp_path, capsy
     report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     r = _run(capsys, "--frames", str(frames), "--a", str(pred), "--b", str(pred), "--n", "5")
     assert r["ap50"]["a"] == pytest.approx(report["ap50"], abs=1e-4)
-    assert r["recall_at_0.7"]["a"] == pytest.approx(report["recall"], abs=1e-4)
+    assert r["recall"]["a"] == pytest.approx(report["recall"], abs=1e-4)
+    precision = 1.0 if report["precision"] is None else report["precision"]
+    assert r["precision"]["a"] == pytest.approx(precision, abs=1e-4)
 
 
 def test_bad_input_is_refused_with_a_message(frames, tmp_path, capsys):
