@@ -5,7 +5,8 @@ frames, interleaved frame by frame so that load from other processes hits both a
 
 - shipped: `OnnxDetector.detect` end to end (encoding, inference, decoding, box refinement,
   the second-stage verifier, NMS) on the 672 x 376 frame; `also_ms.without_verifier` is the
-  same detector without the verifier;
+  same detector without the verifier, `also_ms["verifier:PATH"]` the same with another
+  verifier (`--also-verifier PATH ...`, e.g. a candidate's);
 - paper: Tiny YOLOv2 (VOC layout: 16-512 channel 3x3 convolutions with 2x2 max-pools, a
   stride-1 max-pool, two 1024-channel 3x3 convolutions, a 1x1 to 5 anchors x 6 outputs for
   one class) at 672 x 672 with random weights (batch norm folded), fed the paper's 8-bit
@@ -114,6 +115,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--size", type=int, default=672, help="Tiny YOLOv2 input side")
     p.add_argument("--also", type=Path, nargs="*", default=[], help="more ONNX detectors to time alike")
+    p.add_argument("--also-verifier", type=Path, nargs="*", default=[],
+                   help="the shipped detector with these verifiers instead, timed alike")
     args = p.parse_args(argv)
 
     import onnxruntime as ort
@@ -129,6 +132,8 @@ def main(argv: list[str] | None = None) -> int:
     others = {str(m): OnnxDetector(m, intra_op_threads=args.threads) for m in args.also}
     if det.verifier is not None:  # the same detector without its second stage, for the verifier's cost
         others["without_verifier"] = OnnxDetector(args.model, intra_op_threads=args.threads, verifier=None)
+    for v in args.also_verifier:
+        others[f"verifier:{v}"] = OnnxDetector(args.model, intra_op_threads=args.threads, verifier=v)
     frames = [DepthFrame(t_ns=i, depth_m=d, camera=cam, seq=i) for i, d in enumerate(depths)]
     det.detect(frames[0])
     yolo.run(None, {"input": letterbox_u8x3(depths[0], args.size)})

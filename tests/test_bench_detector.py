@@ -1,0 +1,29 @@
+"""bench/detector.py: both detectors timed, and the extra detectors it is asked for. Builds the
+Tiny YOLOv2 graph with the `onnx` package (the `train` extra): skipped without it."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+from companion.verifier import DEFAULT_VERIFIER
+
+BENCH = Path(__file__).resolve().parent.parent / "bench" / "detector.py"
+
+
+def test_it_times_the_shipped_detector_the_paper_net_and_another_verifier(tmp_path, capsys):
+    pytest.importorskip("onnx")
+    from sitl.dataset import make_frameset
+
+    make_frameset(tmp_path / "fs", frames=3, seed=5, progress=False)
+    spec = importlib.util.spec_from_file_location("bench_detector", BENCH)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.main(["--frames", str(tmp_path / "fs"), "--n", "3", "--threads", "1", "--size", "96",
+                     "--also-verifier", str(DEFAULT_VERIFIER)]) == 0
+    r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert r["frames"] == 3 and r["shipped_ms"]["median"] > 0 and r["speedup_median"] > 0
+    assert set(r["also_ms"]) == {"without_verifier", f"verifier:{DEFAULT_VERIFIER}"}
