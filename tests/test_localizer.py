@@ -110,8 +110,9 @@ def test_nearest_dense_cluster_of_two_groups_is_the_near_one():
     assert m[:20].all() and not m[20:].any()
 
 
-patch_values = st.one_of(st.floats(0.31, 19.9), st.sampled_from([0.0, np.nan, np.inf, -np.inf, -1.0,
-                                                                    0.1, 50.0]))
+# float32-exact values (hypothesis refuses elements the array's dtype would round)
+patch_values = st.one_of(st.floats(float(np.float32(0.31)), float(np.float32(19.9)), width=32),
+                         st.sampled_from([0.0, np.nan, np.inf, -np.inf, -1.0, 0.125, 50.0]))
 
 
 @settings(max_examples=60, deadline=None)

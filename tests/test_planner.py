@@ -353,7 +353,10 @@ def test_property_commands_respect_limits(intruders, v_host, alt_down):
     assert np.linalg.norm(v[:2] - veh.v_ned_m_s[:2]) <= reach
     if v_host[2] <= 0.0:  # a descent toward the floor may be cut harder than the reach allows
         assert np.linalg.norm(v - veh.v_ned_m_s) <= reach
-    assert -alt_down - max(v[2], 0.0) * CFG.horizon_s >= CFG.min_alt_m - 1e-9
+    # the floor holds from where the command acts: latency_s on at the host's velocity (the
+    # mission asks for that same velocity, so nothing in flight changes it)
+    alt_act = -alt_down - v_host[2] * CFG.latency_s
+    assert alt_act - max(v[2], 0.0) * CFG.horizon_s >= CFG.min_alt_m - 1e-9
     if "no admissible" not in cmd.reason:
         assert acting_miss(cmd, trs, veh).min() >= CFG.safety_radius_m - 1e-9
 
