@@ -15,7 +15,11 @@ FRAMESET.md folder it records:
   through a sigmoid, without the combination) is >= `--threshold`;
 - `network_at_threshold`: the best candidate at IoU >= 0.3 has a calibrated network
   confidence >= `--threshold`. The combination needs both stages to agree, so these two say
-  which one holds a drone back.
+  which one holds a drone back;
+- `depth_blob_iou50`: the pixels within `BLOB_TOL_PX` of the drone's true disparity, inside its
+  labelled box grown by half its size on each side, span a box with IoU >= 0.5 with the
+  label: the depth map itself puts the drone where the label does (a ceiling that no detector
+  boxing what the depth shows can pass; background at the drone's depth counts as drone).
 
 Fractions per range bin and per airframe. Prints one JSON object as the last line.
 Usage: python bench/detector_losses.py --frames DIR [--threshold 0.7] [--verifier PATH]
@@ -39,27 +43,48 @@ from companion.verifier import combine
 from companion.visibility import frame_visibility
 
 KEYS = ("candidate_iou50", "candidate_iou30", "final", "final_given_candidate", "own_box",
-        "own_box_reboxed_iou50", "own_box_verifier_alone", "network_at_threshold")
+        "own_box_reboxed_iou50", "own_box_verifier_alone", "network_at_threshold", "depth_blob_iou50")
+BLOB_TOL_PX = 0.5  # disparity tolerance of `depth_blob_box`
+
+
+def depth_blob_box(depth_m: np.ndarray, box: tuple[int, int, int, int], z_m: float, fb_px_m: float,
+                   tol_px: float = BLOB_TOL_PX) -> tuple[int, int, int, int] | None:
+    """Box of the pixels whose disparity (fx * baseline / Z) is within `tol_px` of the drone's at
+    `z_m`, searched in `box` grown by half its width / height on each side; None if there are none."""
+    h, w = depth_m.shape
+    bw, bh = box[2] - box[0], box[3] - box[1]
+    x0, y0 = max(0, int(box[0] - bw / 2)), max(0, int(box[1] - bh / 2))
+    x1, y1 = min(w, int(box[2] + bw / 2)), min(h, int(box[3] + bh / 2))
+    patch = depth_m[y0:y1, x0:x1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        near = np.isfinite(patch) & (patch > 0) & (np.abs(fb_px_m / patch - fb_px_m / z_m) <= tol_px)
+    if not near.any():
+        return None
+    ys, xs = np.nonzero(near)
+    return (x0 + int(xs.min()), y0 + int(ys.min()), x0 + int(xs.max()) + 1, y0 + int(ys.max()) + 1)
 
 
 def drone_outcomes(det: OnnxDetector, frame: DepthFrame, boxes: list[tuple[int, int, int, int]],
-                   threshold: float) -> list[dict[str, bool]]:
-    """The outcomes of KEYS for each labelled box of one frame."""
+                   z_m: list[float], threshold: float) -> list[dict[str, bool]]:
+    """The outcomes of KEYS for each labelled box (its drone at depth `z_m`) of one frame."""
     cands = det.candidates(frame, det.candidate_floor)
     finals = det.detect_all(frame, threshold)
     own_logit, own_reboxed = det.verifier.run(frame.depth_m, boxes, frame.camera)
     out = []
-    for g, lv, rb in zip(boxes, own_logit, own_reboxed, strict=True):
+    fb = frame.camera.fx * frame.camera.baseline_m
+    for g, z, lv, rb in zip(boxes, z_m, own_logit, own_reboxed, strict=True):
         overlaps = [(iou(b, g), c) for b, c in cands]
         best = max((o for o, _ in overlaps), default=0.0)
         conf30 = max((c for o, c in overlaps if o >= 0.3), default=det.candidate_floor)
         own = float(combine(np.array([conf30]), np.array([lv]), *det.verifier.weights)[0])
         found = any(iou(d.bbox, g) >= 0.5 for d in finals)
+        blob = depth_blob_box(frame.depth_m, g, z, fb)
         out.append({"candidate_iou50": best >= 0.5, "candidate_iou30": best >= 0.3, "final": found,
                     "final_given_candidate": found if best >= 0.5 else None,
                     "own_box": own >= threshold, "own_box_reboxed_iou50": iou(rb, g) >= 0.5,
                     "own_box_verifier_alone": lv >= logit(threshold),
-                    "network_at_threshold": conf30 >= threshold})
+                    "network_at_threshold": conf30 >= threshold,
+                    "depth_blob_iou50": blob is not None and iou(blob, g) >= 0.5})
     return out
 
 
@@ -108,7 +133,8 @@ def main(argv: list[str] | None = None) -> int:
             continue
         frame = DepthFrame(t_ns=k, depth_m=f.depth_m, camera=camera, seq=k)
         boxes = [tuple(int(v) for v in f.drones[j].bbox) for j in keep]
-        for j, r in zip(keep, drone_outcomes(det, frame, boxes, args.threshold), strict=True):
+        z_m = [float(f.drones[j].center_m[2]) for j in keep]
+        for j, r in zip(keep, drone_outcomes(det, frame, boxes, z_m, args.threshold), strict=True):
             rows.append((f.drones[j].model, float(f.drones[j].center_m[2]), r))
     if masked == 0:
         print(f"{args.frames}: no frame with drones has a segmentation mask", file=sys.stderr)
