@@ -37,13 +37,25 @@ def score_file(frames_dir: Path, predictions: Path) -> list[FrameResult]:
     for f in iter_frames(frames_dir):
         if f.name not in found:
             raise ValueError(f"{predictions}: no entry for frame {f.name} of {frames_dir}")
-        preds = [(tuple(int(v) for v in p["bbox"]), float(p["confidence"])) for p in found[f.name]]
+        preds = [_box(p, predictions, f.name) for p in found[f.name]]
         gt = [(d.bbox, d.center_m[2], d.model) for d in f.drones]
         out.append(score_frame(f.name, f.depth_m, gt, preds, [tuple(b) for b in f.extra.get("ignore", [])],
                                bool(f.extra.get("distractors"))))
     if not out:
         raise ValueError(f"{frames_dir}: no readable frames")
     return out
+
+
+def _box(p: dict, predictions: Path, name: str) -> tuple[tuple[int, int, int, int], float]:
+    """One predicted box as (bbox, confidence); a malformed one is an error naming its frame."""
+    try:
+        bbox, conf = [float(v) for v in p["bbox"]], float(p["confidence"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"{predictions}: frame {name}: a box needs 'bbox' and 'confidence' ({e})") from e
+    if len(bbox) != 4 or not np.all(np.isfinite([*bbox, conf])):
+        raise ValueError(f"{predictions}: frame {name}: bad box {p!r} (4 finite numbers and a confidence)")
+    x0, y0, x1, y1 = (int(round(v)) for v in bbox)
+    return (x0, y0, x1, y1), conf
 
 
 def _recall_precision(results: list[FrameResult], threshold: float) -> tuple[float, float]:

@@ -95,5 +95,14 @@ def test_bad_input_is_refused_with_a_message(frames, tmp_path, capsys):
     partial.write_text(json.dumps({"frames": {}}))
     assert _bench().main(["--frames", str(frames), "--a", str(partial), "--b", str(f["half"])]) == 2
     assert "no entry for frame" in capsys.readouterr().err
+    name = next(iter(json.loads(f["half"].read_text())["frames"]))
+    for bad in ({"bbox": [1, 2, 3], "confidence": 0.9}, {"bbox": [1, 2, 3, 4]},
+                {"bbox": [1, 2, 3, "x"], "confidence": 0.9},
+                {"bbox": [1, 2, 3, 4], "confidence": float("nan")}):
+        broken = json.loads(f["half"].read_text())
+        broken["frames"][name] = [bad]
+        partial.write_text(json.dumps(broken))
+        assert _bench().main(["--frames", str(frames), "--a", str(partial), "--b", str(f["half"])]) == 2
+        assert f"frame {name}" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         _bench().main(["--frames", str(frames), "--a", str(f["half"]), "--b"])
