@@ -3,15 +3,12 @@ Tiny YOLOv2 graph with the `onnx` package (the `train` extra): skipped without i
 
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
+from bench_scripts import load_bench
 
 from companion.verifier import DEFAULT_VERIFIER
-
-BENCH = Path(__file__).resolve().parent.parent / "bench" / "detector.py"
 
 
 def test_it_times_the_shipped_detector_the_paper_net_and_another_verifier(tmp_path, capsys):
@@ -19,9 +16,7 @@ def test_it_times_the_shipped_detector_the_paper_net_and_another_verifier(tmp_pa
     from sitl.dataset import make_frameset
 
     make_frameset(tmp_path / "fs", frames=3, seed=5, progress=False)
-    spec = importlib.util.spec_from_file_location("bench_detector", BENCH)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = load_bench("detector")
     assert mod.main(["--frames", str(tmp_path / "fs"), "--n", "3", "--threads", "1", "--size", "96",
                      "--also-verifier", str(DEFAULT_VERIFIER)]) == 0
     r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])

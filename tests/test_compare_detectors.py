@@ -2,22 +2,17 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
 import pytest
+from bench_scripts import load_bench
 
 from companion.frameset import iter_frames, write_predictions
 
-BENCH = Path(__file__).resolve().parent.parent / "bench" / "compare_detectors.py"
-
 
 def _bench():
-    spec = importlib.util.spec_from_file_location("compare_detectors", BENCH)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_bench("compare_detectors")
 
 
 @pytest.fixture(scope="module")
