@@ -58,6 +58,13 @@ def crop_window(bbox: tuple[float, float, float, float]) -> tuple[int, int, int]
     return int(round(cx - side / 2)), int(round(cy - side / 2)), int(round(side))
 
 
+def mirror_window_box(frac: np.ndarray) -> np.ndarray:
+    """Boxes as window fractions (n x 4: x0, y0, x1, y1) of a left-right mirrored window, in
+    the unmirrored window's fractions (and back: the map is its own inverse)."""
+    frac = np.asarray(frac)
+    return np.stack([1 - frac[:, 2], frac[:, 1], 1 - frac[:, 0], frac[:, 3]], axis=1)
+
+
 def box_to_window(bbox, window: tuple[int, int, int]) -> np.ndarray:
     """A box in image px as fractions of `window` (0 = its left/top edge, 1 = its right/bottom)."""
     wx0, wy0, n = window
@@ -126,7 +133,11 @@ class Verifier:
     """onnxruntime session around a verifier exported by models.train_verifier: inputs
     ``patch`` (n x C x P x P: the first C of `crop_features`' channels, C = 2 or 3) and ``scalars``
     (n x N_SCALARS), outputs ``logit`` (n) and ``box``
-    (n x 4, the object's box as fractions of the crop window, see `box_to_window`)."""
+    (n x 4, the object's box as fractions of the crop window, see `box_to_window`).
+
+    A verifier whose metadata has ``flip_average`` true is also run on every crop mirrored left
+    to right (its training flips crops so), and its logit and box are the mean of the two (the
+    mirrored box mapped back): one more batch through the same net."""
 
     def __init__(self, path: str | Path = DEFAULT_VERIFIER, *, threads: int = 1,
                  providers: Sequence[str] = ("CPUExecutionProvider",)):
@@ -156,6 +167,13 @@ class Verifier:
             raise ModelError(f"{self.path}: 'combine' must be non-decreasing in both scores, "
                              f"got {self.weights}")
         self.metadata = dict(meta)
+        try:
+            flip = json.loads(meta.get("flip_average", "false"))
+        except ValueError as e:
+            raise ModelError(f"{self.path}: metadata 'flip_average' must be true or false ({e})") from e
+        if not isinstance(flip, bool):
+            raise ModelError(f"{self.path}: metadata 'flip_average' must be true or false, got {flip!r}")
+        self.flip_average = flip
 
     def run(self, depth_m: np.ndarray, boxes: Sequence[tuple[int, int, int, int]], camera: CameraModel
             ) -> tuple[np.ndarray, list[tuple[int, int, int, int]]]:
@@ -165,7 +183,14 @@ class Verifier:
         if len(patch) == 0:
             return np.zeros(0), []
         patch = np.ascontiguousarray(patch[:, :self.channels])
-        logit, frac = self._sess.run(None, {"patch": patch, "scalars": scalars})
+        if self.flip_average:
+            n = len(patch)
+            both = np.concatenate([patch, patch[..., ::-1]])
+            logit, frac = self._sess.run(None, {"patch": both, "scalars": np.concatenate([scalars, scalars])})
+            logit = (logit.reshape(-1)[:n] + logit.reshape(-1)[n:]) / 2
+            frac = (frac[:n] + mirror_window_box(frac[n:])) / 2
+        else:
+            logit, frac = self._sess.run(None, {"patch": patch, "scalars": scalars})
         h, w = depth_m.shape
         out = []
         for b, f in zip(boxes, frac, strict=True):

@@ -13,6 +13,7 @@
    window fractions) for every crop with IoU >= 0.3. AdamW with cosine decay, horizontal flips.
    With `--members K`, K such nets (seeds seed .. seed+K-1, the same crops) are exported as
    one ONNX that averages their logits and boxes: one training run's own spread is large.
+   `--flip-average` marks the verifier to average each crop with its mirror at run time.
 3. Combination: on validation frame-sets (never trained on), a logistic map of the network's
    calibrated logit and the verifier's logit to "is a true positive" after NMS, stored in the
    ONNX metadata (`combine`).
@@ -34,7 +35,15 @@ from pathlib import Path
 import numpy as np
 
 from companion.detector_onnx import MINING_FLOOR, model_sha256
-from companion.verifier import N_SCALARS, PATCH_CHANNELS, PATCH_PX, box_to_window, crop_batch, crop_window
+from companion.verifier import (
+    N_SCALARS,
+    PATCH_CHANNELS,
+    PATCH_PX,
+    box_to_window,
+    crop_batch,
+    crop_window,
+    mirror_window_box,
+)
 from models import train_extra_missing
 from models.train import set_metadata
 
@@ -201,7 +210,7 @@ def train_net(data: dict[str, np.ndarray], cfg: VerifierConfig):
         box = data["box"][idx].copy()
         flip = rng.random(cfg.batch) < 0.5
         patch[flip] = patch[flip][..., ::-1]
-        box[flip] = np.stack([1 - box[flip, 2], box[flip, 1], 1 - box[flip, 0], box[flip, 3]], axis=1)
+        box[flip] = mirror_window_box(box[flip])
         overlap = data["iou"][idx]
         y = torch.from_numpy((overlap >= cfg.positive_iou).astype(np.float32))
         clear = (overlap >= cfg.positive_iou) | (overlap < cfg.negative_iou)
@@ -295,6 +304,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=VerifierConfig.lr)
     p.add_argument("--box-weight", type=float, default=VerifierConfig.box_weight,
                    help="weight of the box L1 loss against the class loss")
+    p.add_argument("--flip-average", action=argparse.BooleanOptionalAction, default=None,
+                   help="mark the verifier at --out to average each crop with its mirror at run time "
+                        "(before the combination is fitted; default: as the file has it, off when new)")
     p.add_argument("--ignore-invisible", action=argparse.BooleanOptionalAction,
                    default=VerifierConfig.ignore_invisible,
                    help="mine drones that left no trace in the depth map as ignore boxes")
@@ -331,6 +343,8 @@ def main(argv: list[str] | None = None) -> int:
                 "positives": int((data["iou"] >= cfg.positive_iou).sum()),
                 "combine": {"w_det": 1.0, "w_ver": 1.0, "b": 0.0}}
         export(net, args.out, meta, cfg.patch_px, cfg.channels)
+    if args.flip_average is not None:
+        set_metadata(args.out, {"flip_average": args.flip_average})
     comb = fit_combine(det, args.out, args.val, cfg.candidate_floor)
     log.info("combination fitted on %s: %s", args.val, comb)
     set_metadata(args.out, {"combine": comb})

@@ -200,3 +200,39 @@ def test_a_two_channel_verifier_is_given_the_first_two_channels():
     np.testing.assert_array_equal(seen[0][0], full[:2])
     frac = np.float32([0.25, 0.25, 0.75, 0.75])
     assert out == [box_from_window(frac, crop_window(box), CAM.width, CAM.height)] and logit.tolist() == [0.0]
+
+
+def test_a_flip_averaged_verifier_scores_a_crop_and_its_mirror_alike():
+    """With `flip_average`, the logit and box are the mean over the crop and its mirror: the
+    same logit for a scene and its mirror image, and mirrored boxes (crops up to resampling)."""
+    ver = Verifier(DEFAULT_VERIFIER)
+    assert ver.flip_average is False  # the shipped v7 file does not ask for it
+    ver.flip_average = True
+    rng = np.random.default_rng(3)
+    depth = _scene(box=(300, 180, 324, 192))
+    depth[182:186, 318:330] = 7.0  # an asymmetric arm
+    depth += rng.uniform(0, 0.05, depth.shape).astype(np.float32)
+    box = (296, 178, 332, 194)
+    mirrored = (CAM.width - box[2], box[1], CAM.width - box[0], box[3])
+    l1, b1 = ver.run(depth, [box], CAM)
+    l2, b2 = ver.run(np.ascontiguousarray(depth[:, ::-1]), [mirrored], CAM)
+    assert l1[0] == pytest.approx(l2[0], abs=1e-3)
+    want = (CAM.width - b2[0][2], b2[0][1], CAM.width - b2[0][0], b2[0][3])
+    assert max(abs(a - b) for a, b in zip(b1[0], want, strict=True)) <= 1
+    plain = Verifier(DEFAULT_VERIFIER)
+    la, _ = plain.run(depth, [box], CAM)
+    lb, _ = plain.run(np.ascontiguousarray(depth[:, ::-1]), [mirrored], CAM)
+    assert abs(la[0] - lb[0]) > 0.1  # without it, the net itself is not mirror-symmetric
+    assert l1[0] == pytest.approx((la[0] + lb[0]) / 2, abs=1e-3)
+
+
+def test_a_bad_flip_average_entry_is_refused(tmp_path):
+    onnx = pytest.importorskip("onnx")
+    for bad in ("yes", "1", "{"):
+        model = onnx.load(str(DEFAULT_VERIFIER))
+        p = model.metadata_props.add()
+        p.key, p.value = "flip_average", bad
+        path = tmp_path / "v.onnx"
+        onnx.save(model, str(path))
+        with pytest.raises(ModelError, match="flip_average"):
+            Verifier(path)
