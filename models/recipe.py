@@ -9,8 +9,8 @@ checkpoint, mid-training):
    semi-global matching on the renderer's stereo pair, seeds 3, 5, 6) and `val-sgbm` (seed 4),
    under `--data-dir` (default data/recipe);
 2. the network (`companion train`, from random weights), calibrated on `val`;
-3. the verifier (`companion train-verifier`) mined on that network's candidates, its
-   combination fitted on `val` + `val-sgbm`.
+3. the verifier (`companion train-verifier`) mined on that network's candidates, marked to
+   read each crop also mirrored, its combination fitted on `val` + `val-sgbm`.
 
 Writes `OUT_DIR/depthnet.onnx`, `OUT_DIR/verifier.onnx` and `OUT_DIR/recipe.json` (every stage's
 command and wall time). The default `--out-dir models` replaces the shipped pair.
@@ -72,11 +72,12 @@ def network_args(data: Path, out: Path, ckpt: Path, steps: int, threads: int) ->
 
 
 def verifier_args(data: Path, detector: Path, out: Path, cache: Path, threads: int) -> list[str]:
-    """`companion train-verifier` arguments of the shipped verifier."""
+    """`companion train-verifier` arguments of the shipped verifier (each crop also read
+    mirrored since session 9: `--flip-average`)."""
     return ["--detector", str(detector), "--out", str(out), "--cache", str(cache),
             "--data", str(data / "train"), *(str(data / n) for n in SGBM_TRAIN),
             "--val", str(data / "val"), str(data / "val-sgbm"),
-            "--passes", "3", "--threads", str(threads)]
+            "--passes", "3", "--flip-average", "--threads", str(threads)]
 
 
 def _frameset_done(dir_: Path, frames: int) -> bool:

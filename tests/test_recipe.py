@@ -39,7 +39,7 @@ def test_network_and_verifier_commands_parse_as_the_trainers_do(tmp_path):
     assert ver.detector == tmp_path / "n.onnx" and ver.cache == tmp_path / "c.npz"
     assert ver.data == [tmp_path / "train", *sgbm]
     assert ver.val == [tmp_path / "val", tmp_path / "val-sgbm"] and ver.ignore_invisible
-    assert ver.members == 1 and ver.seed == 0 and ver.box_weight == 5.0
+    assert ver.members == 1 and ver.seed == 0 and ver.box_weight == 5.0 and ver.flip_average
 
 
 def test_done_checks_read_the_last_step_of_each_stage(tmp_path):

@@ -192,7 +192,7 @@ def test_a_two_channel_verifier_is_given_the_first_two_channels():
             n = len(feeds["patch"])
             return np.zeros((n, 1), np.float32), np.tile(np.float32([0.25, 0.25, 0.75, 0.75]), (n, 1))
 
-    ver._sess, ver.channels = TwoChannelSession(), 2
+    ver._sess, ver.channels, ver.flip_average = TwoChannelSession(), 2, False
     box = (300, 180, 320, 190)
     logit, out = ver.run(_scene(), [box], CAM)
     full, _ = crop_features(_scene(), box, CAM)
@@ -206,8 +206,7 @@ def test_a_flip_averaged_verifier_scores_a_crop_and_its_mirror_alike():
     """With `flip_average`, the logit and box are the mean over the crop and its mirror: the
     same logit for a scene and its mirror image, and mirrored boxes (crops up to resampling)."""
     ver = Verifier(DEFAULT_VERIFIER)
-    assert ver.flip_average is False  # the shipped v7 file does not ask for it
-    ver.flip_average = True
+    assert ver.flip_average is True  # the shipped verifier (v8) asks for it
     rng = np.random.default_rng(3)
     depth = _scene(box=(300, 180, 324, 192))
     depth[182:186, 318:330] = 7.0  # an asymmetric arm
@@ -220,6 +219,7 @@ def test_a_flip_averaged_verifier_scores_a_crop_and_its_mirror_alike():
     want = (CAM.width - b2[0][2], b2[0][1], CAM.width - b2[0][0], b2[0][3])
     assert max(abs(a - b) for a, b in zip(b1[0], want, strict=True)) <= 1
     plain = Verifier(DEFAULT_VERIFIER)
+    plain.flip_average = False
     la, _ = plain.run(depth, [box], CAM)
     lb, _ = plain.run(np.ascontiguousarray(depth[:, ::-1]), [mirrored], CAM)
     assert abs(la[0] - lb[0]) > 0.1  # without it, the net itself is not mirror-symmetric
