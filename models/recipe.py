@@ -99,8 +99,12 @@ def _network_done(path: Path) -> bool:
 
 
 def _verifier_done(path: Path) -> bool:
-    """True when `path` is a verifier whose combination was fitted (its last step)."""
-    return path.is_file() and "fitted_on" in json.loads(_onnx_metadata(path).get("combine", "{}"))
+    """True when `path` is a verifier marked `flip_average` whose combination was fitted (its last
+    step); an older run's verifier without the mark is trained again."""
+    if not path.is_file():
+        return False
+    meta = _onnx_metadata(path)
+    return "fitted_on" in json.loads(meta.get("combine", "{}")) and meta.get("flip_average") == "true"
 
 
 def _train(done: Callable[[Path], bool], out: Path, trainer: Callable[[list[str]], int],

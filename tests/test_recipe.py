@@ -44,7 +44,7 @@ def test_network_and_verifier_commands_parse_as_the_trainers_do(tmp_path):
 
 def test_done_checks_read_the_last_step_of_each_stage(tmp_path):
     assert recipe._network_done(SHIPPED / "depthnet.onnx")  # calibrated
-    assert recipe._verifier_done(SHIPPED / "verifier.onnx")  # combination fitted
+    assert recipe._verifier_done(SHIPPED / "verifier.onnx")  # combination fitted, flip_average
     assert not recipe._verifier_done(SHIPPED / "depthnet.onnx")
     assert not recipe._network_done(tmp_path / "missing.onnx")
     _frames(tmp_path / "fs", 3)
@@ -97,3 +97,13 @@ def test_make_model_without_torch_says_what_to_install(tmp_path, monkeypatch, ca
     assert "pip install -e '.[train]'" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         recipe._parser().parse_args(["--steps", "x"])
+
+
+def test_a_verifier_without_the_flip_mark_is_not_done(tmp_path):
+    onnx = pytest.importorskip("onnx")
+    model = onnx.load(str(SHIPPED / "verifier.onnx"))
+    kept = [p for p in model.metadata_props if p.key != "flip_average"]
+    del model.metadata_props[:]
+    model.metadata_props.extend(kept)
+    onnx.save(model, str(tmp_path / "v.onnx"))
+    assert not recipe._verifier_done(tmp_path / "v.onnx")
