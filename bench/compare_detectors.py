@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.eval_detector import CONF_REPORT, FrameResult, average_precision, score_frame
+from companion.eval_detector import CONF_REPORT, FrameResult, average_precision, score_labelled
 from companion.frameset import iter_frames, read_predictions
 
 
@@ -37,10 +37,7 @@ def score_file(frames_dir: Path, predictions: Path) -> list[FrameResult]:
     for f in iter_frames(frames_dir):
         if f.name not in found:
             raise ValueError(f"{predictions}: no entry for frame {f.name} of {frames_dir}")
-        preds = [_box(p, predictions, f.name) for p in found[f.name]]
-        gt = [(d.bbox, d.center_m[2], d.model) for d in f.drones]
-        out.append(score_frame(f.name, f.depth_m, gt, preds, [tuple(b) for b in f.extra.get("ignore", [])],
-                               bool(f.extra.get("distractors"))))
+        out.append(score_labelled(f, [_box(p, predictions, f.name) for p in found[f.name]]))
     if not out:
         raise ValueError(f"{frames_dir}: no readable frames")
     return out

@@ -40,24 +40,24 @@ from companion.detector_onnx import OnnxDetector
 from companion.frameset import RANGE_BINS_M, iter_frames, range_bin, read_camera
 from companion.types import DepthFrame
 from companion.verifier import combine
-from companion.visibility import frame_visibility
+from companion.visibility import disparity_px, frame_visibility
 
 KEYS = ("candidate_iou50", "candidate_iou30", "final", "final_given_candidate", "own_box",
         "own_box_reboxed_iou50", "own_box_verifier_alone", "network_at_threshold", "depth_blob_iou50")
 BLOB_TOL_PX = 0.5  # disparity tolerance of `depth_blob_box`
 
 
-def depth_blob_box(depth_m: np.ndarray, box: tuple[int, int, int, int], z_m: float, fb_px_m: float,
-                   tol_px: float = BLOB_TOL_PX) -> tuple[int, int, int, int] | None:
-    """Box of the pixels whose disparity (fx * baseline / Z) is within `tol_px` of the drone's at
-    `z_m`, searched in `box` grown by half its width / height on each side; None if there are none."""
+def depth_blob_box(depth_m: np.ndarray, box: tuple[int, int, int, int], z_m: float, fx_px: float,
+                   baseline_m: float, tol_px: float = BLOB_TOL_PX) -> tuple[int, int, int, int] | None:
+    """Box of the pixels whose disparity (`companion.visibility.disparity_px`) is within `tol_px`
+    of the drone's at `z_m`, searched in `box` grown by half its width / height on each side;
+    None if there are none."""
     h, w = depth_m.shape
     bw, bh = box[2] - box[0], box[3] - box[1]
     x0, y0 = max(0, int(box[0] - bw / 2)), max(0, int(box[1] - bh / 2))
     x1, y1 = min(w, int(box[2] + bw / 2)), min(h, int(box[3] + bh / 2))
-    patch = depth_m[y0:y1, x0:x1]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        near = np.isfinite(patch) & (patch > 0) & (np.abs(fb_px_m / patch - fb_px_m / z_m) <= tol_px)
+    disp = disparity_px(depth_m[y0:y1, x0:x1], fx_px, baseline_m)
+    near = (disp > 0) & (np.abs(disp - fx_px * baseline_m / z_m) <= tol_px)
     if not near.any():
         return None
     ys, xs = np.nonzero(near)
@@ -71,14 +71,13 @@ def drone_outcomes(det: OnnxDetector, frame: DepthFrame, boxes: list[tuple[int, 
     finals = det.detect_all(frame, threshold)
     own_logit, own_reboxed = det.verifier.run(frame.depth_m, boxes, frame.camera)
     out = []
-    fb = frame.camera.fx * frame.camera.baseline_m
     for g, z, lv, rb in zip(boxes, z_m, own_logit, own_reboxed, strict=True):
         overlaps = [(iou(b, g), c) for b, c in cands]
         best = max((o for o, _ in overlaps), default=0.0)
         conf30 = max((c for o, c in overlaps if o >= 0.3), default=det.candidate_floor)
         own = float(combine(np.array([conf30]), np.array([lv]), *det.verifier.weights)[0])
         found = any(iou(d.bbox, g) >= 0.5 for d in finals)
-        blob = depth_blob_box(frame.depth_m, g, z, fb)
+        blob = depth_blob_box(frame.depth_m, g, z, frame.camera.fx, frame.camera.baseline_m)
         out.append({"candidate_iou50": best >= 0.5, "candidate_iou30": best >= 0.3, "final": found,
                     "final_given_candidate": found if best >= 0.5 else None,
                     "own_box": own >= threshold, "own_box_reboxed_iou50": iou(rb, g) >= 0.5,

@@ -37,7 +37,14 @@ from pathlib import Path
 import numpy as np
 
 from companion.detector import iou
-from companion.frameset import RANGE_BINS_M, iter_frames, range_bin, read_camera, write_predictions
+from companion.frameset import (
+    RANGE_BINS_M,
+    LabelledFrame,
+    iter_frames,
+    range_bin,
+    read_camera,
+    write_predictions,
+)
 from companion.types import DepthFrame
 from companion.visibility import frame_visibility
 
@@ -114,6 +121,14 @@ def score_frame(name: str, depth_m: np.ndarray, gt: list[tuple[tuple[int, int, i
             ignored.append(any(_inside_fraction(box, r) >= 0.5 for r in ignore))
     return FrameResult(name, [g[1] for g in gt], [g[2] for g in gt], [p[1] for p in preds], m, bins,
                        ignored, distractors, gt_visible)
+
+
+def score_labelled(f: LabelledFrame, preds: list[tuple[tuple[int, int, int, int], float]],
+                   gt_visible: list[bool | None] | None = None) -> FrameResult:
+    """`score_frame` of a labelled frame: its drones, "ignore" regions and distractor flag."""
+    gt = [(d.bbox, d.center_m[2], d.model) for d in f.drones]
+    ignore = [tuple(b) for b in f.extra.get("ignore", [])]
+    return score_frame(f.name, f.depth_m, gt, preds, ignore, bool(f.extra.get("distractors")), gt_visible)
 
 
 def average_precision(results: list[FrameResult]) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
@@ -259,11 +274,8 @@ def evaluate(dir_: str | Path, detector, threshold: float = CONF_REPORT, floor: 
         preds = [(d.bbox, d.confidence) for d in dets if d.confidence >= floor]
         if predictions is not None:
             predictions[f.name] = [{"bbox": list(b), "confidence": c} for b, c in preds]
-        gt = [(d.bbox, d.center_m[2], d.model) for d in f.drones]
-        ignore = [tuple(b) for b in f.extra.get("ignore", [])]
         seen = frame_visibility(f.depth_m, f.seg, f.drones, camera.fx, camera.baseline_m)
-        results.append(score_frame(f.name, f.depth_m, gt, preds, ignore,
-                                   bool(f.extra.get("distractors")), seen))
+        results.append(score_labelled(f, preds, seen))
     if not results:
         raise ValueError(f"{dir_}: no readable frames")
     out = summarize(results, threshold)

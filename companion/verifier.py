@@ -187,8 +187,8 @@ class Verifier:
             n = len(patch)
             both = np.concatenate([patch, patch[..., ::-1]])
             logit, frac = self._sess.run(None, {"patch": both, "scalars": np.concatenate([scalars, scalars])})
-            logit = (logit.reshape(-1)[:n] + logit.reshape(-1)[n:]) / 2
-            frac = (frac[:n] + mirror_window_box(frac[n:])) / 2
+            logit = logit.reshape(-1)
+            logit, frac = (logit[:n] + logit[n:]) / 2, (frac[:n] + mirror_window_box(frac[n:])) / 2
         else:
             logit, frac = self._sess.run(None, {"patch": patch, "scalars": scalars})
         h, w = depth_m.shape

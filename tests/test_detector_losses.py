@@ -43,6 +43,5 @@ def test_the_depth_blob_box_spans_the_pixels_at_the_drones_disparity():
     depth[10:20, 20:34] = 8.0           # the drone, at 8 m
     depth[12, 36] = 8.05                # a stray pixel at its disparity, inside the grown box
     depth[2, 2] = 8.0                   # one outside it
-    fb = 350.0 * 0.12
-    assert bench.depth_blob_box(depth, (20, 10, 34, 20), 8.0, fb) == (20, 10, 37, 20)
-    assert bench.depth_blob_box(depth, (20, 10, 34, 20), 3.0, fb) is None  # nothing at 3 m
+    assert bench.depth_blob_box(depth, (20, 10, 34, 20), 8.0, 350.0, 0.12) == (20, 10, 37, 20)
+    assert bench.depth_blob_box(depth, (20, 10, 34, 20), 3.0, 350.0, 0.12) is None  # nothing at 3 m
