@@ -72,15 +72,33 @@ def box_to_window(bbox, window: tuple[int, int, int]) -> np.ndarray:
                     np.float32)
 
 
+def window_to_px(frac: np.ndarray, window: tuple[int, int, int]) -> np.ndarray:
+    """Inverse of `box_to_window`, unrounded: the box (x0, y0, x1, y1) in image px."""
+    wx0, wy0, n = window
+    f = np.asarray(frac, np.float64)
+    return np.array([wx0 + f[0] * n, wy0 + f[1] * n, wx0 + f[2] * n, wy0 + f[3] * n])
+
+
+def px_box_clipped(px: np.ndarray, width: int, height: int) -> tuple[int, int, int, int] | None:
+    """A box in image px rounded and clipped to the image; None if nothing is left."""
+    x0, x1 = (int(np.clip(round(float(v)), 0, width)) for v in (px[0], px[2]))
+    y0, y1 = (int(np.clip(round(float(v)), 0, height)) for v in (px[1], px[3]))
+    return (x0, y0, x1, y1) if x1 > x0 and y1 > y0 else None
+
+
 def box_from_window(frac: np.ndarray, window: tuple[int, int, int], width: int, height: int
                     ) -> tuple[int, int, int, int] | None:
     """Inverse of `box_to_window`, rounded and clipped to the image; None if nothing is left."""
-    wx0, wy0, n = window
-    x0 = int(np.clip(round(wx0 + float(frac[0]) * n), 0, width))
-    y0 = int(np.clip(round(wy0 + float(frac[1]) * n), 0, height))
-    x1 = int(np.clip(round(wx0 + float(frac[2]) * n), 0, width))
-    y1 = int(np.clip(round(wy0 + float(frac[3]) * n), 0, height))
-    return (x0, y0, x1, y1) if x1 > x0 and y1 > y0 else None
+    return px_box_clipped(window_to_px(frac, window), width, height)
+
+
+def scale_box(bbox, k: float) -> tuple[int, int, int, int]:
+    """`bbox` (image px) scaled by `k` about its centre, rounded to px; k = 1 gives it back."""
+    if k == 1.0:
+        return tuple(int(v) for v in bbox)
+    x0, y0, x1, y1 = (float(v) for v in bbox)
+    cx, cy, hw, hh = (x0 + x1) / 2, (y0 + y1) / 2, (x1 - x0) * k / 2, (y1 - y0) * k / 2
+    return int(round(cx - hw)), int(round(cy - hh)), int(round(cx + hw)), int(round(cy + hh))
 
 
 def crop_features(depth_m: np.ndarray, bbox: tuple[int, int, int, int], camera: CameraModel,
@@ -135,9 +153,12 @@ class Verifier:
     (n x N_SCALARS), outputs ``logit`` (n) and ``box``
     (n x 4, the object's box as fractions of the crop window, see `box_to_window`).
 
-    A verifier whose metadata has ``flip_average`` true is also run on every crop mirrored left
-    to right (its training flips crops so), and its logit and box are the mean of the two (the
-    mirrored box mapped back): one more batch through the same net."""
+    Views (metadata, read at load): ``scale_average`` (a JSON list of box scales, default [1])
+    runs the verifier on every candidate's box scaled about its centre by each factor
+    (`scale_box`; its window scales with it), and ``flip_average`` true also runs every such
+    crop mirrored left to right (its training flips crops so). All views go through the net
+    in one batch; a candidate's logit is the mean of its views' logits and its box the mean of
+    their boxes in image px (a mirrored box mapped back first)."""
 
     def __init__(self, path: str | Path = DEFAULT_VERIFIER, *, threads: int = 1,
                  providers: Sequence[str] = ("CPUExecutionProvider",)):
@@ -174,29 +195,33 @@ class Verifier:
         if not isinstance(flip, bool):
             raise ModelError(f"{self.path}: metadata 'flip_average' must be true or false, got {flip!r}")
         self.flip_average = flip
+        self.scales = _read_scales(self.path, meta)
 
     def run(self, depth_m: np.ndarray, boxes: Sequence[tuple[int, int, int, int]], camera: CameraModel
             ) -> tuple[np.ndarray, list[tuple[int, int, int, int]]]:
         """The verifier's logit and its box (image px; the input box where the regressed one
-        is empty) for each box."""
-        patch, scalars = crop_batch(depth_m, boxes, camera, self.patch_px)
-        if len(patch) == 0:
+        is empty) for each box, averaged over the views (see the class docstring)."""
+        n = len(boxes)
+        if n == 0:
             return np.zeros(0), []
+        views = [scale_box(b, k) for k in self.scales for b in boxes]
+        patch, scalars = crop_batch(depth_m, views, camera, self.patch_px)
         patch = np.ascontiguousarray(patch[:, :self.channels])
         if self.flip_average:
-            n = len(patch)
-            both = np.concatenate([patch, patch[..., ::-1]])
-            logit, frac = self._sess.run(None, {"patch": both, "scalars": np.concatenate([scalars, scalars])})
-            logit = logit.reshape(-1)
-            logit, frac = (logit[:n] + logit[n:]) / 2, (frac[:n] + mirror_window_box(frac[n:])) / 2
-        else:
-            logit, frac = self._sess.run(None, {"patch": patch, "scalars": scalars})
+            patch, scalars = np.concatenate([patch, patch[..., ::-1]]), np.concatenate([scalars, scalars])
+        logit, frac = self._sess.run(None, {"patch": patch, "scalars": scalars})
+        if self.flip_average:
+            m = len(views)
+            frac = np.concatenate([frac[:m], mirror_window_box(frac[m:])])
+            views = views + views
+        px = np.stack([window_to_px(f, crop_window(b)) for f, b in zip(frac, views, strict=True)])
+        px = px.reshape(-1, n, 4).mean(axis=0)
         h, w = depth_m.shape
         out = []
-        for b, f in zip(boxes, frac, strict=True):
-            r = box_from_window(f, crop_window(b), w, h)
+        for b, p in zip(boxes, px, strict=True):
+            r = px_box_clipped(p, w, h)
             out.append(r if r is not None else tuple(b))
-        return logit.reshape(-1).astype(np.float64), out
+        return logit.reshape(-1, n).mean(axis=0).astype(np.float64), out
 
     def rescore(self, depth_m: np.ndarray, boxes: Sequence[tuple[int, int, int, int]],
                 det_conf: np.ndarray, camera: CameraModel
@@ -206,3 +231,24 @@ class Verifier:
             return np.zeros(0), []
         logit, out = self.run(depth_m, boxes, camera)
         return combine(det_conf, logit, *self.weights), out
+
+
+MAX_SCALES = 8
+
+
+def _read_scales(path: Path, meta: dict) -> tuple[float, ...]:
+    """The box scales of metadata ``scale_average``: 1 to MAX_SCALES distinct factors in
+    [0.25, 4]; (1,) when absent. A bad value is a ModelError naming `path`."""
+    from companion.detector_onnx import ModelError
+
+    try:
+        raw = json.loads(meta.get("scale_average", "[1]"))
+    except ValueError as e:
+        raise ModelError(f"{path}: metadata 'scale_average' must be a JSON list of numbers ({e})") from e
+    ok = (isinstance(raw, list) and 1 <= len(raw) <= MAX_SCALES
+          and all(isinstance(k, int | float) and not isinstance(k, bool) and 0.25 <= k <= 4 for k in raw)
+          and len(set(raw)) == len(raw))
+    if not ok:
+        raise ModelError(f"{path}: metadata 'scale_average' must be 1..{MAX_SCALES} distinct numbers "
+                         f"in [0.25, 4], got {raw!r}")
+    return tuple(float(k) for k in raw)

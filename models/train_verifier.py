@@ -13,7 +13,8 @@
    window fractions) for every crop with IoU >= 0.3. AdamW with cosine decay, horizontal flips.
    With `--members K`, K such nets (seeds seed .. seed+K-1, the same crops) are exported as
    one ONNX that averages their logits and boxes: one training run's own spread is large.
-   `--flip-average` marks the verifier to average each crop with its mirror at run time.
+   `--flip-average` marks the verifier to average each crop with its mirror at run time, and
+   `--scale-average K...` to average each candidate over its box scaled by each K.
 3. Combination: on validation frame-sets (never trained on), a logistic map of the network's
    calibrated logit and the verifier's logit to "is a true positive" after NMS, stored in the
    ONNX metadata (`combine`).
@@ -307,6 +308,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--flip-average", action=argparse.BooleanOptionalAction, default=None,
                    help="mark the verifier at --out to average each crop with its mirror at run time "
                         "(before the combination is fitted; default: as the file has it, off when new)")
+    p.add_argument("--scale-average", type=float, nargs="+", default=None, metavar="K",
+                   help="mark the verifier at --out to run each candidate at these box scales and "
+                        "average them (before the combination is fitted; default: as the file has it, "
+                        "[1] when new)")
     p.add_argument("--ignore-invisible", action=argparse.BooleanOptionalAction,
                    default=VerifierConfig.ignore_invisible,
                    help="mine drones that left no trace in the depth map as ignore boxes")
@@ -345,6 +350,8 @@ def main(argv: list[str] | None = None) -> int:
         export(net, args.out, meta, cfg.patch_px, cfg.channels)
     if args.flip_average is not None:
         set_metadata(args.out, {"flip_average": args.flip_average})
+    if args.scale_average is not None:
+        set_metadata(args.out, {"scale_average": args.scale_average})
     comb = fit_combine(det, args.out, args.val, cfg.candidate_floor)
     log.info("combination fitted on %s: %s", args.val, comb)
     set_metadata(args.out, {"combine": comb})

@@ -21,6 +21,7 @@ from companion.verifier import (
     combine,
     crop_features,
     crop_window,
+    scale_box,
 )
 
 CAM = camera_preset("zed-vga")
@@ -192,7 +193,7 @@ def test_a_two_channel_verifier_is_given_the_first_two_channels():
             n = len(feeds["patch"])
             return np.zeros((n, 1), np.float32), np.tile(np.float32([0.25, 0.25, 0.75, 0.75]), (n, 1))
 
-    ver._sess, ver.channels, ver.flip_average = TwoChannelSession(), 2, False
+    ver._sess, ver.channels, ver.flip_average, ver.scales = TwoChannelSession(), 2, False, (1.0,)
     box = (300, 180, 320, 190)
     logit, out = ver.run(_scene(), [box], CAM)
     full, _ = crop_features(_scene(), box, CAM)
@@ -236,3 +237,57 @@ def test_a_bad_flip_average_entry_is_refused(tmp_path):
         onnx.save(model, str(path))
         with pytest.raises(ModelError, match="flip_average"):
             Verifier(path)
+
+
+@given(x0=st.integers(-20, 600), y0=st.integers(-20, 300), w=st.integers(1, 120), h=st.integers(1, 80),
+       k=st.floats(0.25, 4))
+def test_a_scaled_box_keeps_its_centre_and_scales_its_sides(x0, y0, w, h, k):
+    box = (x0, y0, x0 + w, y0 + h)
+    assert scale_box(box, 1.0) == box
+    s = scale_box(box, k)
+    assert abs((s[0] + s[2]) / 2 - (x0 + w / 2)) <= 0.5 and abs((s[1] + s[3]) / 2 - (y0 + h / 2)) <= 0.5
+    assert abs((s[2] - s[0]) - k * w) <= 1 and abs((s[3] - s[1]) - k * h) <= 1
+
+
+def test_a_scale_averaged_verifier_means_its_views():
+    """With `scale_average`, a candidate's logit is the mean of the logits of its box scaled by
+    each factor, and its box the mean of their boxes (up to rounding)."""
+    rng = np.random.default_rng(4)
+    noise = rng.uniform(0, 0.05, (CAM.height, CAM.width)).astype(np.float32)
+    depth = _scene(box=(300, 180, 324, 192)) + noise
+    boxes = [(296, 178, 330, 194), (100, 100, 120, 112)]
+    ver = Verifier(DEFAULT_VERIFIER)
+    ver.scales = (0.75, 1.0, 1.3)
+    logit, out = ver.run(depth, boxes, CAM)
+    one = Verifier(DEFAULT_VERIFIER)
+    one.scales = (1.0,)
+    per_view = [one.run(depth, [scale_box(b, k) for b in boxes], CAM) for k in ver.scales]
+    np.testing.assert_allclose(logit, np.mean([v[0] for v in per_view], axis=0), atol=1e-5)
+    for i, b in enumerate(out):
+        mean_px = np.mean([v[1][i] for v in per_view], axis=0)
+        assert np.all(np.abs(np.asarray(b) - mean_px) <= 1.0)
+    assert not np.allclose(logit, one.run(depth, boxes, CAM)[0], atol=1e-3)  # the views differ
+
+
+def _with_scale_average(tmp_path, value: str | None):
+    """The shipped verifier saved with metadata 'scale_average' set to `value` (None: absent)."""
+    onnx = pytest.importorskip("onnx")
+    model = onnx.load(str(DEFAULT_VERIFIER))
+    kept = [q for q in model.metadata_props if q.key != "scale_average"]
+    del model.metadata_props[:]
+    model.metadata_props.extend(kept)
+    if value is not None:
+        p = model.metadata_props.add()
+        p.key, p.value = "scale_average", value
+    path = tmp_path / "v.onnx"
+    onnx.save(model, str(path))
+    return path
+
+
+def test_a_verifier_without_scale_average_reads_one_scale_and_a_bad_entry_is_refused(tmp_path):
+    assert Verifier(_with_scale_average(tmp_path, None)).scales == (1.0,)
+    assert Verifier(_with_scale_average(tmp_path, "[0.75, 1, 1.3]")).scales == (0.75, 1.0, 1.3)
+    too_many = "[1, 2, 3, 4, 0.5, 0.6, 0.7, 0.8, 0.9]"
+    for bad in ("[]", "[0.1]", "[1, 1]", "1", "{", '["a"]', "[true]", too_many):
+        with pytest.raises(ModelError, match="scale_average"):
+            Verifier(_with_scale_average(tmp_path, bad))
