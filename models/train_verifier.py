@@ -251,7 +251,7 @@ def fit_combine(detector, verifier_path: Path, val_dirs: list[Path], floor: floa
     (pooled)."""
     from companion.detector import logit as confidence_logit
     from companion.detector_onnx import nms_keep
-    from companion.eval_detector import score_frame
+    from companion.eval_detector import score_labelled
     from companion.frameset import iter_frames, read_camera
     from companion.types import DepthFrame
     from companion.verifier import Verifier
@@ -271,8 +271,7 @@ def fit_combine(detector, verifier_path: Path, val_dirs: list[Path], floor: floa
             # drop must not count as a false positive
             keep = nms_keep(boxes, logit, detector.nms_iou)
             preds = [(boxes[i], float(logit[i])) for i in keep]
-            r = score_frame(f.name, f.depth_m, [(d.bbox, d.center_m[2], d.model) for d in f.drones], preds,
-                            [tuple(b) for b in f.extra.get("ignore", [])], False)
+            r = score_labelled(f, preds)
             det_logit = confidence_logit([cands[i][1] for i in keep])
             for lq, lv, j, ign in zip(det_logit, logit[keep], r.pred_match, r.pred_ignored, strict=True):
                 if not ign:  # score_frame marks only unmatched boxes as ignored

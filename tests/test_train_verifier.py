@@ -1,5 +1,5 @@
-"""Torch-free parts of models.train_verifier: jittered boxes and candidate mining. (Training
-the verifier needs torch and is not run in CI.)"""
+"""Torch-free parts of models.train_verifier: jittered boxes, candidate mining and the
+combination fit. (Training the verifier needs torch and is not run in CI.)"""
 
 from __future__ import annotations
 
@@ -87,3 +87,17 @@ def test_an_averaged_verifier_exports_the_mean_of_its_members(tmp_path):
         assert np.allclose(one(x, s)[0].numpy(), avg.members[1](x, s)[0].numpy(), atol=1e-6)  # seed + 1
     got = Verifier(path)._sess.run(["logit"], {"patch": x.numpy(), "scalars": s.numpy()})[0]
     assert np.allclose(got, want, atol=1e-5)
+
+
+def test_the_combination_is_fitted_on_scored_verifier_boxes(tmp_path):
+    """fit_combine scores the verifier's boxes of each validation frame (after NMS) and fits the
+    map: the shipped verifier's own logit must come out informative (w_ver > 0)."""
+    from companion.verifier import DEFAULT_VERIFIER
+    from sitl.dataset import make_frameset
+
+    make_frameset(tmp_path / "val", frames=40, seed=11, progress=False)
+    det = OnnxDetector(intra_op_threads=1, verifier=None)
+    comb = tv.fit_combine(det, DEFAULT_VERIFIER, [tmp_path / "val"], det.candidate_floor)
+    assert comb["boxes"] > comb["true_positives"] > 0
+    assert comb["w_ver"] > 0 and comb["w_det"] >= 0 and np.isfinite(comb["b"])
+    assert comb["fitted_on"] == [str(tmp_path / "val")]
