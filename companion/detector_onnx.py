@@ -167,8 +167,10 @@ class OnnxDetector:
         self.dedupe_iou = float(dedupe_iou)
         if verifier == "auto":  # the shipped verifier was trained on the shipped model's boxes
             verifier = DEFAULT_VERIFIER if self.model_path.resolve() == DEFAULT_MODEL.resolve() else None
-        # one thread: its batch is a few 24 x 24 crops, too small to split
-        self.verifier = Verifier(verifier, threads=1, providers=providers) if verifier is not None else None
+        # as many threads as the network: it runs after the network, when they are free again, and
+        # even a batch of two crops runs faster on two (0.24 -> 0.17 ms; six: 0.66 -> 0.40 ms)
+        self.verifier = (Verifier(verifier, threads=intra_op_threads, providers=providers)
+                         if verifier is not None else None)
         if self.verifier is not None:
             self._check_pairing()
 

@@ -291,3 +291,20 @@ def test_a_verifier_without_scale_average_reads_one_scale_and_a_bad_entry_is_ref
     for bad in ("[]", "[0.1]", "[1, 1]", "1", "{", '["a"]', "[true]", too_many):
         with pytest.raises(ModelError, match="scale_average"):
             Verifier(_with_scale_average(tmp_path, bad))
+
+
+def test_the_verifier_runs_on_the_detector_threads_and_they_do_not_change_its_output(tmp_path):
+    from companion.frameset import iter_frames, read_camera
+    from sitl.dataset import make_frameset
+
+    make_frameset(tmp_path / "fs", frames=8, seed=12, progress=False)
+    camera, _ = read_camera(tmp_path / "fs")
+    one, two = OnnxDetector(intra_op_threads=1), OnnxDetector(intra_op_threads=2)
+    assert two.verifier._sess.get_session_options().intra_op_num_threads == 2
+    boxes = 0
+    for k, f in enumerate(iter_frames(tmp_path / "fs")):
+        frame = DepthFrame(t_ns=k, depth_m=f.depth_m, camera=camera, seq=k)
+        got = one.detect_all(frame, 0.05)
+        assert got == two.detect_all(frame, 0.05)
+        boxes += len(got)
+    assert boxes > 0  # the frames give the verifier something to score
