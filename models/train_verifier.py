@@ -73,6 +73,8 @@ class VerifierConfig:
     ignore_invisible: bool = True  # drones that left no trace in depth are ignore boxes (models.train)
     distill: float = 0.0  # weight of a teacher's probability in the class target (0: labels only)
     init: str = ""  # start from this exported verifier's weights (fine-tuning), not at random
+    appendage_p: float = 0.5  # mining augmentation (models.train.TrainConfig): bars grown on drones
+    aniso_max: float = 1.5  # ... and the largest anisotropic stretch
 
 
 def _jitter_box(b, rng: np.random.Generator, amount: float, w: int, h: int):
@@ -102,7 +104,8 @@ def mine(frame_dirs: list[Path], detector, cfg: VerifierConfig, limit: int | Non
     from companion.types import DepthFrame
     from models.train import TrainConfig, augment, load_frameset
 
-    aug = TrainConfig(appendage_p=0.5, zoom_max=2.5)  # the v2/v3 network's training augmentation
+    # the v2/v3 network's training augmentation (appendages and stretch configurable)
+    aug = TrainConfig(appendage_p=cfg.appendage_p, zoom_max=2.5, aniso_max=cfg.aniso_max)
     rng = np.random.default_rng(cfg.seed)
     patches, scalars, best_iou, targets, taught = [], [], [], [], []
     n_frames = 0
@@ -368,6 +371,10 @@ def _parser() -> argparse.ArgumentParser:
     for f in ("passes", "epochs", "batch", "width", "seed", "patch_px", "channels", "members"):
         p.add_argument(f"--{f}", type=int, default=getattr(VerifierConfig, f))
     p.add_argument("--lr", type=float, default=VerifierConfig.lr)
+    p.add_argument("--appendage-p", type=float, default=VerifierConfig.appendage_p,
+                   help="mining: probability of growing bars (wings, legs, arms) on a frame's drones")
+    p.add_argument("--aniso-max", type=float, default=VerifierConfig.aniso_max,
+                   help="mining: largest anisotropic stretch of a frame")
     p.add_argument("--box-weight", type=float, default=VerifierConfig.box_weight,
                    help="weight of the box L1 loss against the class loss")
     p.add_argument("--flip-average", action=argparse.BooleanOptionalAction, default=None,
@@ -416,7 +423,8 @@ def main(argv: list[str] | None = None) -> int:
                          seed=args.seed, lr=args.lr, patch_px=args.patch_px, channels=args.channels,
                          box_weight=args.box_weight, members=args.members,
                          ignore_invisible=args.ignore_invisible, distill=args.distill,
-                         init=str(args.init) if args.init else "")
+                         init=str(args.init) if args.init else "", appendage_p=args.appendage_p,
+                         aniso_max=args.aniso_max)
     det = OnnxDetector(args.detector or DEFAULT_MODEL, intra_op_threads=args.threads, verifier=None)
     if not args.refit:
         data = _crops(args, det, cfg)
