@@ -40,7 +40,6 @@ from companion.verifier import (
     N_SCALARS,
     PATCH_CHANNELS,
     PATCH_PX,
-    Verifier,
     box_to_window,
     crop_batch,
     crop_window,
@@ -71,8 +70,6 @@ class VerifierConfig:
     box_weight: float = 5.0
     members: int = 1  # nets averaged in the exported ONNX, trained with seeds seed .. seed+members-1
     ignore_invisible: bool = True  # drones that left no trace in depth are ignore boxes (models.train)
-    distill: float = 0.0  # weight of a teacher's probability in the class target (0: labels only)
-    init: str = ""  # start from this exported verifier's weights (fine-tuning), not at random
     appendage_p: float = 0.5  # mining augmentation (models.train.TrainConfig): bars grown on drones
     aniso_max: float = 1.5  # ... and the largest anisotropic stretch
 
@@ -93,11 +90,9 @@ def _jitter_box(b, rng: np.random.Generator, amount: float, w: int, h: int):
     return None
 
 
-def mine(frame_dirs: list[Path], detector, cfg: VerifierConfig, limit: int | None = None,
-         teacher=None) -> dict[str, np.ndarray]:
-    """Crops and labels from augmented frames of `frame_dirs` (see the module docstring). With a
-    `teacher` (a companion.verifier.Verifier, read with its own views), each crop's box also
-    gets the teacher's logit (key "teacher"); the crops themselves are the same."""
+def mine(frame_dirs: list[Path], detector, cfg: VerifierConfig, limit: int | None = None
+         ) -> dict[str, np.ndarray]:
+    """Crops and labels from augmented frames of `frame_dirs` (see the module docstring)."""
     from companion.detector import iou
     from companion.eval_detector import score_frame
     from companion.frameset import read_camera
@@ -107,7 +102,7 @@ def mine(frame_dirs: list[Path], detector, cfg: VerifierConfig, limit: int | Non
     # the v2/v3 network's training augmentation (appendages and stretch configurable)
     aug = TrainConfig(appendage_p=cfg.appendage_p, zoom_max=2.5, aniso_max=cfg.aniso_max)
     rng = np.random.default_rng(cfg.seed)
-    patches, scalars, best_iou, targets, taught = [], [], [], [], []
+    patches, scalars, best_iou, targets = [], [], [], []
     n_frames = 0
     t0 = time.time()
     for dir_ in frame_dirs:
@@ -127,8 +122,6 @@ def mine(frame_dirs: list[Path], detector, cfg: VerifierConfig, limit: int | Non
                     pa, sc = crop_batch(d, kept, camera, cfg.patch_px)
                     patches.append(pa.astype(np.float16))
                     scalars.append(sc)
-                    if teacher is not None:
-                        taught.append(teacher.run(d, kept, camera)[0].astype(np.float32))
                     for b in kept:
                         overlap = [iou(b, g) for g in gt]
                         j = int(np.argmax(overlap)) if overlap else -1
@@ -141,11 +134,8 @@ def mine(frame_dirs: list[Path], detector, cfg: VerifierConfig, limit: int | Non
                              len(best_iou), time.time() - t0)
     if not patches:
         raise ValueError(f"{[str(d) for d in frame_dirs]}: no candidates and no drones to learn from")
-    out = {"patch": np.concatenate(patches), "scalars": np.concatenate(scalars),
-           "iou": np.asarray(best_iou, np.float32), "box": np.asarray(targets, np.float32)}
-    if teacher is not None:
-        out["teacher"] = np.concatenate(taught)
-    return out
+    return {"patch": np.concatenate(patches), "scalars": np.concatenate(scalars),
+            "iou": np.asarray(best_iou, np.float32), "box": np.asarray(targets, np.float32)}
 
 
 def build_net(width: int, channels: int = PATCH_CHANNELS):
@@ -176,42 +166,6 @@ def build_net(width: int, channels: int = PATCH_CHANNELS):
     return VerifierNet()
 
 
-def load_exported(net, path: Path) -> None:
-    """Set a one-member `build_net` net to the weights of the verifier exported at `path`.
-
-    The export folds each BatchNorm into its convolution; the folded weight goes into the conv,
-    its bias into the BatchNorm's shift, and the BatchNorm is made the identity in eval mode
-    (scale 1, mean 0, variance 1 - eps). Fine-tuning such a net must keep its BatchNorms in eval
-    mode (`train_net` does when cfg.init is set), or batch statistics would undo the fold."""
-    import onnx
-    import torch
-    from onnx import numpy_helper
-
-    from companion.detector_onnx import ModelError
-
-    model = onnx.load(str(path))
-    inits = {i.name: numpy_helper.to_array(i) for i in model.graph.initializer}
-    convs = [n for n in model.graph.node if n.op_type == "Conv"]
-    blocks = [m for m in net.body if isinstance(m, torch.nn.Sequential)]
-    if len(convs) != len(blocks) or "fc.0.weight" not in inits:
-        raise ModelError(f"{path}: not a one-member verifier of this architecture "
-                         f"({len(convs)} convolutions, the net has {len(blocks)})")
-    with torch.no_grad():
-        for node, block in zip(convs, blocks, strict=True):
-            conv, bn = block[0], block[1]
-            w, b = np.array(inits[node.input[1]]), np.array(inits[node.input[2]])
-            if tuple(w.shape) != tuple(conv.weight.shape):
-                raise ModelError(f"{path}: convolution {node.input[1]} is {w.shape}, "
-                                 f"the net's is {tuple(conv.weight.shape)}")
-            conv.weight.copy_(torch.from_numpy(w))
-            bn.weight.fill_(1.0)
-            bn.bias.copy_(torch.from_numpy(b))
-            bn.running_mean.zero_()
-            bn.running_var.fill_(1.0 - bn.eps)
-        for name in ("fc.0.weight", "fc.0.bias", "fc.2.weight", "fc.2.bias"):
-            dict(net.named_parameters())[name].copy_(torch.from_numpy(np.array(inits[name])))
-
-
 def average_nets(nets: list):
     """One module whose logit and box are the mean of `nets`' (each a `build_net` net)."""
     import torch
@@ -238,21 +192,6 @@ def train_members(data: dict[str, np.ndarray], cfg: VerifierConfig):
     return nets[0] if len(nets) == 1 else average_nets(nets)
 
 
-def class_target(overlap: np.ndarray, teacher_logit: np.ndarray | None, cfg: VerifierConfig
-                 ) -> tuple[np.ndarray, np.ndarray]:
-    """(target probability, weight) of each crop's class loss. Labels only: 1 at IoU >=
-    positive_iou, 0 below negative_iou, weight 0 in between. With a teacher and cfg.distill = a:
-    (1 - a) label + a teacher probability where the label is clear, and the teacher's
-    probability at weight a in between (where only the teacher has a view)."""
-    hard = (overlap >= cfg.positive_iou).astype(np.float32)
-    clear = (overlap >= cfg.positive_iou) | (overlap < cfg.negative_iou)
-    if teacher_logit is None or cfg.distill == 0:
-        return hard, clear.astype(np.float32)
-    a = np.float32(cfg.distill)
-    p_t = (1.0 / (1.0 + np.exp(-np.asarray(teacher_logit, np.float64)))).astype(np.float32)
-    return np.where(clear, (1 - a) * hard + a * p_t, p_t), np.where(clear, np.float32(1), a)
-
-
 def train_net(data: dict[str, np.ndarray], cfg: VerifierConfig):
     """Train `VerifierNet` on mined crops; returns the network (eval mode)."""
     import torch
@@ -260,8 +199,6 @@ def train_net(data: dict[str, np.ndarray], cfg: VerifierConfig):
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed + 1)
     net = build_net(cfg.width, cfg.channels)
-    if cfg.init:
-        load_exported(net, Path(cfg.init))
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     n = len(data["iou"])
     steps = cfg.epochs * max(1, n // cfg.batch)
@@ -269,10 +206,6 @@ def train_net(data: dict[str, np.ndarray], cfg: VerifierConfig):
     log.info("training verifier on %d crops (%.1f %% positive), %d steps", n, 100 * pos, steps)
     t0 = time.time()
     net.train()
-    if cfg.init:  # the loaded BatchNorms carry the folded export: keep them fixed (see load_exported)
-        for m in net.modules():
-            if isinstance(m, torch.nn.BatchNorm2d):
-                m.eval()
     for step in range(steps):
         for g in opt.param_groups:
             g["lr"] = cfg.lr * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * step / steps)))
@@ -283,8 +216,9 @@ def train_net(data: dict[str, np.ndarray], cfg: VerifierConfig):
         patch[flip] = patch[flip][..., ::-1]
         box[flip] = mirror_window_box(box[flip])
         overlap = data["iou"][idx]
-        taught = data["teacher"][idx] if "teacher" in data else None
-        y, w_cls = (torch.from_numpy(a) for a in class_target(overlap, taught, cfg))
+        y = torch.from_numpy((overlap >= cfg.positive_iou).astype(np.float32))
+        clear = (overlap >= cfg.positive_iou) | (overlap < cfg.negative_iou)
+        w_cls = torch.from_numpy(clear.astype(np.float32))
         w_box = torch.from_numpy((overlap >= cfg.box_iou).astype(np.float32))
         x, sc = torch.from_numpy(np.ascontiguousarray(patch)), torch.from_numpy(data["scalars"][idx])
         logit, pred = net(x, sc)
@@ -384,14 +318,6 @@ def _parser() -> argparse.ArgumentParser:
                    help="mark the verifier at --out to run each candidate at these box scales and "
                         "average them (before the combination is fitted; default: as the file has it, "
                         "[1] when new)")
-    p.add_argument("--teacher", type=Path, default=None,
-                   help="a verifier ONNX (read with its own views) whose logit of each mined crop is "
-                        "kept with the crops, for --distill")
-    p.add_argument("--distill", type=float, default=VerifierConfig.distill,
-                   help="weight of the teacher's probability in the class target (needs crops mined "
-                        "with --teacher)")
-    p.add_argument("--init", type=Path, default=None,
-                   help="start from this exported one-member verifier's weights (fine-tune)")
     p.add_argument("--ignore-invisible", action=argparse.BooleanOptionalAction,
                    default=VerifierConfig.ignore_invisible,
                    help="mine drones that left no trace in the depth map as ignore boxes")
@@ -406,12 +332,6 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--members must be at least 1, got {args.members}")
     if not 2 <= args.channels <= PATCH_CHANNELS:
         parser.error(f"--channels must be 2..{PATCH_CHANNELS} (crop_features' channels), got {args.channels}")
-    if not 0 <= args.distill <= 1:
-        parser.error(f"--distill must be in [0, 1], got {args.distill}")
-    if args.distill > 0 and args.teacher is None and (args.cache is None or not args.cache.is_file()):
-        parser.error("--distill needs --teacher (or a --cache mined with one)")
-    if args.init is not None and args.members != 1:
-        parser.error("--init fine-tunes one net: it needs --members 1")
     if train_extra_missing("train-verifier"):
         return 2
     import torch
@@ -422,8 +342,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = VerifierConfig(passes=args.passes, epochs=args.epochs, batch=args.batch, width=args.width,
                          seed=args.seed, lr=args.lr, patch_px=args.patch_px, channels=args.channels,
                          box_weight=args.box_weight, members=args.members,
-                         ignore_invisible=args.ignore_invisible, distill=args.distill,
-                         init=str(args.init) if args.init else "", appendage_p=args.appendage_p,
+                         ignore_invisible=args.ignore_invisible, appendage_p=args.appendage_p,
                          aniso_max=args.aniso_max)
     det = OnnxDetector(args.detector or DEFAULT_MODEL, intra_op_threads=args.threads, verifier=None)
     if not args.refit:
@@ -455,12 +374,8 @@ def _crops(args, det, cfg: VerifierConfig) -> dict[str, np.ndarray]:
         if data["patch"].shape[1] < cfg.channels:
             raise ValueError(f"{args.cache}: its crops have {data['patch'].shape[1]} channels, "
                              f"--channels {cfg.channels} needs more; mine again (another --cache)")
-        if cfg.distill > 0 and "teacher" not in data:
-            raise ValueError(f"{args.cache}: its crops carry no teacher logits; --distill needs crops "
-                             "mined with --teacher (another --cache)")
         return data
-    teacher = Verifier(args.teacher) if args.teacher is not None else None
-    data = mine(args.data, det, cfg, args.limit, teacher)
+    data = mine(args.data, det, cfg, args.limit)
     if args.cache is not None:
         args.cache.parent.mkdir(parents=True, exist_ok=True)
         np.savez(args.cache, **data)

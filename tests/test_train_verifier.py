@@ -103,61 +103,22 @@ def test_the_combination_is_fitted_on_scored_verifier_boxes(tmp_path):
     assert comb["fitted_on"] == [str(tmp_path / "val")]
 
 
-def test_the_class_target_mixes_in_the_teacher_where_asked():
-    cfg = tv.VerifierConfig()
-    overlap = np.float32([0.9, 0.4, 0.1])
-    y, w = tv.class_target(overlap, None, cfg)
-    assert y.tolist() == [1.0, 0.0, 0.0] and w.tolist() == [1.0, 0.0, 1.0]  # labels; the middle unscored
-    teacher = np.float32([0.0, 0.0, 0.0])  # probability 1/2 everywhere
-    y, w = tv.class_target(overlap, teacher, tv.VerifierConfig(distill=0.5))
-    np.testing.assert_allclose(y, [0.75, 0.5, 0.25])
-    np.testing.assert_allclose(w, [1.0, 0.5, 1.0])
-    y0, w0 = tv.class_target(overlap, teacher, tv.VerifierConfig(distill=0.0))
-    assert y0.tolist() == [1.0, 0.0, 0.0] and w0.tolist() == [1.0, 0.0, 1.0]
-
-
-def test_mining_with_a_teacher_keeps_the_crops_and_adds_its_logits(tmp_path):
-    from companion.verifier import DEFAULT_VERIFIER, Verifier
+def test_the_mining_augmentation_follows_the_config(tmp_path, monkeypatch):
+    """--appendage-p / --aniso-max reach the augmentation each mined frame gets (the defaults,
+    0.5 and 1.5, are v8's)."""
+    import models.train
     from sitl.dataset import make_frameset
 
-    make_frameset(tmp_path / "fs", frames=6, seed=5, progress=False)
+    assert (tv.VerifierConfig.appendage_p, tv.VerifierConfig.aniso_max) == (0.5, 1.5)
+    make_frameset(tmp_path / "fs", frames=2, seed=5, progress=False)
+    seen = []
+    real = models.train.augment
+
+    def spy(sample, aug, rng):
+        seen.append((aug.appendage_p, aug.aniso_max, aug.zoom_max))
+        return real(sample, aug, rng)
+
+    monkeypatch.setattr(models.train, "augment", spy)
     det = OnnxDetector(intra_op_threads=1, verifier=None)
-    cfg = tv.VerifierConfig(passes=1)
-    plain = tv.mine([tmp_path / "fs"], det, cfg)
-    teacher = Verifier(DEFAULT_VERIFIER)
-    taught = tv.mine([tmp_path / "fs"], det, cfg, teacher=teacher)
-    assert "teacher" not in plain
-    np.testing.assert_array_equal(taught["patch"], plain["patch"])
-    np.testing.assert_array_equal(taught["iou"], plain["iou"])
-    assert taught["teacher"].shape == plain["iou"].shape and np.all(np.isfinite(taught["teacher"]))
-
-
-def test_a_distillation_without_a_teacher_and_an_init_with_members_are_refused(capsys):
-    with pytest.raises(SystemExit):
-        tv.main(["--distill", "0.5"])
-    assert "--teacher" in capsys.readouterr().err
-    with pytest.raises(SystemExit):
-        tv.main(["--distill", "1.5", "--teacher", "x.onnx"])
-    assert "[0, 1]" in capsys.readouterr().err
-    with pytest.raises(SystemExit):
-        tv.main(["--init", "x.onnx", "--members", "2"])
-    assert "--members 1" in capsys.readouterr().err
-
-
-def test_an_exported_verifier_loads_back_into_torch_with_its_outputs():
-    torch = pytest.importorskip("torch")
-    pytest.importorskip("onnx")
-    from companion.verifier import DEFAULT_VERIFIER, Verifier
-
-    ver = Verifier(DEFAULT_VERIFIER)
-    net = tv.build_net(tv.VerifierConfig.width, ver.channels)
-    tv.load_exported(net, DEFAULT_VERIFIER)
-    net.eval()
-    rng = np.random.default_rng(0)
-    x = rng.random((5, ver.channels, ver.patch_px, ver.patch_px), dtype=np.float32)
-    sc = rng.random((5, 3), dtype=np.float32)
-    want_logit, want_box = ver._sess.run(None, {"patch": x, "scalars": sc})
-    with torch.no_grad():
-        logit, box = net(torch.from_numpy(x), torch.from_numpy(sc))
-    np.testing.assert_allclose(logit.numpy(), want_logit.reshape(-1), atol=1e-4)
-    np.testing.assert_allclose(box.numpy(), want_box, atol=1e-5)
+    tv.mine([tmp_path / "fs"], det, tv.VerifierConfig(passes=1, appendage_p=1.0, aniso_max=2.0))
+    assert seen == [(1.0, 2.0, 2.5)] * 2
