@@ -1,6 +1,6 @@
 """`companion dataset make|import|export`: labelled depth frame-sets (../shared/FRAMESET.md).
 
-- ``make OUT --frames N --seed S [--models ...] [--camera ...] [--depth model|sgbm]``:
+- ``make OUT --frames N --seed S [--models ...] [--camera ...] [--depth model|sgbm] [--distractors ...]``:
   randomised frames from the simulator (sitl.dataset); ``--depth sgbm`` matches a rendered
   stereo pair with OpenCV SGBM instead of the parametric noise model.
 - ``import SRC OUT --camera ...``: a folder of depth and segmentation images from another
@@ -177,6 +177,9 @@ def _parser() -> argparse.ArgumentParser:
     m.add_argument("--camera", default="zed-vga", choices=CAMERA_PRESETS)
     m.add_argument("--depth", default="model", choices=("model", "sgbm"),
                    help="depth source: parametric stereo noise (model) or SGBM on a rendered pair")
+    m.add_argument("--distractors", nargs="+", default=None, metavar="KIND",
+                   help="distractor kinds drawn (default: the training kinds; lamp sign bag disc are "
+                        "never in training frames)")
     m.add_argument("--workers", type=int, default=1, help="processes rendering frames (same files)")
     m.add_argument("--no-progress", action="store_true")
     i = sub.add_parser("import", help="depth + segmentation images from another simulator")
@@ -204,7 +207,7 @@ def main(argv: list[str] | None = None) -> int:
 
             make_frameset(args.out, frames=args.frames, seed=args.seed, models=args.models,
                           camera=args.camera, progress=not args.no_progress, depth_source=args.depth,
-                          workers=args.workers)
+                          workers=args.workers, distractors=args.distractors)
             summary = {"out": str(args.out), "frames": args.frames}
         elif args.cmd == "import":
             n = import_folder(args.src, args.out, _camera(args.camera), args.depth_unit,

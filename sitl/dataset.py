@@ -10,7 +10,8 @@ are kept) and two seeds never share a frame. Per frame:
 - 0-3 drones from `models`, ranges drawn over 0.7-25 m with extra weight on 10-20 m, centres
   anywhere in the image and a little beyond (so some are cut by the frame edge), any
   attitude (mostly near level, sometimes steep), sometimes behind a deliberate occluder;
-- 0-4 distractors (`sitl.drones.DISTRACTOR_KINDS`) in view;
+- 0-4 distractors (`sitl.drones.DISTRACTOR_KINDS` unless other kinds are asked for, e.g. the
+  `HELDOUT_DISTRACTOR_KINDS` that training frames never hold) in view;
 - stereo noise from `StereoNoiseModel.randomised` (a different matcher every frame), or with
   ``depth_source="sgbm"`` depth matched by OpenCV SGBM on a rendered textured stereo pair
   (`sitl.stereo_sgbm.SgbmStereo.randomised`, a different matcher setting every frame; such
@@ -35,7 +36,13 @@ import numpy as np
 from companion.frames import R_from_euler, R_ned_cam
 from companion.frameset import DroneLabel, write_camera, write_frame
 from companion.types import CameraModel, Pose, camera_preset
-from sitl.drones import DISTRACTOR_KINDS, TRAIN_MODELS, DroneInstance, distractor_primitives
+from sitl.drones import (
+    ALL_DISTRACTOR_KINDS,
+    DISTRACTOR_KINDS,
+    TRAIN_MODELS,
+    DroneInstance,
+    distractor_primitives,
+)
 from sitl.render import DepthRenderer
 from sitl.scene import Box, Cylinder, Ground, Primitive, Sphere
 from sitl.stereo import StereoNoiseModel
@@ -156,7 +163,8 @@ MIN_VALID_FRACTION = 0.01
 
 
 def sample_frame(rng: np.random.Generator, renderer: DepthRenderer, models: tuple[str, ...],
-                 depth_source: str = "model") -> SampledFrame:
+                 depth_source: str = "model", distractors: tuple[str, ...] = DISTRACTOR_KINDS
+                 ) -> SampledFrame:
     """Draw and render one labelled frame (see the module docstring).
 
     A draw whose noisy depth has under `MIN_VALID_FRACTION` usable pixels (camera in the sky,
@@ -164,14 +172,14 @@ def sample_frame(rng: np.random.Generator, renderer: DepthRenderer, models: tupl
     score, and a detector rejects it as invalid input: it is drawn again from the same rng.
     """
     for _ in range(20):
-        f = _draw(rng, renderer, models, depth_source)
+        f = _draw(rng, renderer, models, depth_source, distractors)
         if np.count_nonzero(f.depth_m) >= MIN_VALID_FRACTION * f.depth_m.size:
             return f
     return f
 
 
 def _draw(rng: np.random.Generator, renderer: DepthRenderer, models: tuple[str, ...],
-          depth_source: str = "model") -> SampledFrame:
+          depth_source: str = "model", distractors: tuple[str, ...] = DISTRACTOR_KINDS) -> SampledFrame:
     cam = renderer.camera
     kind = str(rng.choice(SCENE_KINDS, p=(0.5, 0.3, 0.2)))
     ceiling = np.inf
@@ -195,7 +203,7 @@ def _draw(rng: np.random.Generator, renderer: DepthRenderer, models: tuple[str, 
             extra_prims.append(_occluder(rng, o, p))
     kinds = []
     for _ in range(int(rng.choice(5, p=(0.35, 0.25, 0.2, 0.1, 0.1)))):
-        k = str(rng.choice(DISTRACTOR_KINDS))
+        k = str(rng.choice(distractors))
         p = _point_in_view(rng, cam, pose, _u(rng, 1.0, 25.0), margin_px=0.0)
         p[2] = min(p[2], -0.2)
         extra_prims.extend(distractor_primitives(k, p, rng))
@@ -228,10 +236,13 @@ def _draw(rng: np.random.Generator, renderer: DepthRenderer, models: tuple[str, 
 
 def make_frameset(out_dir: str | Path, *, frames: int, seed: int, models: list[str] | None = None,
                   camera: str | CameraModel = "zed-vga", progress: bool = True,
-                  depth_source: str = "model", workers: int = 1) -> Path:
+                  depth_source: str = "model", workers: int = 1,
+                  distractors: list[str] | None = None) -> Path:
     """Write `frames` frames to `out_dir` (FRAMESET v1); frames already there are kept.
     `depth_source`: "model" (parametric stereo noise) or "sgbm" (real matching). Frame i draws
-    from its own generator (seed, i), so `workers` processes write the same files as one."""
+    from its own generator (seed, i), so `workers` processes write the same files as one.
+    `distractors`: the kinds drawn (default: the training kinds, `sitl.drones.DISTRACTOR_KINDS`;
+    `HELDOUT_DISTRACTOR_KINDS` are never in training frames)."""
     from tqdm import tqdm
 
     if frames < 0:
@@ -242,6 +253,10 @@ def make_frameset(out_dir: str | Path, *, frames: int, seed: int, models: list[s
         raise ValueError(f"depth source must be one of {', '.join(DEPTH_SOURCES)}, got {depth_source!r}")
     cam = camera_preset(camera) if isinstance(camera, str) else camera
     models_t = tuple(models) if models else TRAIN_MODELS
+    kinds_t = tuple(distractors) if distractors else DISTRACTOR_KINDS
+    unknown = [k for k in kinds_t if k not in ALL_DISTRACTOR_KINDS]
+    if unknown:
+        raise ValueError(f"unknown distractor kinds {unknown}; known: {', '.join(ALL_DISTRACTOR_KINDS)}")
     for m in models_t:
         DroneInstance(m, np.zeros(3), np.eye(3))  # fail early, with the list of known models
     out = Path(out_dir)
@@ -250,14 +265,14 @@ def make_frameset(out_dir: str | Path, *, frames: int, seed: int, models: list[s
     bar = tqdm(total=frames, initial=frames - len(todo), disable=not progress, desc=f"dataset {out.name}",
                file=sys.stderr, mininterval=2.0)
     if workers == 1 or len(todo) < 2:
-        job = _FrameJob(out, models_t, depth_source, seed, DepthRenderer(cam))
+        job = _FrameJob(out, models_t, depth_source, seed, DepthRenderer(cam), kinds_t)
         for i in todo:
             job(i)
             bar.update(1)
     else:
         from concurrent.futures import ProcessPoolExecutor
 
-        job = _FrameJob(out, models_t, depth_source, seed)
+        job = _FrameJob(out, models_t, depth_source, seed, distractors=kinds_t)
         with ProcessPoolExecutor(max_workers=workers, initializer=_init_worker, initargs=(cam,)) as pool:
             for _ in pool.map(job, todo, chunksize=8):
                 bar.update(1)
@@ -283,9 +298,11 @@ class _FrameJob:
     depth_source: str
     seed: int
     renderer: DepthRenderer | None = None
+    distractors: tuple[str, ...] = DISTRACTOR_KINDS
 
     def __call__(self, i: int) -> None:
         renderer = self.renderer or _worker_renderer
-        f = sample_frame(np.random.default_rng([self.seed, i]), renderer, self.models, self.depth_source)
+        f = sample_frame(np.random.default_rng([self.seed, i]), renderer, self.models, self.depth_source,
+                         self.distractors)
         # The depth PNG is written before the labels, so a frame counts only once complete.
         write_frame(self.out, f"{i:06d}", f.depth_m, f.drones, seg=f.seg, extra=f.extra)

@@ -231,6 +231,45 @@ def _kite(pl: _Placer, rng: np.random.Generator) -> None:
     pl.rod((0.0, 0.0, 0.3 * w), (0.0, 0.0, 0.3 * w + 1.5), 0.01)
 
 
+def _lamp(p: np.ndarray, R: np.ndarray, rng: np.random.Generator) -> tuple[Primitive, ...]:
+    """A street lamp standing on D = 0 below `p`: a post up to about `p`'s height, an arm at its
+    top (heading `R`) and a lamp head at the arm's end."""
+    top = float(max(2.0, -p[2] + rng.uniform(0.2, 1.0)))
+    arm = float(rng.uniform(0.6, 1.5))
+    post = Cylinder((float(p[0]), float(p[1]), 0.0), (0.0, 0.0, -1.0), float(rng.uniform(0.05, 0.1)), top)
+    pl = _Placer(np.array([p[0], p[1], -top]), R)
+    pl.rod((0.0, 0.0, 0.0), (arm, 0.0, 0.0), 0.03)
+    pl.box((arm, 0.0, 0.08), (0.5, 0.25, 0.12))
+    return (post, *pl.parts)
+
+
+def _sign(p: np.ndarray, R: np.ndarray, rng: np.random.Generator) -> tuple[Primitive, ...]:
+    """A road sign standing on D = 0 below `p`: a thin post up to `p`'s height with a flat board
+    (square or round, facing along `R`'s x) on top."""
+    top = float(max(1.5, -p[2]))
+    post = Cylinder((float(p[0]), float(p[1]), 0.0), (0.0, 0.0, -1.0), 0.03, top)
+    pl = _Placer(np.array([p[0], p[1], -top]), R)
+    w = float(rng.uniform(0.4, 0.9))
+    if rng.random() < 0.5:
+        pl.box((0.0, 0.0, -w / 2), (0.02, w, w))
+    else:
+        pl.cyl((-0.01, 0.0, -w / 2), (1.0, 0.0, 0.0), w / 2, 0.02)
+    return (post, *pl.parts)
+
+
+def _bag(pl: _Placer, rng: np.random.Generator) -> None:
+    """A windblown plastic bag or sheet: a few thin, tilted plates and lumps about 0.3-0.6 m."""
+    size = float(rng.uniform(0.3, 0.6))
+    for _ in range(int(rng.integers(2, 5))):
+        c = rng.normal(0.0, 0.2 * size, 3)
+        if rng.random() < 0.6:
+            pl.box(tuple(c), (float(rng.uniform(0.3, 0.8)) * size, float(rng.uniform(0.3, 0.8)) * size, 0.01),
+                   yaw=float(rng.uniform(-np.pi, np.pi)), pitch=float(rng.uniform(-1.2, 1.2)),
+                   roll=float(rng.uniform(-1.2, 1.2)))
+        else:
+            pl.sphere(tuple(c), float(rng.uniform(0.1, 0.25)) * size)
+
+
 def distractor_primitives(kind: str, p_ned_m, rng: np.random.Generator) -> tuple[Primitive, ...]:
     """Primitives of one non-drone object near `p_ned_m` with random size and heading.
 
@@ -261,9 +300,22 @@ def distractor_primitives(kind: str, p_ned_m, rng: np.random.Generator) -> tuple
         pl.cyl((0.0, 0.0, r), (0.0, 0.0, 1.0), 0.003, float(rng.uniform(0.5, 1.5)))
     elif kind == "kite":
         _kite(pl, rng)
+    elif kind == "lamp":
+        return _lamp(p, pl.R, rng)
+    elif kind == "sign":
+        return _sign(p, pl.R, rng)
+    elif kind == "bag":
+        _bag(pl, rng)
+    elif kind == "disc":  # a frisbee or a lid, tilted
+        r = float(rng.uniform(0.1, 0.2))
+        pl.cyl((0.0, 0.0, 0.0), (float(rng.uniform(-0.5, 0.5)), float(rng.uniform(-0.5, 0.5)), 1.0), r, 0.03)
     else:
-        raise ValueError(f"unknown distractor {kind!r}; known: {', '.join(DISTRACTOR_KINDS)}")
+        raise ValueError(f"unknown distractor {kind!r}; known: {', '.join(ALL_DISTRACTOR_KINDS)}")
     return tuple(pl.parts)
 
 
 DISTRACTOR_KINDS: tuple[str, ...] = ("bird", "ball", "pole", "wire", "branch", "balloon", "kite")
+# never in the training frames (`companion dataset make --distractors`): false alarms on objects
+# the detector never saw are measured, not assumed, as for the held-out airframes
+HELDOUT_DISTRACTOR_KINDS: tuple[str, ...] = ("lamp", "sign", "bag", "disc")
+ALL_DISTRACTOR_KINDS: tuple[str, ...] = DISTRACTOR_KINDS + HELDOUT_DISTRACTOR_KINDS

@@ -145,3 +145,15 @@ def test_cli_export_yolo(tmp_path):
     assert (tmp_path / "y" / "labels" / "000001.txt").read_text() == ""
     img = cv2.imread(str(tmp_path / "y" / "images" / "000000.png"))
     assert img.shape == (376, 672, 3) and int(img[0, 0, 0]) == round(5.0 * 255 / 20.0)
+
+
+def test_frames_hold_only_the_distractor_kinds_asked_for(tmp_path, capsys):
+    rc = dataset_cli.main(["make", str(tmp_path / "d"), "--frames", "12", "--seed", "4", "--no-progress",
+                           "--distractors", "lamp", "disc"])
+    assert rc == 0
+    kinds = {k for f in iter_frames(tmp_path / "d") for k in f.extra.get("distractors", [])}
+    assert kinds and kinds <= {"lamp", "disc"}
+    capsys.readouterr()
+    assert dataset_cli.main(["make", str(tmp_path / "e"), "--frames", "1", "--seed", "4",
+                             "--distractors", "ufo"]) == 2
+    assert "unknown distractor kinds ['ufo']" in capsys.readouterr().err

@@ -5,8 +5,10 @@ from hypothesis import strategies as st
 
 from companion.frames import R_from_euler
 from sitl.drones import (
+    ALL_DISTRACTOR_KINDS,
     DISTRACTOR_KINDS,
     DRONE_MODELS,
+    HELDOUT_DISTRACTOR_KINDS,
     HELDOUT_MODELS,
     TRAIN_MODELS,
     DroneInstance,
@@ -118,7 +120,7 @@ def test_drone_instance_validates():
         drone_primitives("blimp", np.zeros(3), np.eye(3))
 
 
-@pytest.mark.parametrize("kind", DISTRACTOR_KINDS)
+@pytest.mark.parametrize("kind", ALL_DISTRACTOR_KINDS)
 def test_distractors_build_deterministically_near_their_point(kind):
     p = np.array([20.0, -3.0, -6.0])
     a = distractor_primitives(kind, p, np.random.default_rng(5))
@@ -128,8 +130,13 @@ def test_distractors_build_deterministically_near_their_point(kind):
     assert np.all(np.isfinite(pts))
     # every distractor touches the 3 m neighbourhood of its point (a wire or pole passes it)
     assert np.min(np.linalg.norm(pts - p, axis=1)) < 3.0 or kind in ("wire", "pole")
-    if kind == "pole":
-        assert a[0].base_ned_m[2] == 0.0 and a[0].length_m >= 6.0
+    if kind in ("pole", "lamp", "sign"):  # they stand on the ground and reach the point's height
+        assert a[0].base_ned_m[2] == 0.0 and a[0].length_m >= 6.0 - 0.01
+
+
+def test_the_held_out_distractors_are_not_training_kinds():
+    assert set(HELDOUT_DISTRACTOR_KINDS).isdisjoint(DISTRACTOR_KINDS)
+    assert ALL_DISTRACTOR_KINDS == DISTRACTOR_KINDS + HELDOUT_DISTRACTOR_KINDS
 
 
 def test_distractor_sizes_vary_with_rng():
