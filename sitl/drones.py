@@ -306,6 +306,11 @@ def distractor_primitives(kind: str, p_ned_m, rng: np.random.Generator) -> tuple
         return _sign(p, pl.R, rng)
     elif kind == "bag":
         _bag(pl, rng)
+    elif kind == "panel":  # a hard negative: a drone-sized flat board or parcel, any attitude
+        a, b = float(rng.uniform(0.15, 0.5)), float(rng.uniform(0.1, 0.4))
+        t = float(rng.uniform(0.01, 0.05)) if rng.random() < 0.5 else float(rng.uniform(0.1, 0.3))
+        pl.box((0.0, 0.0, 0.0), (a, b, t), yaw=float(rng.uniform(-np.pi, np.pi)),
+               pitch=float(rng.uniform(-1.5, 1.5)), roll=float(rng.uniform(-1.5, 1.5)))
     elif kind == "disc":  # a frisbee or a lid, tilted
         r = float(rng.uniform(0.1, 0.2))
         pl.cyl((0.0, 0.0, 0.0), (float(rng.uniform(-0.5, 0.5)), float(rng.uniform(-0.5, 0.5)), 1.0), r, 0.03)
@@ -318,4 +323,7 @@ DISTRACTOR_KINDS: tuple[str, ...] = ("bird", "ball", "pole", "wire", "branch", "
 # never in the training frames (`companion dataset make --distractors`): false alarms on objects
 # the detector never saw are measured, not assumed, as for the held-out airframes
 HELDOUT_DISTRACTOR_KINDS: tuple[str, ...] = ("lamp", "sign", "bag", "disc")
-ALL_DISTRACTOR_KINDS: tuple[str, ...] = DISTRACTOR_KINDS + HELDOUT_DISTRACTOR_KINDS
+# drone-sized flat boards and parcels: hard negatives a training run may add (rectangular, so
+# the held-out disc stays unseen); not among the default kinds, so existing seeds render as before
+HARD_NEGATIVE_KINDS: tuple[str, ...] = ("panel",)
+ALL_DISTRACTOR_KINDS: tuple[str, ...] = DISTRACTOR_KINDS + HELDOUT_DISTRACTOR_KINDS + HARD_NEGATIVE_KINDS

@@ -8,6 +8,7 @@ from sitl.drones import (
     ALL_DISTRACTOR_KINDS,
     DISTRACTOR_KINDS,
     DRONE_MODELS,
+    HARD_NEGATIVE_KINDS,
     HELDOUT_DISTRACTOR_KINDS,
     HELDOUT_MODELS,
     TRAIN_MODELS,
@@ -136,7 +137,8 @@ def test_distractors_build_deterministically_near_their_point(kind):
 
 def test_the_held_out_distractors_are_not_training_kinds():
     assert set(HELDOUT_DISTRACTOR_KINDS).isdisjoint(DISTRACTOR_KINDS)
-    assert ALL_DISTRACTOR_KINDS == DISTRACTOR_KINDS + HELDOUT_DISTRACTOR_KINDS
+    assert set(HARD_NEGATIVE_KINDS).isdisjoint(DISTRACTOR_KINDS + HELDOUT_DISTRACTOR_KINDS)
+    assert ALL_DISTRACTOR_KINDS == DISTRACTOR_KINDS + HELDOUT_DISTRACTOR_KINDS + HARD_NEGATIVE_KINDS
 
 
 def test_distractor_sizes_vary_with_rng():
