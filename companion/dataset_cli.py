@@ -178,8 +178,8 @@ def _parser() -> argparse.ArgumentParser:
     m.add_argument("--depth", default="model", choices=("model", "sgbm"),
                    help="depth source: parametric stereo noise (model) or SGBM on a rendered pair")
     m.add_argument("--distractors", nargs="+", default=None, metavar="KIND",
-                   help="distractor kinds drawn (default: the training kinds; lamp sign bag disc are "
-                        "never in training frames)")
+                   help="distractor kinds drawn, repeat one to weight it (default: the training kinds; "
+                        "lamp sign bag disc are never in training frames; panel is a hard negative)")
     m.add_argument("--workers", type=int, default=1, help="processes rendering frames (same files)")
     m.add_argument("--no-progress", action="store_true")
     i = sub.add_parser("import", help="depth + segmentation images from another simulator")
