@@ -231,12 +231,17 @@ def _kite(pl: _Placer, rng: np.random.Generator) -> None:
     pl.rod((0.0, 0.0, 0.3 * w), (0.0, 0.0, 0.3 * w + 1.5), 0.01)
 
 
+def _post(p: np.ndarray, radius_m: float, height_m: float) -> Cylinder:
+    """A vertical post standing on D = 0 under `p`, `height_m` tall."""
+    return Cylinder((float(p[0]), float(p[1]), 0.0), (0.0, 0.0, -1.0), radius_m, height_m)
+
+
 def _lamp(p: np.ndarray, R: np.ndarray, rng: np.random.Generator) -> tuple[Primitive, ...]:
     """A street lamp standing on D = 0 below `p`: a post up to about `p`'s height, an arm at its
     top (heading `R`) and a lamp head at the arm's end."""
     top = float(max(2.0, -p[2] + rng.uniform(0.2, 1.0)))
     arm = float(rng.uniform(0.6, 1.5))
-    post = Cylinder((float(p[0]), float(p[1]), 0.0), (0.0, 0.0, -1.0), float(rng.uniform(0.05, 0.1)), top)
+    post = _post(p, float(rng.uniform(0.05, 0.1)), top)
     pl = _Placer(np.array([p[0], p[1], -top]), R)
     pl.rod((0.0, 0.0, 0.0), (arm, 0.0, 0.0), 0.03)
     pl.box((arm, 0.0, 0.08), (0.5, 0.25, 0.12))
@@ -247,7 +252,7 @@ def _sign(p: np.ndarray, R: np.ndarray, rng: np.random.Generator) -> tuple[Primi
     """A road sign standing on D = 0 below `p`: a thin post up to `p`'s height with a flat board
     (square or round, facing along `R`'s x) on top."""
     top = float(max(1.5, -p[2]))
-    post = Cylinder((float(p[0]), float(p[1]), 0.0), (0.0, 0.0, -1.0), 0.03, top)
+    post = _post(p, 0.03, top)
     pl = _Placer(np.array([p[0], p[1], -top]), R)
     w = float(rng.uniform(0.4, 0.9))
     if rng.random() < 0.5:
@@ -286,8 +291,7 @@ def distractor_primitives(kind: str, p_ned_m, rng: np.random.Generator) -> tuple
         pl.sphere((0.0, 0.0, 0.0), float(rng.uniform(0.1, 0.4)))
     elif kind == "pole":
         top = p[2] - float(rng.uniform(0.5, 3.0))
-        return (Cylinder((float(p[0]), float(p[1]), 0.0), (0.0, 0.0, -1.0),
-                         float(rng.uniform(0.05, 0.2)), float(max(1.0, -top))),)
+        return (_post(p, float(rng.uniform(0.05, 0.2)), float(max(1.0, -top))),)
     elif kind == "wire":
         length = float(rng.uniform(20.0, 60.0))
         for k in range(int(rng.integers(1, 4))):         # one to three parallel conductors
