@@ -173,7 +173,8 @@ def _parser() -> argparse.ArgumentParser:
     m.add_argument("out", type=Path)
     m.add_argument("--frames", type=int, required=True)
     m.add_argument("--seed", type=int, required=True)
-    m.add_argument("--models", nargs="+", default=None, help="drone models (default: the training model)")
+    m.add_argument("--models", nargs="+", default=None, help="drone models (default: the training model; "
+                   "quad-varied: the training quad with varied proportions, labelled quad)")
     m.add_argument("--camera", default="zed-vga", choices=CAMERA_PRESETS)
     m.add_argument("--depth", default="model", choices=("model", "sgbm"),
                    help="depth source: parametric stereo noise (model) or SGBM on a rendered pair")

@@ -7,7 +7,8 @@ are kept) and two seeds never share a frame. Per frame:
 - a scene: ``outdoor`` (ground, buildings, trees, poles), ``indoor`` (a room or hall with
   walls, ceiling, pillars and furniture) or ``open`` (ground and sky only);
 - a host pose: height, roll/pitch up to ~30 deg, any heading;
-- 0-3 drones from `models`, ranges drawn over 0.7-25 m with extra weight on 10-20 m, centres
+- 0-3 drones from `models` (`quad-varied`: each one of `sitl.drones.QUAD_VARIANTS` proportions
+  of the training quad, labelled `quad`), ranges drawn over 0.7-25 m with extra weight on 10-20 m, centres
   anywhere in the image and a little beyond (so some are cut by the frame edge), any
   attitude (mostly near level, sometimes steep), sometimes behind a deliberate occluder;
 - 0-4 distractors (`sitl.drones.DISTRACTOR_KINDS` unless other kinds are asked for, e.g. the
@@ -39,8 +40,11 @@ from companion.types import CameraModel, Pose, camera_preset
 from sitl.drones import (
     ALL_DISTRACTOR_KINDS,
     DISTRACTOR_KINDS,
+    QUAD_VARIANTS,
+    QUAD_VARIED,
     TRAIN_MODELS,
     DroneInstance,
+    base_model,
     distractor_primitives,
 )
 from sitl.render import DepthRenderer
@@ -198,7 +202,10 @@ def _draw(rng: np.random.Generator, renderer: DepthRenderer, models: tuple[str, 
         p = _point_in_view(rng, cam, pose, _range_m(rng), margin_px=20.0)
         if kind == "indoor":
             p[2] = min(p[2], -0.3)
-        drones.append(DroneInstance(str(rng.choice(models)), p, _drone_attitude(rng)))
+        model = str(rng.choice(models))
+        if model == QUAD_VARIED:
+            model = f"quad~{int(rng.integers(QUAD_VARIANTS))}"
+        drones.append(DroneInstance(model, p, _drone_attitude(rng)))
         if rng.random() < 0.15:
             extra_prims.append(_occluder(rng, o, p))
     kinds = []
@@ -223,7 +230,7 @@ def _draw(rng: np.random.Generator, renderer: DepthRenderer, models: tuple[str, 
         if t.visible_px >= MIN_VISIBLE_PX and t.occluded_fraction <= MAX_OCCLUDED \
                 and 0 < t.center_cam_m[2] <= cam.max_depth_m:
             labels.append(DroneLabel(tuple(int(v) for v in t.bbox),
-                                     tuple(float(v) for v in t.center_cam_m), t.model))
+                                     tuple(float(v) for v in t.center_cam_m), base_model(t.model)))
             seg[rendered.seg == k] = len(labels)
         else:
             ignore.append(tuple(int(v) for v in t.bbox))
@@ -258,7 +265,8 @@ def make_frameset(out_dir: str | Path, *, frames: int, seed: int, models: list[s
     if unknown:
         raise ValueError(f"unknown distractor kinds {unknown}; known: {', '.join(ALL_DISTRACTOR_KINDS)}")
     for m in models_t:
-        DroneInstance(m, np.zeros(3), np.eye(3))  # fail early, with the list of known models
+        if m != QUAD_VARIED:
+            DroneInstance(m, np.zeros(3), np.eye(3))  # fail early, with the list of known models
     out = Path(out_dir)
     write_camera(out, cam)
     todo = [i for i in range(frames) if not (out / "frames" / f"{i:06d}.json").is_file()]

@@ -31,8 +31,7 @@ class DroneInstance:
     R_ned_body: np.ndarray
 
     def __post_init__(self) -> None:
-        if self.model not in _BUILDERS:
-            raise ValueError(f"unknown drone model {self.model!r}; known: {', '.join(DRONE_MODELS)}")
+        _builder(self.model)  # ValueError naming the known models
         p = np.asarray(self.p_ned_m, dtype=np.float64)
         R = np.asarray(self.R_ned_body, dtype=np.float64)
         if p.shape != (3,) or R.shape != (3, 3) or not (np.all(np.isfinite(p)) and np.all(np.isfinite(R))):
@@ -105,18 +104,76 @@ def _rotors(pl: _Placer, n: int, r_m: float, z_m: float, arm_r_m: float, motor_r
     return centres
 
 
-def _quad(pl: _Placer) -> None:
-    """Parrot AR.Drone 2.0 with the indoor hull: ~0.52 x 0.52 m, X-frame, four guard rings."""
-    pl.box((0.0, 0.0, 0.0), (0.30, 0.10, 0.12))          # body shell with battery bay
-    pl.box((0.11, 0.0, -0.065), (0.08, 0.08, 0.02))      # nose dome of the shell
-    centres = _rotors(pl, 4, 0.19, -0.01, 0.007, 0.014, 0.03, 0.10, np.pi / 4)
+@dataclass(frozen=True)
+class QuadShape:
+    """Proportions of an AR.Drone-like quadrotor, metres; the defaults are the AR.Drone 2.0 with
+    its indoor hull. `ring_r_m` = 0: the outdoor hull (no guard rings, no hull bars)."""
+
+    body_m: tuple[float, float, float] = (0.30, 0.10, 0.12)
+    dome_at_m: tuple[float, float] | None = (0.11, -0.065)  # nose dome of the shell (x, z)
+    arm_m: float = 0.19                  # centre to rotor centre
+    arm_radius_m: float = 0.007
+    motor_r_m: float = 0.014
+    motor_h_m: float = 0.03
+    prop_r_m: float = 0.10
+    phase_rad: float = np.pi / 4
+    ring_r_m: float = 0.125
+    ring_h_m: float = 0.045
+    bar_offset_m: float = 0.25           # hull bars along both sides and across the nose
+    bar_len_m: float = 0.26
+    nose_bar_x_m: float = 0.24
+
+
+AR_DRONE = QuadShape()
+QUAD_VARIANTS = 64  # `quad~0` .. `quad~63`: fixed, seeded variations of the training quad
+QUAD_VARIED = "quad-varied"  # a dataset model name: each drone one of the QUAD_VARIANTS
+
+
+def quad_variant(k: int) -> QuadShape:
+    """Variant `k` of the training quad: the same airframe family (four rotors on an X frame,
+    body shell, guard rings on about 60 %), with every proportion drawn around the AR.Drone's
+    from a generator seeded by `k` (arm 0.75-1.5x, props 0.7-1.4x, body 0.6-1.8x per axis,
+    thicker arms and motors). Shape variety for training, never another airframe's shape."""
+    if not 0 <= k < QUAD_VARIANTS:
+        raise ValueError(f"quad variant must be in [0, {QUAD_VARIANTS}), got {k}")
+    rng = np.random.default_rng([0x9AD, k])
+    d = AR_DRONE
+    arm = d.arm_m * float(rng.uniform(0.75, 1.5))
+    prop = min(d.prop_r_m * float(rng.uniform(0.7, 1.4)), 0.6 * arm)
+    rings = rng.random() < 0.6
+    ring_r = prop + 0.025 if rings else 0.0
+    reach = arm * np.sin(np.pi / 4) + ring_r
+    body = tuple(float(b * rng.uniform(lo, hi)) for b, (lo, hi) in
+                 zip(d.body_m, ((0.6, 1.4), (0.7, 1.8), (0.6, 1.4)), strict=True))
+    dome = (0.11 * body[0] / d.body_m[0], -0.065 * body[2] / d.body_m[2]) if rng.random() < 0.7 else None
+    return QuadShape(body_m=body, dome_at_m=dome, arm_m=arm,
+                     arm_radius_m=d.arm_radius_m * float(rng.uniform(1.0, 2.5)),
+                     motor_r_m=d.motor_r_m * float(rng.uniform(0.8, 1.6)),
+                     motor_h_m=d.motor_h_m * float(rng.uniform(0.7, 1.5)), prop_r_m=prop,
+                     phase_rad=np.pi / 4 + float(rng.uniform(-0.2, 0.2)), ring_r_m=ring_r,
+                     ring_h_m=d.ring_h_m * float(rng.uniform(0.6, 1.5)),
+                     bar_offset_m=float(reach - 0.01),
+                     bar_len_m=float(2.0 * arm * np.sin(np.pi / 4)), nose_bar_x_m=float(reach - 0.02))
+
+
+def _quad(pl: _Placer, q: QuadShape = AR_DRONE) -> None:
+    """Parrot AR.Drone 2.0 with the indoor hull: ~0.52 x 0.52 m, X-frame, four guard rings
+    (other proportions with `q`, see `quad_variant`)."""
+    pl.box((0.0, 0.0, 0.0), q.body_m)                    # body shell with battery bay
+    if q.dome_at_m is not None:
+        pl.box((q.dome_at_m[0], 0.0, q.dome_at_m[1]), (0.08, 0.08, 0.02))
+    centres = _rotors(pl, 4, q.arm_m, -0.01, q.arm_radius_m, q.motor_r_m, q.motor_h_m, q.prop_r_m,
+                      q.phase_rad)
+    if q.ring_r_m <= 0.0:
+        return
     for c in centres:
         # expanded-foam guard ring around each rotor, open at top and bottom
-        pl.cyl(c + np.array([0.0, 0.0, 0.02]), _UP, 0.125, 0.045, capped=False)
+        pl.cyl(c + np.array([0.0, 0.0, 0.02]), _UP, q.ring_r_m, q.ring_h_m, capped=False)
     # hull bars joining the rings along both sides and across the nose
-    pl.box((0.0, 0.25, -0.02), (0.26, 0.02, 0.03))
-    pl.box((0.0, -0.25, -0.02), (0.26, 0.02, 0.03))
-    pl.box((0.24, 0.0, -0.02), (0.02, 0.26, 0.03))
+    o, n = q.bar_offset_m, q.bar_len_m
+    pl.box((0.0, o, -0.02), (n, 0.02, 0.03))
+    pl.box((0.0, -o, -0.02), (n, 0.02, 0.03))
+    pl.box((q.nose_bar_x_m, 0.0, -0.02), (0.02, n, 0.03))
 
 
 def _hex(pl: _Placer) -> None:
@@ -189,14 +246,28 @@ TRAIN_MODELS: tuple[str, ...] = ("quad",)
 HELDOUT_MODELS: tuple[str, ...] = tuple(m for m in DRONE_MODELS if m not in TRAIN_MODELS)
 
 
+def _builder(model: str) -> Callable[[_Placer], None]:
+    """The builder of a named airframe or of a training-quad variant `quad~K`."""
+    build = _BUILDERS.get(model)
+    if build is not None:
+        return build
+    base, sep, k = model.partition("~")
+    if base == "quad" and sep and k.isdigit() and int(k) < QUAD_VARIANTS:
+        shape = quad_variant(int(k))
+        return lambda pl: _quad(pl, shape)
+    raise ValueError(f"unknown drone model {model!r}; known: {', '.join(DRONE_MODELS)}"
+                     f" (and quad~0 .. quad~{QUAD_VARIANTS - 1})")
+
+
+def base_model(model: str) -> str:
+    """The airframe a model name is: `quad~7` -> `quad` (what labels name)."""
+    return model.partition("~")[0]
+
+
 def drone_primitives(model: str, p_ned_m, R_ned_body) -> tuple[Primitive, ...]:
     """The primitives of drone `model` with its centre at `p_ned_m` and attitude `R_ned_body`."""
-    try:
-        build = _BUILDERS[model]
-    except KeyError:
-        raise ValueError(f"unknown drone model {model!r}; known: {', '.join(DRONE_MODELS)}") from None
     pl = _Placer(p_ned_m, R_ned_body)
-    build(pl)
+    _builder(model)(pl)
     return tuple(pl.parts)
 
 

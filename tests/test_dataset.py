@@ -157,3 +157,13 @@ def test_frames_hold_only_the_distractor_kinds_asked_for(tmp_path, capsys):
     assert dataset_cli.main(["make", str(tmp_path / "e"), "--frames", "1", "--seed", "4",
                              "--distractors", "ufo"]) == 2
     assert "unknown distractor kinds ['ufo']" in capsys.readouterr().err
+
+
+def test_quad_varied_draws_variants_labelled_quad(tmp_path, capsys):
+    rc = dataset_cli.main(["make", str(tmp_path / "v"), "--frames", "12", "--seed", "5", "--no-progress",
+                           "--models", "quad-varied"])
+    assert rc == 0
+    frames = list(iter_frames(tmp_path / "v"))
+    drawn = [m for f in frames for m in f.extra["models"]]
+    assert drawn and all(m.startswith("quad~") for m in drawn) and len(set(drawn)) > 1
+    assert {d.model for f in frames for d in f.drones} == {"quad"}

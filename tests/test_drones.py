@@ -11,10 +11,13 @@ from sitl.drones import (
     HARD_NEGATIVE_KINDS,
     HELDOUT_DISTRACTOR_KINDS,
     HELDOUT_MODELS,
+    QUAD_VARIANTS,
     TRAIN_MODELS,
     DroneInstance,
+    base_model,
     distractor_primitives,
     drone_primitives,
+    quad_variant,
 )
 from sitl.scene import Box, Cylinder, Disc, Sphere
 
@@ -106,6 +109,29 @@ def test_placement_is_a_rigid_motion(roll, pitch, yaw, p, model):
         else:
             np.testing.assert_allclose(b.center_ned_m, R @ a.center_ned_m + p, atol=1e-6)
             np.testing.assert_allclose(b.normal_ned, R @ a.normal_ned, atol=1e-9)
+
+
+@pytest.mark.parametrize("k", [0, 1, 17, QUAD_VARIANTS - 1])
+def test_quad_variants_stay_four_rotor_quads_of_a_drones_size(k):
+    prims = drone_primitives(f"quad~{k}", np.zeros(3), np.eye(3))
+    assert prims == drone_primitives(f"quad~{k}", np.zeros(3), np.eye(3))  # seeded by k alone
+    assert sum(isinstance(p, Disc) for p in prims) == 4
+    pts = _points(prims)
+    span = max(np.ptp(pts[:, 0]), np.ptp(pts[:, 1]))
+    assert 0.3 <= span <= 1.1, span
+    assert base_model(f"quad~{k}") == "quad" and base_model("hex") == "hex"
+
+
+def test_quad_variants_differ_and_are_not_airframes():
+    shapes = {quad_variant(k) for k in range(QUAD_VARIANTS)}
+    assert len(shapes) == QUAD_VARIANTS
+    assert any(s.ring_r_m == 0 for s in shapes) and any(s.ring_r_m > 0 for s in shapes)
+    assert not any(m.startswith("quad~") for m in DRONE_MODELS)  # never a held-out model
+    for bad in (f"quad~{QUAD_VARIANTS}", "quad~", "quad~x", "hex~1"):
+        with pytest.raises(ValueError, match="unknown drone model"):
+            DroneInstance(bad, np.zeros(3), np.eye(3))
+    with pytest.raises(ValueError):
+        quad_variant(-1)
 
 
 def test_drone_instance_validates():
