@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import cache
 
 import numpy as np
 
@@ -129,6 +130,7 @@ QUAD_VARIANTS = 64  # `quad~0` .. `quad~63`: fixed, seeded variations of the tra
 QUAD_VARIED = "quad-varied"  # a dataset model name: each drone one of the QUAD_VARIANTS
 
 
+@cache  # a variant is fixed by k: `DroneInstance` checks and builds it once, not each frame
 def quad_variant(k: int) -> QuadShape:
     """Variant `k` of the training quad: the same airframe family (four rotors on an X frame,
     body shell, guard rings on about 60 %), with every proportion drawn around the AR.Drone's
