@@ -8,9 +8,11 @@ are kept) and two seeds never share a frame. Per frame:
   walls, ceiling, pillars and furniture) or ``open`` (ground and sky only);
 - a host pose: height, roll/pitch up to ~30 deg, any heading;
 - 0-3 drones from `models` (`quad-varied`: each one of `sitl.drones.QUAD_VARIANTS` proportions
-  of the training quad, labelled `quad`), ranges drawn over 0.7-25 m with extra weight on 10-20 m, centres
-  anywhere in the image and a little beyond (so some are cut by the frame edge), any
-  attitude (mostly near level, sometimes steep), sometimes behind a deliberate occluder;
+  of the training quad, labelled `quad`; `wide-airframes`: each one of the
+  `sitl.airframe_families` procedural airframes, labelled with its family), ranges drawn
+  over 0.7-25 m with extra weight on 10-20 m, centres anywhere in the image and a little
+  beyond (so some are cut by the frame edge), any attitude (mostly near level, sometimes
+  steep), sometimes behind a deliberate occluder;
 - 0-4 distractors (`sitl.drones.DISTRACTOR_KINDS` unless other kinds are asked for, e.g. the
   `HELDOUT_DISTRACTOR_KINDS` that training frames never hold) in view;
 - stereo noise from `StereoNoiseModel.randomised` (a different matcher every frame), or with
@@ -37,6 +39,7 @@ import numpy as np
 from companion.frames import R_from_euler, R_ned_cam
 from companion.frameset import DroneLabel, write_camera, write_frame
 from companion.types import CameraModel, Pose, camera_preset
+from sitl.airframe_families import WIDE_AIRFRAMES, WIDE_VARIANTS
 from sitl.drones import (
     ALL_DISTRACTOR_KINDS,
     DISTRACTOR_KINDS,
@@ -205,6 +208,8 @@ def _draw(rng: np.random.Generator, renderer: DepthRenderer, models: tuple[str, 
         model = str(rng.choice(models))
         if model == QUAD_VARIED:
             model = f"quad~{int(rng.integers(QUAD_VARIANTS))}"
+        elif model == WIDE_AIRFRAMES:
+            model = f"wide~{int(rng.integers(WIDE_VARIANTS))}"
         drones.append(DroneInstance(model, p, _drone_attitude(rng)))
         if rng.random() < 0.15:
             extra_prims.append(_occluder(rng, o, p))
@@ -265,7 +270,7 @@ def make_frameset(out_dir: str | Path, *, frames: int, seed: int, models: list[s
     if unknown:
         raise ValueError(f"unknown distractor kinds {unknown}; known: {', '.join(ALL_DISTRACTOR_KINDS)}")
     for m in models_t:
-        if m != QUAD_VARIED:
+        if m not in (QUAD_VARIED, WIDE_AIRFRAMES):
             DroneInstance(m, np.zeros(3), np.eye(3))  # fail early, with the list of known models
     out = Path(out_dir)
     write_camera(out, cam)

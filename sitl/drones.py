@@ -18,6 +18,7 @@ from functools import cache
 import numpy as np
 
 from companion.frames import R_from_euler, euler_from_R
+from sitl.airframe_families import WIDE_VARIANTS, build_wide, wide_airframe
 from sitl.scene import Box, Cylinder, Disc, Primitive, Sphere
 
 _UP = (0.0, 0.0, -1.0)  # body "up" (FRD z is down)
@@ -249,7 +250,8 @@ HELDOUT_MODELS: tuple[str, ...] = tuple(m for m in DRONE_MODELS if m not in TRAI
 
 
 def _builder(model: str) -> Callable[[_Placer], None]:
-    """The builder of a named airframe or of a training-quad variant `quad~K`."""
+    """The builder of a named airframe, a training-quad variant `quad~K` or a procedural airframe
+    of another family `wide~K` (`sitl.airframe_families`)."""
     build = _BUILDERS.get(model)
     if build is not None:
         return build
@@ -257,13 +259,19 @@ def _builder(model: str) -> Callable[[_Placer], None]:
     if base == "quad" and sep and k.isdigit() and int(k) < QUAD_VARIANTS:
         shape = quad_variant(int(k))
         return lambda pl: _quad(pl, shape)
+    if base == "wide" and sep and k.isdigit() and int(k) < WIDE_VARIANTS:
+        return lambda pl: build_wide(pl, int(k))
     raise ValueError(f"unknown drone model {model!r}; known: {', '.join(DRONE_MODELS)}"
-                     f" (and quad~0 .. quad~{QUAD_VARIANTS - 1})")
+                     f" (and quad~0 .. quad~{QUAD_VARIANTS - 1}, wide~0 .. wide~{WIDE_VARIANTS - 1})")
 
 
 def base_model(model: str) -> str:
-    """The airframe a model name is: `quad~7` -> `quad` (what labels name)."""
-    return model.partition("~")[0]
+    """The airframe a model name is (what labels name): `quad~7` -> `quad`, `wide~K` -> its
+    family (`tri`, `heli`, ...)."""
+    base, _, k = model.partition("~")
+    if base == "wide" and k.isdigit():
+        return wide_airframe(int(k))[0]
+    return base
 
 
 def drone_primitives(model: str, p_ned_m, R_ned_body) -> tuple[Primitive, ...]:

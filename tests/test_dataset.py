@@ -167,3 +167,18 @@ def test_quad_varied_draws_variants_labelled_quad(tmp_path, capsys):
     drawn = [m for f in frames for m in f.extra["models"]]
     assert drawn and all(m.startswith("quad~") for m in drawn) and len(set(drawn)) > 1
     assert {d.model for f in frames for d in f.drones} == {"quad"}
+
+
+def test_wide_airframes_draw_variants_labelled_by_family(tmp_path):
+    from sitl.airframe_families import WIDE_FAMILIES, wide_airframe
+
+    rc = dataset_cli.main(["make", str(tmp_path / "w"), "--frames", "12", "--seed", "5", "--no-progress",
+                           "--models", "wide-airframes", "quad"])
+    assert rc == 0
+    frames = list(iter_frames(tmp_path / "w"))
+    drawn = [m for f in frames for m in f.extra["models"]]
+    assert any(m.startswith("wide~") for m in drawn) and "quad" in drawn
+    labels = {d.model for f in frames for d in f.drones}
+    assert labels <= set(WIDE_FAMILIES) | {"quad"} and labels & set(WIDE_FAMILIES)
+    families = {wide_airframe(int(m[5:]))[0] for m in drawn if m.startswith("wide~")}
+    assert labels - {"quad"} <= families
