@@ -4,13 +4,16 @@ Stages, in order; each is skipped when its output is already complete, so a stop
 resumes when rerun with the same arguments (the network stage also resumes from its
 checkpoint, mid-training):
 
-1. frame-sets (training airframe only, like the paper): `train` (noise model, seed 1),
+1. frame-sets of the training airframe (the paper's quad): `train` (noise model, seed 1),
    `val` (seed 2), `train-sgbm`, `train-sgbm-5` and `train-sgbm-6` (6000 frames of real
-   semi-global matching on the renderer's stereo pair, seeds 3, 5, 6) and `val-sgbm` (seed 4),
-   under `--data-dir` (default data/recipe);
-2. the network (`companion train`, from random weights), calibrated on `val`;
-3. the verifier (`companion train-verifier`) mined on that network's candidates, marked to
-   read each crop also mirrored, its combination fitted on `val` + `val-sgbm`.
+   semi-global matching on the renderer's stereo pair, seeds 3, 5, 6) and `val-sgbm` (seed 4);
+   and, since session 12, `train-wide` and `train-wide-sgbm` (seeds 62, 63: procedural
+   airframes of other families, `sitl.airframe_families`, none of them a held-out airframe,
+   with drone-sized boards as hard negatives); all under `--data-dir` (default data/recipe);
+2. the network (`companion train`, from random weights, on the quad's sets), calibrated on `val`;
+3. the verifier (`companion train-verifier`) mined on that network's candidates in every
+   training set, marked to read each crop also mirrored, its combination fitted on `val` +
+   `val-sgbm`.
 
 Writes `OUT_DIR/depthnet.onnx`, `OUT_DIR/verifier.onnx` and `OUT_DIR/recipe.json` (every stage's
 command and wall time). The default `--out-dir models` replaces the shipped pair.
@@ -40,8 +43,17 @@ class FramesetSpec:
     frames: int
     seed: int
     depth: str  # sitl.dataset depth source: "model" (noise model) or "sgbm"
+    models: tuple[str, ...] = ()       # () = the training quad (`sitl.drones.TRAIN_MODELS`)
+    distractors: tuple[str, ...] = ()  # () = the default kinds (`sitl.drones.DISTRACTOR_KINDS`)
+
+    def make_flags(self) -> str:
+        """The `companion dataset make` flags beyond frames, seed and depth."""
+        flags = f" --models {' '.join(self.models)}" if self.models else ""
+        return flags + (f" --distractors {' '.join(self.distractors)}" if self.distractors else "")
 
 
+# the default kinds plus drone-sized boards three times over (hard negatives, session 10)
+WIDE_DISTRACTORS = ("bird", "ball", "pole", "wire", "branch", "balloon", "kite", "panel", "panel", "panel")
 FRAMESETS = (
     FramesetSpec("train", 5000, 1, "model"),
     FramesetSpec("val", 300, 2, "model"),
@@ -49,9 +61,13 @@ FRAMESETS = (
     FramesetSpec("val-sgbm", 300, 4, "sgbm"),
     FramesetSpec("train-sgbm-5", 1500, 5, "sgbm"),
     FramesetSpec("train-sgbm-6", 1500, 6, "sgbm"),
+    FramesetSpec("train-wide", 2000, 62, "model", ("wide-airframes",), WIDE_DISTRACTORS),
+    FramesetSpec("train-wide-sgbm", 2000, 63, "sgbm", ("wide-airframes",), WIDE_DISTRACTORS),
 )
 # the real-stereo training sets: half of the network's draws, and verifier mining data
 SGBM_TRAIN = tuple(s.name for s in FRAMESETS if s.name.startswith("train-sgbm"))
+# the other airframe families (session 12): verifier mining data only
+WIDE_TRAIN = ("train-wide", "train-wide-sgbm")
 
 
 def _spec(name: str) -> FramesetSpec:
@@ -73,9 +89,10 @@ def network_args(data: Path, out: Path, ckpt: Path, steps: int, threads: int) ->
 
 def verifier_args(data: Path, detector: Path, out: Path, cache: Path, threads: int) -> list[str]:
     """`companion train-verifier` arguments of the shipped verifier (each crop also read
-    mirrored since session 9: `--flip-average`)."""
+    mirrored since session 9: `--flip-average`; mined on the other airframe families too
+    since session 12)."""
     return ["--detector", str(detector), "--out", str(out), "--cache", str(cache),
-            "--data", str(data / "train"), *(str(data / n) for n in SGBM_TRAIN),
+            "--data", str(data / "train"), *(str(data / n) for n in SGBM_TRAIN + WIDE_TRAIN),
             "--val", str(data / "val"), str(data / "val-sgbm"),
             "--passes", "3", "--flip-average", "--threads", str(threads)]
 
@@ -157,13 +174,14 @@ def main(argv: list[str] | None = None) -> int:
     for spec in FRAMESETS:
         dir_ = args.data_dir / spec.name
         cmd = f"companion dataset make {dir_} --frames {spec.frames} --seed {spec.seed} --depth {spec.depth}"
-        cmd += f" --workers {args.workers}"
+        cmd += f"{spec.make_flags()} --workers {args.workers}"
 
         def make(dir_=dir_, spec=spec) -> str:
             if _frameset_done(dir_, spec.frames):
                 return "reused"
             make_frameset(dir_, frames=spec.frames, seed=spec.seed, depth_source=spec.depth,
-                          workers=args.workers)
+                          workers=args.workers, models=list(spec.models) or None,
+                          distractors=list(spec.distractors) or None)
             return "made"
         _stage(record, f"data {spec.name}", cmd, make)
 

@@ -37,7 +37,8 @@ def test_network_and_verifier_commands_parse_as_the_trainers_do(tmp_path):
     ver = train_verifier._parser().parse_args(
         recipe.verifier_args(tmp_path, tmp_path / "n.onnx", tmp_path / "v.onnx", tmp_path / "c.npz", 1))
     assert ver.detector == tmp_path / "n.onnx" and ver.cache == tmp_path / "c.npz"
-    assert ver.data == [tmp_path / "train", *sgbm]
+    wide = [tmp_path / "train-wide", tmp_path / "train-wide-sgbm"]
+    assert ver.data == [tmp_path / "train", *sgbm, *wide]
     assert ver.val == [tmp_path / "val", tmp_path / "val-sgbm"] and ver.ignore_invisible
     assert ver.members == 1 and ver.seed == 0 and ver.box_weight == 5.0 and ver.flip_average
 
@@ -53,11 +54,13 @@ def test_done_checks_read_the_last_step_of_each_stage(tmp_path):
 
 def test_make_model_runs_every_stage_once_and_ships_the_pair(tmp_path, monkeypatch):
     calls: list[str] = []
-    specs = tuple(recipe.FramesetSpec(s.name, 2, s.seed, s.depth) for s in recipe.FRAMESETS)
+    specs = tuple(recipe.FramesetSpec(s.name, 2, s.seed, s.depth, s.models, s.distractors)
+                  for s in recipe.FRAMESETS)
     monkeypatch.setattr(recipe, "FRAMESETS", specs)
 
-    def fake_make(dir_, *, frames, seed, depth_source, **_):
-        calls.append(f"data {Path(dir_).name} {seed} {depth_source}")
+    def fake_make(dir_, *, frames, seed, depth_source, models=None, distractors=None, **_):
+        calls.append(f"data {Path(dir_).name} {seed} {depth_source}" + (f" {models[0]}" if models else ""))
+        assert (models is None) == (distractors is None)
         _frames(Path(dir_), frames)
 
     def fake_trainer(name: str, shipped: str):
@@ -78,12 +81,15 @@ def test_make_model_runs_every_stage_once_and_ships_the_pair(tmp_path, monkeypat
     assert recipe.main(argv) == 0
     assert calls == ["data train 1 model", "data val 2 model", "data train-sgbm 3 sgbm",
                      "data val-sgbm 4 sgbm", "data train-sgbm-5 5 sgbm", "data train-sgbm-6 6 sgbm",
-                     "network", "verifier"]
+                     "data train-wide 62 model wide-airframes",
+                     "data train-wide-sgbm 63 sgbm wide-airframes", "network", "verifier"]
     for name in ("depthnet.onnx", "verifier.onnx"):
         assert (tmp_path / "out" / name).read_bytes() == (SHIPPED / name).read_bytes()
     rec = json.loads((tmp_path / "out" / "recipe.json").read_text())
-    assert [s["status"] for s in rec["stages"]] == ["made"] * 6 + ["trained"] * 2
-    assert "--steps 10" in rec["stages"][6]["command"]
+    assert [s["status"] for s in rec["stages"]] == ["made"] * 8 + ["trained"] * 2
+    assert "--steps 10" in rec["stages"][8]["command"]
+    assert rec["stages"][6]["command"].endswith("--models wide-airframes --distractors bird ball pole wire "
+                                                "branch balloon kite panel panel panel --workers 2")
     calls.clear()
     assert recipe.main(argv) == 0  # a rerun finds every stage done
     assert calls == []
