@@ -48,18 +48,35 @@ def box_reference_depth(depth_m: np.ndarray, bbox: tuple[int, int, int, int], ca
     return nearest_dense_depth(z, max(3, z.size // 20)), float(ok.mean())
 
 
+def _window(bbox: tuple[int, int, int, int], width: int, height: int, grow: float
+            ) -> tuple[int, int, int, int]:
+    """The search window of `refine_box`: `bbox` grown by `grow` times its size on each side,
+    clipped to the image."""
+    x0, y0, x1, y1 = bbox
+    bw, bh = max(1, x1 - x0), max(1, y1 - y0)
+    return (max(0, int(x0 - grow * bw)), max(0, int(y0 - grow * bh)),
+            min(width, int(x1 + grow * bw)), min(height, int(y1 + grow * bh)))
+
+
+def refined_box_bound(bbox: tuple[int, int, int, int], width: int, height: int, *, grow: float = 1.5
+                      ) -> tuple[int, int, int, int]:
+    """The largest box `refine_box` can return for `bbox` in a `width` x `height` image: it
+    returns `bbox` or its union with a component inside the search window. Lets a caller skip
+    refining a box whose score could not reach a threshold even at that size."""
+    wx0, wy0, wx1, wy1 = _window(bbox, width, height, grow)
+    return (min(bbox[0], wx0), min(bbox[1], wy0), max(bbox[2], wx1), max(bbox[3], wy1))
+
+
 def refine_box(depth_m: np.ndarray, bbox: tuple[int, int, int, int], camera: CameraModel,
                *, grow: float = 1.5) -> tuple[int, int, int, int]:
     """The box of the depth silhouette around `bbox`, or `bbox` itself when none is plausible."""
     height, width = depth_m.shape
     x0, y0, x1, y1 = bbox
-    bw, bh = max(1, x1 - x0), max(1, y1 - y0)
     z_ref, _ = box_reference_depth(depth_m, bbox, camera)
     if z_ref is None:
         return bbox
     tol = DEPTH_EXTENT_M + 3.0 * float(camera.depth_sigma_m(z_ref))
-    wx0, wy0 = max(0, int(x0 - grow * bw)), max(0, int(y0 - grow * bh))
-    wx1, wy1 = min(width, int(x1 + grow * bw)), min(height, int(y1 + grow * bh))
+    wx0, wy0, wx1, wy1 = _window(bbox, width, height, grow)
     win = depth_m[wy0:wy1, wx0:wx1]
     with np.errstate(invalid="ignore"):
         mask = (camera.valid_depth(win) & (np.abs(win - z_ref) <= tol)).astype(np.uint8)

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.box_refine import refine_box
+from companion.box_refine import refine_box, refined_box_bound
 from companion.detector import logit, validate_frame
 from companion.types import DepthFrame, Detection
 from companion.verifier import DEFAULT_VERIFIER, Verifier
@@ -256,12 +256,26 @@ class OnnxDetector:
             # the scales see one drone twice: refine (and verify) one of two near-identical boxes
             boxes = nms_boxes(boxes, self.dedupe_iou)
         if self.refine_boxes:
+            boxes = self._may_reach(boxes, floor, wh)
             boxes = [(refine_box(frame.depth_m, b, frame.camera), c) for b, c in boxes]
         if self._cal is not None and boxes:
             # calibrated on the final (refined) box: its size is one of the calibration's inputs
             conf = self.calibrate(np.array([c for _, c in boxes]), box_size_px([b for b, _ in boxes]))
             boxes = [(b, float(q)) for (b, _), q in zip(boxes, conf, strict=True) if q >= floor]
         return boxes
+
+    def _may_reach(self, boxes: list[tuple[tuple[int, int, int, int], float]], floor: float,
+                   image_wh: tuple[int, int]) -> list[tuple[tuple[int, int, int, int], float]]:
+        """The boxes that can still reach `floor` once refined and calibrated: each is scored at
+        the refined size most favourable to it (the largest `refine_box` can give when the
+        calibration rewards size, the box itself otherwise), so dropping the others before
+        refining them changes no output; it saves most of the refinement's time."""
+        if self._cal is None or not boxes:
+            return boxes
+        c_size = self._cal[2]
+        best = [refined_box_bound(b, *image_wh) if c_size > 0 else b for b, _ in boxes]
+        conf = self.calibrate(np.array([c for _, c in boxes]), box_size_px(best))
+        return [bc for bc, q in zip(boxes, conf, strict=True) if q >= floor]
 
     def detect_all(self, frame: DepthFrame, floor: float) -> list[Detection]:
         """Every box at or above `floor` after the verifier and NMS (for threshold sweeps).

@@ -1,6 +1,8 @@
 import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from companion.box_refine import refine_box
+from companion.box_refine import refine_box, refined_box_bound
 from companion.types import camera_preset
 
 CAM = camera_preset("zed-vga")
@@ -31,3 +33,20 @@ def test_a_right_box_stays_put_and_touching_the_image_edge_is_fine():
     depth = np.full((CAM.height, CAM.width), 30.0, np.float32)
     depth[0:20, 0:30] = 4.0
     assert refine_box(depth, (0, 0, 30, 20), CAM) == (0, 0, 30, 20)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(-20, 660), st.integers(-20, 360), st.integers(1, 120), st.integers(1, 90),
+       st.integers(0, 2**31 - 1))
+def test_the_refined_box_never_leaves_its_bound(x0, y0, w, h, seed):
+    rng = np.random.default_rng(seed)
+    depth = np.full((CAM.height, CAM.width), 30.0, np.float32)
+    for _ in range(4):  # blobs of any size at drone depths, some merging with the box
+        cx, cy = int(rng.integers(CAM.width)), int(rng.integers(CAM.height))
+        depth[max(0, cy - int(rng.integers(1, 80))):cy + int(rng.integers(1, 80)),
+              max(0, cx - int(rng.integers(1, 120))):cx + int(rng.integers(1, 120))] = rng.uniform(2, 12)
+    box = (x0, y0, x0 + w, y0 + h)
+    got = refine_box(depth, box, CAM)
+    bx0, by0, bx1, by1 = refined_box_bound(box, CAM.width, CAM.height)
+    assert bx0 <= got[0] and by0 <= got[1] and got[2] <= bx1 and got[3] <= by1
+    assert got[0] <= box[0] and got[1] <= box[1] and got[2] >= box[2] and got[3] >= box[3]

@@ -148,3 +148,13 @@ def test_size_aware_calibration_is_increasing_in_score_and_its_raw_floor_is_safe
         just_below = np.nextafter(raw_floor, 0.0)
         assert sized.calibrate(np.array([just_below]), np.sqrt(wh[0] * wh[1]))[0] < floor + 1e-9
         assert sized.calibrate(np.array([raw_floor]), np.sqrt(wh[0] * wh[1]))[0] == pytest.approx(floor)
+
+
+@pytest.mark.parametrize("model,seed", [("hex", 0), ("quad", 1), ("vtol", 2), ("octo", 3)])
+def test_skipping_boxes_that_cannot_reach_the_floor_changes_no_output(detector, model, seed):
+    frame, _ = _render(camera_preset("zed-vga"), model=model, p_ned=(6.0 + 2 * seed, 0.5, -5.0), seed=seed)
+    every = OnnxDetector(DEFAULT_MODEL, intra_op_threads=1)
+    every._may_reach = lambda boxes, floor, wh: boxes  # refine every candidate, as before the filter
+    for floor in (0.05, 0.3, 0.7):
+        assert detector.candidates(frame, floor) == every.candidates(frame, floor)
+        assert detector.detect_all(frame, floor) == every.detect_all(frame, floor)
