@@ -5,8 +5,10 @@ geometric centre, then placed by a pose (`p_ned_m`, `R_ned_body`). Sizes follow 
 airframes they imitate (rotor-centre radius, prop radius, hull rings, landing gear); they are
 shapes for a depth camera, not mass models.
 
-`TRAIN_MODELS` is what the detector may be trained on (the paper's Parrot AR.Drone 2.0);
-`HELDOUT_MODELS` are other shapes kept back to measure generalisation.
+`TRAIN_MODELS` is the training airframe (the paper's Parrot AR.Drone 2.0), which the network
+is trained on; since session 12 the verifier is also mined on the procedural airframes of
+other families in `sitl.airframe_families` (`wide~K`). `HELDOUT_MODELS` are other shapes that no
+training frame holds, kept back to measure generalisation.
 """
 
 from __future__ import annotations
