@@ -33,6 +33,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from models import train_extra_missing
+from sitl.airframe_families import WIDE_AIRFRAMES
 
 log = logging.getLogger("models.recipe")
 
@@ -61,13 +62,13 @@ FRAMESETS = (
     FramesetSpec("val-sgbm", 300, 4, "sgbm"),
     FramesetSpec("train-sgbm-5", 1500, 5, "sgbm"),
     FramesetSpec("train-sgbm-6", 1500, 6, "sgbm"),
-    FramesetSpec("train-wide", 2000, 62, "model", ("wide-airframes",), WIDE_DISTRACTORS),
-    FramesetSpec("train-wide-sgbm", 2000, 63, "sgbm", ("wide-airframes",), WIDE_DISTRACTORS),
+    FramesetSpec("train-wide", 2000, 62, "model", (WIDE_AIRFRAMES,), WIDE_DISTRACTORS),
+    FramesetSpec("train-wide-sgbm", 2000, 63, "sgbm", (WIDE_AIRFRAMES,), WIDE_DISTRACTORS),
 )
 # the real-stereo training sets: half of the network's draws, and verifier mining data
 SGBM_TRAIN = tuple(s.name for s in FRAMESETS if s.name.startswith("train-sgbm"))
 # the other airframe families (session 12): verifier mining data only
-WIDE_TRAIN = ("train-wide", "train-wide-sgbm")
+WIDE_TRAIN = tuple(s.name for s in FRAMESETS if WIDE_AIRFRAMES in s.models)
 
 
 def _spec(name: str) -> FramesetSpec:

@@ -58,6 +58,9 @@ from sitl.stereo_sgbm import SgbmStereo
 log = logging.getLogger(__name__)
 
 MIN_VISIBLE_PX = 8
+# dataset-only model names: each drone draws one of N fixed variants, named `prefix~k`
+DRAWN_MODELS: dict[str, tuple[str, int]] = {QUAD_VARIED: ("quad", QUAD_VARIANTS),
+                                            WIDE_AIRFRAMES: ("wide", WIDE_VARIANTS)}
 MAX_OCCLUDED = 0.75
 SCENE_KINDS = ("outdoor", "indoor", "open")
 DEPTH_SOURCES = ("model", "sgbm")
@@ -206,10 +209,9 @@ def _draw(rng: np.random.Generator, renderer: DepthRenderer, models: tuple[str, 
         if kind == "indoor":
             p[2] = min(p[2], -0.3)
         model = str(rng.choice(models))
-        if model == QUAD_VARIED:
-            model = f"quad~{int(rng.integers(QUAD_VARIANTS))}"
-        elif model == WIDE_AIRFRAMES:
-            model = f"wide~{int(rng.integers(WIDE_VARIANTS))}"
+        if model in DRAWN_MODELS:
+            prefix, n = DRAWN_MODELS[model]
+            model = f"{prefix}~{int(rng.integers(n))}"
         drones.append(DroneInstance(model, p, _drone_attitude(rng)))
         if rng.random() < 0.15:
             extra_prims.append(_occluder(rng, o, p))
@@ -270,7 +272,7 @@ def make_frameset(out_dir: str | Path, *, frames: int, seed: int, models: list[s
     if unknown:
         raise ValueError(f"unknown distractor kinds {unknown}; known: {', '.join(ALL_DISTRACTOR_KINDS)}")
     for m in models_t:
-        if m not in (QUAD_VARIED, WIDE_AIRFRAMES):
+        if m not in DRAWN_MODELS:
             DroneInstance(m, np.zeros(3), np.eye(3))  # fail early, with the list of known models
     out = Path(out_dir)
     write_camera(out, cam)
