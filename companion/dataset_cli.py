@@ -176,7 +176,8 @@ def _parser() -> argparse.ArgumentParser:
     m.add_argument("--models", nargs="+", default=None, help="drone models (default: the training model; "
                    "quad-varied: the training quad with varied proportions, labelled quad; "
                    "wide-airframes: procedural tricopters, Y6, X8, H-frames, helicopters and "
-                   "flying wings, none of them a held-out airframe, labelled by family)")
+                   "flying wings, none of them a held-out airframe, labelled by family (256 variants); "
+                   "wide-airframes-more: 768 other variants of the same families)")
     m.add_argument("--camera", default="zed-vga", choices=CAMERA_PRESETS)
     m.add_argument("--depth", default="model", choices=("model", "sgbm"),
                    help="depth source: parametric stereo noise (model) or SGBM on a rendered pair")

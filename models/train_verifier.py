@@ -300,6 +300,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--limit", type=int, default=None, help="use only the first N frames of each folder")
     p.add_argument("--cache", type=Path, default=None,
                    help="npz of mined crops: reused if present, else written")
+    p.add_argument("--add-crops", type=Path, nargs="+", default=[], metavar="NPZ",
+                   help="crops mined earlier (another run's --cache) to train on as well, so that "
+                        "new --data extends an earlier verifier's crops without mining them again")
     p.add_argument("--threads", type=int, default=1, help="torch and onnxruntime threads")
     p.add_argument("--refit", action="store_true", help="only refit the combination of the verifier at --out")
     for f in ("passes", "epochs", "batch", "width", "seed", "patch_px", "channels", "members"):
@@ -346,9 +349,10 @@ def main(argv: list[str] | None = None) -> int:
                          aniso_max=args.aniso_max)
     det = OnnxDetector(args.detector or DEFAULT_MODEL, intra_op_threads=args.threads, verifier=None)
     if not args.refit:
-        data = _crops(args, det, cfg)
+        data = _with_added(_crops(args, det, cfg), args.add_crops, cfg)
         net = train_members(data, cfg)
         meta = {"train_config": asdict(cfg), "trained_on": [str(d) for d in args.data],
+                "added_crops": [str(p) for p in args.add_crops],
                 "detector": det.model_path.name,
                 "detector_sha256": model_sha256(det.model_path),
                 "crops": int(len(data["iou"])),
@@ -380,6 +384,29 @@ def _crops(args, det, cfg: VerifierConfig) -> dict[str, np.ndarray]:
         args.cache.parent.mkdir(parents=True, exist_ok=True)
         np.savez(args.cache, **data)
     return data
+
+
+def _with_added(data: dict[str, np.ndarray], paths: list[Path], cfg: VerifierConfig) -> dict[str, np.ndarray]:
+    """`data` with the crops of each npz in `paths` appended (same keys, crop size and enough
+    channels, else a ValueError naming the file)."""
+    parts = [data]
+    for path in paths:
+        if not path.is_file():
+            raise ValueError(f"{path}: no such crops file (--add-crops)")
+        more = dict(np.load(path))
+        if set(more) != set(data):
+            raise ValueError(f"{path}: keys {sorted(more)}, expected {sorted(data)}")
+        if more["patch"].shape[2:] != data["patch"].shape[2:] or more["patch"].shape[1] < cfg.channels:
+            raise ValueError(f"{path}: crops of shape {more['patch'].shape[1:]}, these are "
+                             f"{data['patch'].shape[1:]} (--channels {cfg.channels})")
+        log.info("adding %s (%d crops)", path, len(more["iou"]))
+        parts.append(more)
+    if len(parts) == 1:
+        return data
+    c = min(p["patch"].shape[1] for p in parts)
+    out = {k: np.concatenate([p[k] for p in parts]) for k in data if k != "patch"}
+    out["patch"] = np.concatenate([p["patch"][:, :c] for p in parts])
+    return out
 
 
 if __name__ == "__main__":

@@ -20,8 +20,13 @@ from functools import cache
 
 import numpy as np
 
-WIDE_VARIANTS = 256     # `wide~0` .. `wide~255`
-WIDE_AIRFRAMES = "wide-airframes"  # a dataset model name: each drone one of the WIDE_VARIANTS
+WIDE_VARIANTS = 1024    # `wide~0` .. `wide~1023`
+# dataset model names: each drone one of the variants in [lo, hi) (two disjoint ranges, so
+# sets drawn from the second hold airframes the first never showed)
+WIDE_AIRFRAMES = "wide-airframes"         # wide~0 .. wide~255 (session 12)
+WIDE_AIRFRAMES_MORE = "wide-airframes-more"  # wide~256 .. wide~1023 (session 13)
+WIDE_RANGES: dict[str, tuple[int, int]] = {WIDE_AIRFRAMES: (0, 256),
+                                           WIDE_AIRFRAMES_MORE: (256, WIDE_VARIANTS)}
 WIDE_FAMILIES: tuple[str, ...] = ("tri", "y6", "x8", "h-frame", "heli", "coax", "wing")
 _UP = np.array([0.0, 0.0, -1.0])
 

@@ -39,7 +39,7 @@ import numpy as np
 from companion.frames import R_from_euler, R_ned_cam
 from companion.frameset import DroneLabel, write_camera, write_frame
 from companion.types import CameraModel, Pose, camera_preset
-from sitl.airframe_families import WIDE_AIRFRAMES, WIDE_VARIANTS
+from sitl.airframe_families import WIDE_RANGES
 from sitl.drones import (
     ALL_DISTRACTOR_KINDS,
     DISTRACTOR_KINDS,
@@ -58,9 +58,11 @@ from sitl.stereo_sgbm import SgbmStereo
 log = logging.getLogger(__name__)
 
 MIN_VISIBLE_PX = 8
-# dataset-only model names: each drone draws one of N fixed variants, named `prefix~k`
-DRAWN_MODELS: dict[str, tuple[str, int]] = {QUAD_VARIED: ("quad", QUAD_VARIANTS),
-                                            WIDE_AIRFRAMES: ("wide", WIDE_VARIANTS)}
+# dataset-only model names: each drone draws one of the fixed variants `prefix~k`, lo <= k < hi
+DRAWN_MODELS: dict[str, tuple[str, int, int]] = {
+    QUAD_VARIED: ("quad", 0, QUAD_VARIANTS),
+    **{name: ("wide", lo, hi) for name, (lo, hi) in WIDE_RANGES.items()},
+}
 MAX_OCCLUDED = 0.75
 SCENE_KINDS = ("outdoor", "indoor", "open")
 DEPTH_SOURCES = ("model", "sgbm")
@@ -210,8 +212,8 @@ def _draw(rng: np.random.Generator, renderer: DepthRenderer, models: tuple[str, 
             p[2] = min(p[2], -0.3)
         model = str(rng.choice(models))
         if model in DRAWN_MODELS:
-            prefix, n = DRAWN_MODELS[model]
-            model = f"{prefix}~{int(rng.integers(n))}"
+            prefix, lo, hi = DRAWN_MODELS[model]
+            model = f"{prefix}~{int(rng.integers(lo, hi))}"
         drones.append(DroneInstance(model, p, _drone_attitude(rng)))
         if rng.random() < 0.15:
             extra_prims.append(_occluder(rng, o, p))

@@ -14,7 +14,7 @@ def test_wide_variants_are_drone_sized_rotorcraft_drawn_by_k_alone(k):
     assert any(isinstance(p, Disc) for p in prims)  # every family has a prop
     pts = _points(prims)
     span = max(np.ptp(pts[:, 0]), np.ptp(pts[:, 1]))
-    assert 0.2 <= span <= 2.0, span
+    assert 0.2 <= span <= 2.3, span  # helicopters: rotor plus tail boom, up to ~2.25 m long
     assert base_model(f"wide~{k}") == wide_airframe(k)[0] in WIDE_FAMILIES
 
 

@@ -182,3 +182,14 @@ def test_wide_airframes_draw_variants_labelled_by_family(tmp_path):
     assert labels <= set(WIDE_FAMILIES) | {"quad"} and labels & set(WIDE_FAMILIES)
     families = {wide_airframe(int(m[5:]))[0] for m in drawn if m.startswith("wide~")}
     assert labels - {"quad"} <= families
+
+
+def test_the_two_wide_ranges_draw_disjoint_variants(tmp_path):
+    from sitl.airframe_families import WIDE_RANGES
+
+    for name, (lo, hi) in WIDE_RANGES.items():
+        rc = dataset_cli.main(["make", str(tmp_path / name), "--frames", "10", "--seed", "7", "--no-progress",
+                               "--models", name])
+        assert rc == 0
+        drawn = [int(m[5:]) for f in iter_frames(tmp_path / name) for m in f.extra["models"]]
+        assert drawn and all(lo <= k < hi for k in drawn)

@@ -122,3 +122,29 @@ def test_the_mining_augmentation_follows_the_config(tmp_path, monkeypatch):
     det = OnnxDetector(intra_op_threads=1, verifier=None)
     tv.mine([tmp_path / "fs"], det, tv.VerifierConfig(passes=1, appendage_p=1.0, aniso_max=2.0))
     assert seen == [(1.0, 2.0, 2.5)] * 2
+
+
+def _crops(n: int, channels: int = PATCH_CHANNELS, seed: int = 0) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return {"patch": rng.random((n, channels, PATCH_PX, PATCH_PX)).astype(np.float16),
+            "scalars": rng.random((n, 3)).astype(np.float32), "iou": rng.random(n).astype(np.float32),
+            "box": rng.random((n, 4)).astype(np.float32)}
+
+
+def test_added_crops_are_appended_in_order(tmp_path):
+    a, b = _crops(5, seed=1), _crops(3, seed=2)
+    np.savez(tmp_path / "b.npz", **b)
+    out = tv._with_added(a, [tmp_path / "b.npz"], tv.VerifierConfig())
+    for k in a:
+        np.testing.assert_array_equal(out[k], np.concatenate([a[k], b[k]]))
+    assert tv._with_added(a, [], tv.VerifierConfig()) is a
+
+
+def test_added_crops_that_do_not_fit_are_refused_by_name(tmp_path):
+    a = _crops(4)
+    np.savez(tmp_path / "few.npz", **_crops(2, channels=1))
+    np.savez(tmp_path / "keys.npz", patch=a["patch"])
+    for name, match in (("missing.npz", "no such crops file"), ("few.npz", "crops of shape"),
+                        ("keys.npz", "keys")):
+        with pytest.raises(ValueError, match=f"{name}.*{match}|{match}"):
+            tv._with_added(a, [tmp_path / name], tv.VerifierConfig(channels=2))
