@@ -45,7 +45,7 @@ def validate_frame(frame: DepthFrame) -> str | None:
                 f"({cam.height}, {cam.width})")
     if depth.size == 0:
         return "depth is empty"
-    if cam.valid_depth(depth).any():
+    if cam.has_valid_depth(depth):
         return None
     # Only a frame with no usable pixel pays for finding out why.
     if np.issubdtype(depth.dtype, np.floating) and np.isnan(depth).all():
@@ -68,7 +68,7 @@ def clip_bbox(bbox: tuple[int, int, int, int], width: int, height: int
 
 def logit(p: np.ndarray | float) -> np.ndarray:
     """log(p / (1 - p)) of a confidence, clipped to (1e-6, 1 - 1e-6) so 0 and 1 stay finite."""
-    q = np.clip(np.asarray(p, dtype=np.float64), 1e-6, 1 - 1e-6)
+    q = np.minimum(np.maximum(np.asarray(p, dtype=np.float64), 1e-6), 1 - 1e-6)  # np.clip, faster
     return np.log(q / (1 - q))
 
 

@@ -17,6 +17,7 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 # Camera optical axes expressed in body FRD for a forward-looking camera with no tilt:
@@ -60,10 +61,38 @@ class CameraModel:
         return z * z * self.disparity_noise_px / (self.fx * self.baseline_m)
 
     def valid_depth(self, depth_m: np.ndarray) -> np.ndarray:
-        """Mask of usable depth: finite and inside [min_depth_m, max_depth_m]."""
+        """Mask of usable depth: finite and inside [min_depth_m, max_depth_m].
+
+        On a 2-D float32 image the mask comes from OpenCV's inRange over the range cast to
+        float32, which is how numpy compares float32 with a Python float (NaN and inf fail a
+        bound): the same mask as `valid_depth_reference` at about a fifth of its time on a
+        frame, and less overhead on the small windows the detector reads."""
+        bounds = self._f32_bounds(depth_m)
+        if bounds is None:
+            return self.valid_depth_reference(depth_m)
+        return cv2.inRange(depth_m, *bounds).astype(bool)
+
+    def valid_depth_reference(self, depth_m: np.ndarray) -> np.ndarray:
+        """`valid_depth` in plain numpy, for any shape and dtype (what the fast path is tested against)."""
         d = np.asarray(depth_m)
         with np.errstate(invalid="ignore"):
             return np.isfinite(d) & (d >= self.min_depth_m) & (d <= self.max_depth_m)
+
+    def has_valid_depth(self, depth_m: np.ndarray) -> bool:
+        """`valid_depth(depth_m).any()`, counted without building the boolean mask."""
+        bounds = self._f32_bounds(depth_m)
+        if bounds is None:
+            return bool(self.valid_depth_reference(depth_m).any())
+        return cv2.countNonZero(cv2.inRange(depth_m, *bounds)) > 0
+
+    def _f32_bounds(self, depth_m) -> tuple[float, float] | None:
+        """The depth range as float32 values when OpenCV can give `valid_depth_reference`'s
+        answer: a non-empty 2-D float32 array and Python-float bounds (numpy casts those to
+        float32 to compare; a numpy float64 bound it would not)."""
+        if not (isinstance(depth_m, np.ndarray) and depth_m.ndim == 2 and depth_m.dtype == np.float32
+                and depth_m.size and type(self.min_depth_m) is float and type(self.max_depth_m) is float):
+            return None
+        return float(np.float32(self.min_depth_m)), float(np.float32(self.max_depth_m))
 
     def scaled(self, width: int, height: int) -> CameraModel:
         """The same camera at another image size (intrinsics scaled)."""

@@ -81,8 +81,8 @@ def window_to_px(frac: np.ndarray, window: tuple[int, int, int]) -> np.ndarray:
 
 def px_box_clipped(px: np.ndarray, width: int, height: int) -> tuple[int, int, int, int] | None:
     """A box in image px rounded and clipped to the image; None if nothing is left."""
-    x0, x1 = (int(np.clip(round(float(v)), 0, width)) for v in (px[0], px[2]))
-    y0, y1 = (int(np.clip(round(float(v)), 0, height)) for v in (px[1], px[3]))
+    x0, x1 = (min(max(round(float(v)), 0), width) for v in (px[0], px[2]))
+    y0, y1 = (min(max(round(float(v)), 0), height) for v in (px[1], px[3]))
     return (x0, y0, x1, y1) if x1 > x0 and y1 > y0 else None
 
 

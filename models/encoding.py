@@ -41,6 +41,8 @@ INV_CLIP = 4.0
 INVALID_VALUE = -0.5
 U8_RANGE_M = 20.0
 ENCODINGS = ("inv1", "invs2d", "u8x3")
+_F32_TINY = float(np.finfo(np.float32).smallest_subnormal)
+_F32_MAX = float(np.finfo(np.float32).max)
 
 
 def channels(encoding: str) -> int:
@@ -84,22 +86,47 @@ def _valid(depth_m: np.ndarray) -> np.ndarray:
 
 
 def _pad_to(a: np.ndarray, h: int, w: int, value: float) -> np.ndarray:
-    """Pad the last two axes at the bottom/right to (h, w) with `value`."""
+    """Pad the last two axes at the bottom/right to (h, w) with `value` (`a` itself if no pad);
+    one copy into a fresh array, about a third of np.pad's time on a frame."""
     ph, pw = h - a.shape[-2], w - a.shape[-1]
     if ph < 0 or pw < 0:
         raise ValueError(f"cannot pad {a.shape} down to {(h, w)}")
     if ph == 0 and pw == 0:
         return a
-    pads = [(0, 0)] * (a.ndim - 2) + [(0, ph), (0, pw)]
-    return np.pad(a, pads, constant_values=value)
+    out = np.empty(a.shape[:-2] + (h, w), dtype=a.dtype)
+    out[..., :a.shape[-2], :a.shape[-1]] = a
+    out[..., a.shape[-2]:, :] = value
+    out[..., :a.shape[-2], a.shape[-1]:] = value
+    return out
 
 
 def inverse_depth(depth_m: np.ndarray) -> np.ndarray:
-    """``INV_SCALE_M / Z`` clipped to [0, INV_CLIP], float32; no depth -> INVALID_VALUE."""
+    """``INV_SCALE_M / Z`` clipped to [0, INV_CLIP], float32; no depth -> INVALID_VALUE.
+
+    "Depth" is 0 < Z < inf after the cast to float32 (NaN, 0, negatives and inf are none). On a
+    2-D image the mask comes from OpenCV's inRange over [smallest subnormal, largest float32],
+    the same pixels as `np.isfinite(Z) & (Z > 0)` at about a sixth of its time, and the values
+    are the same float32 divisions (`inverse_depth_reference` is the plain numpy form the tests
+    hold it to).
+    """
+    d = np.asarray(depth_m, dtype=np.float32)
+    if d.ndim != 2 or d.size == 0:
+        return inverse_depth_reference(d)
+    ok = cv2.inRange(d, _F32_TINY, _F32_MAX)  # 255 where 0 < Z < inf; NaN fails both bounds
+    with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
+        r = np.float32(INV_SCALE_M) / d
+    np.minimum(r, np.float32(INV_CLIP), out=r)
+    out = np.full(d.shape, INVALID_VALUE, dtype=np.float32)
+    return cv2.copyTo(r, ok, out)
+
+
+def inverse_depth_reference(depth_m: np.ndarray) -> np.ndarray:
+    """`inverse_depth` in plain numpy, for any shape (and the definition it is tested against)."""
     d = np.asarray(depth_m, dtype=np.float32)
     ok = _valid(d)
     out = np.full(d.shape, INVALID_VALUE, dtype=np.float32)
-    np.divide(np.float32(INV_SCALE_M), d, out=out, where=ok)
+    with np.errstate(over="ignore"):  # a subnormal depth: 2 / Z overflows to inf, clipped below
+        np.divide(np.float32(INV_SCALE_M), d, out=out, where=ok)
     np.minimum(out, np.float32(INV_CLIP), out=out)
     return out
 
@@ -107,9 +134,25 @@ def inverse_depth(depth_m: np.ndarray) -> np.ndarray:
 def max_pool(a: np.ndarray, pool: int, fill: float) -> np.ndarray:
     """Max over `pool` x `pool` blocks (ceil: a partial last block is padded with `fill`).
 
-    Written as an elementwise maximum of the pool^2 strided sub-images: a numpy reduction
-    over the block axes of a reshaped array is about 20x slower on a 672 x 376 frame.
+    Assumes `a` holds no NaN (an inverse depth never does): on float32 the block maximum is
+    OpenCV's dilation by a `pool` x `pool` kernel anchored at its top-left corner, sampled at
+    every block's corner, which equals `max_pool_reference` there and takes about half its
+    time; other dtypes take the reference.
     """
+    if pool == 1:
+        return a
+    if a.dtype != np.float32 or a.ndim != 2:
+        return max_pool_reference(a, pool, fill)
+    h, w = a.shape
+    a = _pad_to(a, -(-h // pool) * pool, -(-w // pool) * pool, fill)
+    # each sampled corner's window lies inside the padded image, so the border never counts
+    grown = cv2.dilate(a, np.ones((pool, pool), np.uint8), anchor=(0, 0))
+    return np.ascontiguousarray(grown[0::pool, 0::pool])
+
+
+def max_pool_reference(a: np.ndarray, pool: int, fill: float) -> np.ndarray:
+    """`max_pool` in plain numpy: an elementwise maximum of the pool^2 strided sub-images (a
+    numpy reduction over the block axes of a reshaped array is about 20x slower)."""
     if pool == 1:
         return a
     h, w = a.shape
@@ -241,13 +284,14 @@ def decode_heatmap(heat: np.ndarray, reg: np.ndarray, grid: GridSpec, floor: flo
     s = grid.pool * grid.stride
     r = reg[:, rows, cols].astype(np.float64)
     cx, cy = (cols + r[0]) * s, (rows + r[1]) * s
-    w = np.exp(np.clip(r[2], -5, 8)) * grid.pool
-    h = np.exp(np.clip(r[3], -5, 8)) * grid.pool
+    # np.minimum/np.maximum rather than np.clip: the same values, without np.clip's ~10 us a call
+    w = np.exp(np.minimum(np.maximum(r[2], -5), 8)) * grid.pool
+    h = np.exp(np.minimum(np.maximum(r[3], -5), 8)) * grid.pool
     width, height = image_wh
-    x0 = np.clip(np.rint(cx - w / 2), 0, width).astype(int)
-    y0 = np.clip(np.rint(cy - h / 2), 0, height).astype(int)
-    x1 = np.clip(np.rint(cx + w / 2), 0, width).astype(int)
-    y1 = np.clip(np.rint(cy + h / 2), 0, height).astype(int)
+    x0 = np.minimum(np.maximum(np.rint(cx - w / 2), 0), width).astype(int)
+    y0 = np.minimum(np.maximum(np.rint(cy - h / 2), 0), height).astype(int)
+    x1 = np.minimum(np.maximum(np.rint(cx + w / 2), 0), width).astype(int)
+    y1 = np.minimum(np.maximum(np.rint(cy + h / 2), 0), height).astype(int)
     keep = (x1 > x0) & (y1 > y0)
     return [((int(a), int(b), int(c), int(d)), float(p))
             for a, b, c, d, p, k in zip(x0, y0, x1, y1, conf, keep, strict=True) if k]

@@ -50,3 +50,16 @@ def test_the_refined_box_never_leaves_its_bound(x0, y0, w, h, seed):
     bx0, by0, bx1, by1 = refined_box_bound(box, CAM.width, CAM.height)
     assert bx0 <= got[0] and by0 <= got[1] and got[2] <= bx1 and got[3] <= by1
     assert got[0] <= box[0] and got[1] <= box[1] and got[2] >= box[2] and got[3] >= box[3]
+
+
+def test_sixteen_bit_labels_only_where_every_labelling_fits():
+    import cv2
+
+    from companion.box_refine import _label_type
+
+    assert _label_type((376, 672)) == cv2.CV_16U
+    assert _label_type((720, 1280)) == cv2.CV_32S
+    worst = np.zeros((376, 672), np.uint8)
+    worst[::2, ::2] = 1  # one component per 2 x 2 block: the most 8-connectivity allows
+    n, labels, _, _ = cv2.connectedComponentsWithStats(worst, connectivity=8, ltype=_label_type(worst.shape))
+    assert n - 1 == 188 * 336 and labels.max() == n - 1

@@ -141,3 +141,47 @@ def test_decode_keeps_only_peaks_above_floor_and_orders_by_confidence():
     out = enc.decode_heatmap(heat, reg, enc.GridSpec(pool=1, stride=8), 0.05, (80, 80))
     assert [c for _, c in out] == [pytest.approx(0.95), pytest.approx(0.9)]
     assert out[0][0] == (52, 52, 60, 60)
+
+
+_F32 = np.finfo(np.float32)
+_SPECIAL = np.array([0.0, -0.0, -1.0, np.nan, np.inf, -np.inf, _F32.smallest_subnormal, 1e-40, 1e-38,
+                     0.1, 0.3, 0.5, 20.0, 25.0, _F32.max], np.float32)
+
+
+def _depth_with_specials(rng: np.random.Generator, h: int, w: int, dtype) -> np.ndarray:
+    d = rng.uniform(0.05, 40.0, (h, w)).astype(np.float32)
+    pick = rng.random((h, w)) < 0.3
+    d[pick] = rng.choice(_SPECIAL, int(pick.sum()))
+    return d.astype(dtype)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(1, 80), st.integers(1, 80), st.sampled_from([np.float32, np.float64]),
+       st.integers(0, 2**31 - 1))
+def test_inverse_depth_is_its_numpy_reference_bit_for_bit(h, w, dtype, seed):
+    d = _depth_with_specials(np.random.default_rng(seed), h, w, dtype)
+    np.testing.assert_array_equal(enc.inverse_depth(d), enc.inverse_depth_reference(d))
+    assert enc.inverse_depth(d).dtype == np.float32
+
+
+def test_inverse_depth_of_other_shapes_takes_the_reference():
+    d = np.array([0.0, 2.0, np.nan], np.float32)
+    np.testing.assert_array_equal(enc.inverse_depth(d), [enc.INVALID_VALUE, 1.0, enc.INVALID_VALUE])
+    assert enc.inverse_depth(np.zeros((0, 5), np.float32)).shape == (0, 5)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(1, 70), st.integers(1, 70), st.sampled_from([2, 3, 4]), st.integers(0, 2**31 - 1))
+def test_max_pool_is_its_numpy_reference(h, w, pool, seed):
+    inv = enc.inverse_depth(_depth_with_specials(np.random.default_rng(seed), h, w, np.float32))
+    fast = enc.max_pool(inv, pool, enc.INVALID_VALUE)
+    np.testing.assert_array_equal(fast, enc.max_pool_reference(inv, pool, enc.INVALID_VALUE))
+    assert fast.flags.c_contiguous
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(1, 30), st.integers(1, 30), st.integers(0, 9), st.integers(0, 9), st.integers(0, 2))
+def test_pad_to_is_np_pad(h, w, ph, pw, lead):
+    a = np.random.default_rng(h * 31 + w).random((2,) * lead + (h, w)).astype(np.float32)
+    want = np.pad(a, [(0, 0)] * lead + [(0, ph), (0, pw)], constant_values=-0.5)
+    np.testing.assert_array_equal(enc._pad_to(a, h + ph, w + pw, -0.5), want)
