@@ -1,7 +1,10 @@
 """Latency of the shipped ONNX detector against a Tiny YOLOv2 of the paper's shape.
 
-Both run in this one process, with the same onnxruntime thread count, on the same depth
-frames, interleaved frame by frame so that load from other processes hits both alike.
+Both run in this one process, with the same onnxruntime thread count and session options
+(idle threads sleep rather than spin, as in `companion.detector_onnx`), on the same depth
+frames, interleaved frame by frame so that load from other processes hits both alike. Until
+session 13 Tiny YOLOv2 kept onnxruntime's default, spinning idle threads, which then took
+CPU from the frame timed after it (`--yolo-spinning` reproduces that).
 
 - shipped: `OnnxDetector.detect` end to end (encoding, inference, decoding, box refinement,
   the second-stage verifier, NMS) on the 672 x 376 frame; `also_ms.without_verifier` is the
@@ -115,6 +118,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--size", type=int, default=672, help="Tiny YOLOv2 input side")
     p.add_argument("--also", type=Path, nargs="*", default=[], help="more ONNX detectors to time alike")
+    p.add_argument("--yolo-spinning", action="store_true",
+                   help="let Tiny YOLOv2's idle threads spin (onnxruntime's default; this benchmark "
+                        "before session 13): they then take CPU from the frame timed after it")
     p.add_argument("--also-verifier", type=Path, nargs="*", default=[],
                    help="the shipped detector with these verifiers instead, timed alike")
     args = p.parse_args(argv)
@@ -127,6 +133,8 @@ def main(argv: list[str] | None = None) -> int:
     so = ort.SessionOptions()
     so.intra_op_num_threads = args.threads
     so.inter_op_num_threads = 1
+    if not args.yolo_spinning:  # the shipped detector's session options (companion.detector_onnx)
+        so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     yolo = ort.InferenceSession(tiny_yolo_v2_onnx(args.size, np.random.default_rng(0)), so,
                                 providers=["CPUExecutionProvider"])
     others = {str(m): OnnxDetector(m, intra_op_threads=args.threads) for m in args.also}
@@ -156,6 +164,7 @@ def main(argv: list[str] | None = None) -> int:
     ours, paper = 1000 * np.asarray(t_ours), 1000 * np.asarray(t_yolo)
     result = {
         "frames": len(frames), "threads": args.threads, "image": [cam.width, cam.height],
+        "yolo_spinning": args.yolo_spinning,
         "model": str(args.model), "model_bytes": args.model.stat().st_size,
         "verifier": str(det.verifier.path) if det.verifier else None,
         "verifier_bytes": det.verifier.path.stat().st_size if det.verifier else 0,
