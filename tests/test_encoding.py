@@ -185,3 +185,16 @@ def test_pad_to_is_np_pad(h, w, ph, pw, lead):
     a = np.random.default_rng(h * 31 + w).random((2,) * lead + (h, w)).astype(np.float32)
     want = np.pad(a, [(0, 0)] * lead + [(0, ph), (0, pw)], constant_values=-0.5)
     np.testing.assert_array_equal(enc._pad_to(a, h + ph, w + pw, -0.5), want)
+
+
+def test_fast_paths_take_strided_transposed_and_big_endian_views():
+    from companion.types import camera_preset
+
+    cam = camera_preset("zed-vga")
+    d = _depth_with_specials(np.random.default_rng(3), 50, 80, np.float32)
+    for v in (d[:, ::2], d[::3, ::-3], d.T, np.asfortranarray(d), d.astype(">f4")):
+        inv = enc.inverse_depth(v)
+        np.testing.assert_array_equal(inv, enc.inverse_depth_reference(v))
+        np.testing.assert_array_equal(enc.max_pool(inv, 2, -0.5), enc.max_pool_reference(inv, 2, -0.5))
+        np.testing.assert_array_equal(cam.valid_depth(v), cam.valid_depth_reference(v))
+        assert cam.has_valid_depth(v) == bool(cam.valid_depth_reference(v).any())
