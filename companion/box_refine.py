@@ -69,7 +69,8 @@ def refined_box_bound(bbox: tuple[int, int, int, int], width: int, height: int, 
 
 def _label_type(shape: tuple[int, int]) -> int:
     """16-bit labels when every 8-connected labelling of a mask this size fits them (at most one
-    component per 2 x 2 block): the same labels, in about two thirds of the 32-bit time."""
+    component per 2 x 2 block): the same labels, faster (0.22 against 0.35 ms a frame of
+    windows, session 13)."""
     h, w = shape
     return cv2.CV_16U if (h + 1) // 2 * ((w + 1) // 2) < 65535 else cv2.CV_32S
 

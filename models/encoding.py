@@ -87,7 +87,7 @@ def _valid(depth_m: np.ndarray) -> np.ndarray:
 
 def _pad_to(a: np.ndarray, h: int, w: int, value: float) -> np.ndarray:
     """Pad the last two axes at the bottom/right to (h, w) with `value` (`a` itself if no pad);
-    one copy into a fresh array, about a third of np.pad's time on a frame."""
+    one copy into a fresh array, faster than np.pad on a frame."""
     ph, pw = h - a.shape[-2], w - a.shape[-1]
     if ph < 0 or pw < 0:
         raise ValueError(f"cannot pad {a.shape} down to {(h, w)}")
@@ -104,10 +104,10 @@ def inverse_depth(depth_m: np.ndarray) -> np.ndarray:
     """``INV_SCALE_M / Z`` clipped to [0, INV_CLIP], float32; no depth -> INVALID_VALUE.
 
     "Depth" is 0 < Z < inf after the cast to float32 (NaN, 0, negatives and inf are none). On a
-    2-D image the mask comes from OpenCV's inRange over [smallest subnormal, largest float32],
-    the same pixels as `np.isfinite(Z) & (Z > 0)` at about a sixth of its time, and the values
-    are the same float32 divisions (`inverse_depth_reference` is the plain numpy form the tests
-    hold it to).
+    2-D image the mask comes from OpenCV's inRange over [smallest subnormal, largest float32]
+    and an OpenCV masked copy, the same pixels as `np.isfinite(Z) & (Z > 0)` without numpy's
+    slow boolean and `where=` passes, and the values are the same float32 divisions
+    (`inverse_depth_reference` is the plain numpy form the tests hold it to).
     """
     d = np.asarray(depth_m, dtype=np.float32)
     if d.ndim != 2 or d.size == 0:
@@ -136,8 +136,8 @@ def max_pool(a: np.ndarray, pool: int, fill: float) -> np.ndarray:
 
     Assumes `a` holds no NaN (an inverse depth never does): on float32 the block maximum is
     OpenCV's dilation by a `pool` x `pool` kernel anchored at its top-left corner, sampled at
-    every block's corner, which equals `max_pool_reference` there and takes about half its
-    time; other dtypes take the reference.
+    every block's corner, which equals `max_pool_reference` there and is faster; other dtypes
+    take the reference.
     """
     if pool == 1:
         return a
