@@ -22,3 +22,7 @@ def test_it_times_the_shipped_detector_the_paper_net_and_another_verifier(tmp_pa
     r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert r["frames"] == 3 and r["shipped_ms"]["median"] > 0 and r["speedup_median"] > 0
     assert set(r["also_ms"]) == {"without_verifier", f"verifier:{DEFAULT_VERIFIER}"}
+    assert r["yolo_spinning"] is False  # Tiny YOLOv2 gets the shipped detector's session options
+    assert mod.main(["--frames", str(tmp_path / "fs"), "--n", "2", "--threads", "1", "--size", "96",
+                     "--yolo-spinning"]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["yolo_spinning"] is True
