@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.detector_onnx import DEFAULT_MODEL, OnnxDetector
+from companion.detector_onnx import DEFAULT_MODEL, OnnxDetector, session_options
 from companion.types import DepthFrame, camera_preset
 from models import encoding as enc
 
@@ -130,11 +130,7 @@ def main(argv: list[str] | None = None) -> int:
     cam = camera_preset("zed-vga")
     depths = _frames(args.frames, args.n)
     det = OnnxDetector(args.model, intra_op_threads=args.threads)
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = args.threads
-    so.inter_op_num_threads = 1
-    if not args.yolo_spinning:  # the shipped detector's session options (companion.detector_onnx)
-        so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    so = session_options(args.threads, allow_spinning=args.yolo_spinning)  # the shipped detector's
     yolo = ort.InferenceSession(tiny_yolo_v2_onnx(args.size, np.random.default_rng(0)), so,
                                 providers=["CPUExecutionProvider"])
     others = {str(m): OnnxDetector(m, intra_op_threads=args.threads) for m in args.also}

@@ -25,10 +25,14 @@ from pathlib import Path
 
 import numpy as np
 
-import companion.detector_onnx as det_mod
-from companion import verifier as ver_mod
-from companion.types import DepthFrame, camera_preset
-from models import encoding as enc
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from detector import _frames, _stats  # noqa: E402  (bench/detector.py: the same inputs and figures)
+
+import companion.detector_onnx as det_mod  # noqa: E402
+from companion import verifier as ver_mod  # noqa: E402
+from companion.types import DepthFrame, camera_preset  # noqa: E402
+from models import encoding as enc  # noqa: E402
 
 # (module, attribute, stage): the module-level functions the detector looks up at call time
 STAGES = ((det_mod, "validate_frame", "validate"), (enc, "inverse_depth", "inverse_depth"),
@@ -65,10 +69,9 @@ def timers(detector: det_mod.OnnxDetector, acc: dict[str, float]):
             sess.run = run
 
 
-def _stats(ms: list[float]) -> dict:
-    a = np.asarray(ms)
-    return {"median": round(float(np.median(a)), 3), "mean": round(float(a.mean()), 3),
-            "p99": round(float(np.percentile(a, 99)), 3)}
+def _stats_mean(ms: list[float]) -> dict:
+    """bench/detector.py's median and p99, and the mean (stage means add up; medians do not)."""
+    return {**_stats(np.asarray(ms)), "mean": round(float(np.mean(ms)), 3)}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -77,9 +80,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--n", type=int, default=200)
     p.add_argument("--threads", type=int, default=2)
     args = p.parse_args(argv)
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from detector import _frames  # bench/detector.py's frames, so both benches time the same inputs
-
     cam = camera_preset("zed-vga")
     depths = _frames(args.frames, args.n)
     frames = [DepthFrame(t_ns=i, depth_m=d, camera=cam, seq=i) for i, d in enumerate(depths)]
@@ -100,8 +100,8 @@ def main(argv: list[str] | None = None) -> int:
             per_stage[stage].append(1e3 * acc[stage])
         # the timed stages do not nest (none calls another), so what they leave is the glue
         per_stage["other"].append(total[-1] - sum(1e3 * v for v in acc.values()))
-    out = {"frames": len(frames), "threads": args.threads, "detect_ms": _stats(total),
-           "stages_ms": {k: _stats(v) for k, v in per_stage.items()}}
+    out = {"frames": len(frames), "threads": args.threads, "detect_ms": _stats_mean(total),
+           "stages_ms": {k: _stats_mean(v) for k, v in per_stage.items()}}
     print(json.dumps(out))
     return 0
 

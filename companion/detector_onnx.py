@@ -97,18 +97,27 @@ class ModelError(RuntimeError):
     """The model file is missing, unreadable or not a detector this module understands."""
 
 
+def session_options(threads: int, *, allow_spinning: bool = False):
+    """The onnxruntime options of the detector's and the verifier's sessions: `threads` intra-op
+    threads, one inter-op thread, warnings off. Idle pool threads sleep instead of spinning
+    unless `allow_spinning` (onnxruntime's default): with two cores, a spinning thread starves
+    the Python post-processing and the verifier that run between the network calls."""
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = int(threads)
+    so.inter_op_num_threads = 1
+    so.add_session_config_entry("session.intra_op.allow_spinning", "1" if allow_spinning else "0")
+    so.log_severity_level = 3
+    return so
+
+
 def _session(path: Path, threads: int, providers: Sequence[str]):
     import onnxruntime as ort
 
     if not path.is_file():
         raise ModelError(f"detector model not found: {path}")
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = int(threads)
-    so.inter_op_num_threads = 1
-    # idle pool threads sleep instead of spinning: with two cores, a spinning thread starves the
-    # Python post-processing and the verifier that run between the network calls
-    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    so.log_severity_level = 3
+    so = session_options(threads)
     available = set(ort.get_available_providers())
     chosen = [p for p in providers if p in available]
     if not chosen:
