@@ -20,52 +20,19 @@ from companion.types import CameraModel
 DEPTH_EXTENT_M = 0.6  # half of the largest airframe's depth extent we expect (~1.2 m octo/VTOL)
 
 
-_SORT_ALL_BELOW = 2048  # fewer depths than this: sorting them all is as fast as a partition
-
-
 def nearest_dense_depth(z: np.ndarray, min_count: int) -> float | None:
-    """Smallest depth that has at least `min_count` valid pixels within ±0.15 m of it: the
-    median of the first run of sorted depths spanning at most 0.3 m that holds `min_count`.
-
-    Assumes `z` is 1-D and finite (valid depths). A large `z` is not sorted whole: the
-    `head` smallest depths are (np.partition), and a run that starts more than 0.3 m below the
-    next depth lies inside them, so the first dense run found there is the first overall; the
-    head grows until one is found. Same result as `nearest_dense_depth_reference`."""
-    n = z.size
-    if n < min_count:
+    """Smallest depth that has at least `min_count` valid pixels within ±0.15 m of it."""
+    zs = np.sort(z)
+    if zs.size < min_count:
         return None
-    head = max(4 * min_count, _SORT_ALL_BELOW)
-    while head < n:
-        part = np.partition(z, head)  # part[:head] the `head` smallest, part[head] the next one
-        found, value = _first_dense_run(np.sort(part[:head]), min_count, below=part[head])
-        if found:
-            return value
-        head *= 4
-    return _first_dense_run(np.sort(z), min_count, below=None)[1]
-
-
-def nearest_dense_depth_reference(z: np.ndarray, min_count: int) -> float | None:
-    """`nearest_dense_depth` by sorting every depth (what the fast path is tested against)."""
-    if z.size < min_count:
-        return None
-    return _first_dense_run(np.sort(z), min_count, below=None)[1]
-
-
-def _first_dense_run(zs: np.ndarray, min_count: int, below) -> tuple[bool, float | None]:
-    """(decided, median of the first dense run of sorted `zs`, or None). With `below` (the
-    smallest depth not in `zs`), only runs that start where start + 0.3 < `below` are judged,
-    the others could hold depths beyond `zs`: (False, None) when none of those is dense."""
     hi = np.searchsorted(zs, zs + 0.3, side="right")
-    dense = hi - np.arange(zs.size) >= min_count
-    if below is not None:
-        dense &= zs + 0.3 < below
-    idx = np.flatnonzero(dense)
-    if idx.size == 0:
-        return below is None, None
-    i = int(idx[0])
+    dense = np.nonzero(hi - np.arange(zs.size) >= min_count)[0]
+    if dense.size == 0:
+        return None
+    i = int(dense[0])
     run = zs[i:hi[i]]  # sorted already: its median is its middle, without np.median's partition
     m = run.size // 2
-    return True, float(run[m] if run.size % 2 else (run[m - 1] + run[m]) / 2)
+    return float(run[m] if run.size % 2 else (run[m - 1] + run[m]) / 2)
 
 
 def box_reference_depth(depth_m: np.ndarray, bbox: tuple[int, int, int, int], camera: CameraModel

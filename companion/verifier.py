@@ -116,43 +116,19 @@ def crop_features(depth_m: np.ndarray, bbox: tuple[int, int, int, int], camera: 
         win = depth_m[sy0:sy1, sx0:sx1]
         ok = camera.valid_depth(win)
         ref = np.float32(z_ref if z_ref is not None else 1.0)
+        dst = inv[sy0 - wy0:sy1 - wy0, sx0 - wx0:sx1 - wx0]
+        np.divide(ref, win, out=dst, where=ok)  # elsewhere stays 0
+        np.clip(dst, 0.0, 3.0, out=dst)
+        state[sy0 - wy0:sy1 - wy0, sx0 - wx0:sx1 - wx0] = ok
         side_m = max(1, x1 - x0, y1 - y0) * float(ref) / camera.fx
-        inner = (slice(sy0 - wy0, sy1 - wy0), slice(sx0 - wx0, sx1 - wx0))
-        fill = fill_window if win.dtype == np.float32 else fill_window_reference
-        fill(inv[inner], relief[inner], win, ok, ref, np.float32(side_m))
-        state[inner] = ok
+        rel = relief[sy0 - wy0:sy1 - wy0, sx0 - wx0:sx1 - wx0]
+        np.divide(win - ref, np.float32(side_m), out=rel, where=ok)  # elsewhere stays 1
+        np.clip(rel, -1.0, 1.0, out=rel)
     patch = np.stack([cv2.resize(c, (patch_px, patch_px), interpolation=cv2.INTER_AREA)
                       for c in (inv, state, relief)])
     edge = float(x0 <= 0 or y0 <= 0 or x1 >= width or y1 >= height)
     log_z = float(np.log((z_ref if z_ref is not None else 10.0) / 10.0))
     return patch.astype(np.float32), np.array([log_z, valid_frac, edge], np.float32)
-
-
-def fill_window(inv: np.ndarray, relief: np.ndarray, win: np.ndarray, ok: np.ndarray,
-                ref: np.float32, side_m: np.float32) -> None:
-    """Write channels 0 and 2 of `crop_features` where `ok` (a boolean mask of `win`), in place;
-    elsewhere `inv` and `relief` keep what they hold (0 and 1).
-
-    Assumes float32 `win` and C-contiguous `ok`. The divisions run over the whole window and an
-    OpenCV masked copy keeps the valid pixels: the same float32 values as numpy's `where=`
-    divisions of `fill_window_reference`, which on a large window are its slowest step."""
-    mask = ok.view(np.uint8)  # 0 / 1 per pixel: OpenCV copies where it is nonzero
-    with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
-        q = ref / win
-        r = (win - ref) / side_m
-    np.minimum(np.maximum(q, np.float32(0.0), out=q), np.float32(3.0), out=q)
-    np.minimum(np.maximum(r, np.float32(-1.0), out=r), np.float32(1.0), out=r)
-    inv[...] = cv2.copyTo(q, mask, np.ascontiguousarray(inv))
-    relief[...] = cv2.copyTo(r, mask, np.ascontiguousarray(relief))
-
-
-def fill_window_reference(inv: np.ndarray, relief: np.ndarray, win: np.ndarray, ok: np.ndarray,
-                          ref: np.float32, side_m: np.float32) -> None:
-    """`fill_window` in plain numpy, for any dtype of `win` (the definition it is tested against)."""
-    np.divide(ref, win, out=inv, where=ok)  # elsewhere stays 0
-    np.clip(inv, 0.0, 3.0, out=inv)
-    np.divide(win - ref, side_m, out=relief, where=ok)  # elsewhere stays 1
-    np.clip(relief, -1.0, 1.0, out=relief)
 
 
 def crop_batch(depth_m: np.ndarray, boxes: Sequence[tuple[int, int, int, int]], camera: CameraModel,

@@ -2,12 +2,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from companion.box_refine import (
-    nearest_dense_depth,
-    nearest_dense_depth_reference,
-    refine_box,
-    refined_box_bound,
-)
+from companion.box_refine import refine_box, refined_box_bound
 from companion.types import camera_preset
 
 CAM = camera_preset("zed-vga")
@@ -68,34 +63,3 @@ def test_sixteen_bit_labels_only_where_every_labelling_fits():
     worst[::2, ::2] = 1  # one component per 2 x 2 block: the most 8-connectivity allows
     n, labels, _, _ = cv2.connectedComponentsWithStats(worst, connectivity=8, ltype=_label_type(worst.shape))
     assert n - 1 == 188 * 336 and labels.max() == n - 1
-
-
-_DEPTHS = st.floats(0.25, 40.0, width=32)
-
-
-@settings(max_examples=150, deadline=None)
-@given(st.integers(0, 2**32 - 1), st.integers(1, 9000),
-       st.sampled_from(["uniform", "surface", "grid", "far"]),
-       st.sampled_from([np.float32, np.float64]), st.sampled_from([None, 20, 5, 1.25]))
-def test_nearest_dense_depth_is_its_full_sort_reference(seed, n, kind, dtype, per):
-    """The partial sort (large inputs) gives exactly what sorting every depth gives, whether the
-    dense run lies among the nearest depths, far behind sparse ones, or nowhere."""
-    rng = np.random.default_rng(seed)
-    z = rng.uniform(0.3, 40.0, n)
-    if kind == "surface":  # a drone in front of scattered background
-        k = n // 2
-        z[:k] = rng.normal(rng.uniform(1, 30), 0.05, k)
-    elif kind == "grid":  # many equal depths, ties at the partition's edge
-        z = np.round(z, 1)
-    elif kind == "far":  # sparse near points, the dense surface far behind them
-        z[: n - n // 10] = rng.normal(35.0, 0.05, n - n // 10)
-    z = z.astype(dtype)
-    min_count = 3 if per is None else max(3, int(n / per))  # box_reference_depth uses n / 20
-    assert nearest_dense_depth(z, min_count) == nearest_dense_depth_reference(z, min_count)
-
-
-@settings(max_examples=60, deadline=None)
-@given(st.lists(_DEPTHS, min_size=0, max_size=60), st.integers(1, 70))
-def test_nearest_dense_depth_on_small_inputs(zs, min_count):
-    z = np.array(zs, np.float32)
-    assert nearest_dense_depth(z, min_count) == nearest_dense_depth_reference(z, min_count)

@@ -21,8 +21,6 @@ from companion.verifier import (
     combine,
     crop_features,
     crop_window,
-    fill_window,
-    fill_window_reference,
     scale_box,
 )
 
@@ -310,34 +308,3 @@ def test_the_verifier_runs_on_the_detector_threads_and_they_do_not_change_its_ou
         assert got == two.detect_all(frame, 0.05)
         boxes += len(got)
     assert boxes > 0  # the frames give the verifier something to score
-
-
-_SPECIAL = [0.0, -0.0, np.nan, np.inf, -np.inf, -3.0, 1e-45, 0.3, 40.0, 40.000004, 3.4e38]
-
-
-@settings(max_examples=80, deadline=None)
-@given(st.integers(0, 2**32 - 1), st.integers(1, 300), st.integers(1, 300),
-       st.floats(0.25, 40.0, width=32), st.floats(0.001953125, 50.0, width=32), st.booleans())
-def test_fill_window_is_its_numpy_reference(seed, h, w, ref, side_m, strided):
-    """The masked-copy path writes exactly the numpy `where=` path's values, on windows with
-    missing, special and out-of-range depths, into strided views of larger windows."""
-    rng = np.random.default_rng(seed)
-    win = rng.uniform(0.0, 45.0, (h, w)).astype(np.float32)
-    spots = rng.random((h, w)) < 0.2
-    win[spots] = rng.choice(np.array(_SPECIAL, np.float32), int(spots.sum()))
-    if strided:  # a window cut out of the frame, as crop_features passes it
-        big = np.zeros((h + 7, w + 5), np.float32)
-        big[3:3 + h, 2:2 + w] = win
-        win = big[3:3 + h, 2:2 + w]
-    ok = CAM.valid_depth(win)
-    outs = []
-    for fill in (fill_window, fill_window_reference):
-        inv, relief = np.zeros((h + 4, w + 6), np.float32), np.ones((h + 4, w + 6), np.float32)
-        inner = (slice(2, 2 + h), slice(3, 3 + w))
-        with np.errstate(all="ignore"):
-            fill(inv[inner], relief[inner], win, ok, np.float32(ref), np.float32(side_m))
-        outs.append((inv, relief))
-    (a_inv, a_rel), (b_inv, b_rel) = outs
-    assert np.array_equal(a_inv.view(np.uint32), b_inv.view(np.uint32))
-    assert np.array_equal(a_rel.view(np.uint32), b_rel.view(np.uint32))
-    assert np.all(a_inv[~np.pad(ok, ((2, 2), (3, 3)))] == 0.0)
