@@ -9,7 +9,10 @@ checkpoint, mid-training):
    semi-global matching on the renderer's stereo pair, seeds 3, 5, 6) and `val-sgbm` (seed 4);
    and, since session 12, `train-wide` and `train-wide-sgbm` (seeds 62, 63: procedural
    airframes of other families, `sitl.airframe_families`, none of them a held-out airframe,
-   with drone-sized boards as hard negatives); all under `--data-dir` (default data/recipe);
+   with drone-sized boards as hard negatives); since session 14, `train-wide-2` and
+   `train-wide-2-sgbm` (seeds 74, 75: other variants of those families) and `train-quad-3`
+   (seed 76: the training quad with the same distractors, so that it keeps its share of the
+   verifier's crops); all under `--data-dir` (default data/recipe);
 2. the network (`companion train`, from random weights, on the quad's sets), calibrated on `val`;
 3. the verifier (`companion train-verifier`) mined on that network's candidates in every
    training set, marked to read each crop also mirrored, its combination fitted on `val` +
@@ -33,7 +36,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from models import train_extra_missing
-from sitl.airframe_families import WIDE_AIRFRAMES
+from sitl.airframe_families import WIDE_AIRFRAMES, WIDE_AIRFRAMES_MORE
 
 log = logging.getLogger("models.recipe")
 
@@ -64,11 +67,16 @@ FRAMESETS = (
     FramesetSpec("train-sgbm-6", 1500, 6, "sgbm"),
     FramesetSpec("train-wide", 2000, 62, "model", (WIDE_AIRFRAMES,), WIDE_DISTRACTORS),
     FramesetSpec("train-wide-sgbm", 2000, 63, "sgbm", (WIDE_AIRFRAMES,), WIDE_DISTRACTORS),
+    FramesetSpec("train-wide-2", 4000, 74, "model", (WIDE_AIRFRAMES_MORE,), WIDE_DISTRACTORS),
+    FramesetSpec("train-wide-2-sgbm", 4000, 75, "sgbm", (WIDE_AIRFRAMES_MORE,), WIDE_DISTRACTORS),
+    FramesetSpec("train-quad-3", 8000, 76, "model", (), WIDE_DISTRACTORS),
 )
 # the real-stereo training sets: half of the network's draws, and verifier mining data
 SGBM_TRAIN = tuple(s.name for s in FRAMESETS if s.name.startswith("train-sgbm"))
-# the other airframe families (session 12): verifier mining data only
-WIDE_TRAIN = tuple(s.name for s in FRAMESETS if WIDE_AIRFRAMES in s.models)
+# the other airframe families (sessions 12, 14): verifier mining data only
+WIDE_TRAIN = tuple(s.name for s in FRAMESETS if {WIDE_AIRFRAMES, WIDE_AIRFRAMES_MORE} & set(s.models))
+# more frames of the training quad (session 14): verifier mining data only
+QUAD_VERIFIER_TRAIN = ("train-quad-3",)
 
 
 def _spec(name: str) -> FramesetSpec:
@@ -91,9 +99,10 @@ def network_args(data: Path, out: Path, ckpt: Path, steps: int, threads: int) ->
 def verifier_args(data: Path, detector: Path, out: Path, cache: Path, threads: int) -> list[str]:
     """`companion train-verifier` arguments of the shipped verifier (each crop also read
     mirrored since session 9: `--flip-average`; mined on the other airframe families too
-    since session 12)."""
+    since session 12, on more of them and more quad frames since session 14)."""
     return ["--detector", str(detector), "--out", str(out), "--cache", str(cache),
-            "--data", str(data / "train"), *(str(data / n) for n in SGBM_TRAIN + WIDE_TRAIN),
+            "--data", str(data / "train"),
+            *(str(data / n) for n in SGBM_TRAIN + WIDE_TRAIN + QUAD_VERIFIER_TRAIN),
             "--val", str(data / "val"), str(data / "val-sgbm"),
             "--passes", "3", "--flip-average", "--threads", str(threads)]
 

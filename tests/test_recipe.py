@@ -37,8 +37,8 @@ def test_network_and_verifier_commands_parse_as_the_trainers_do(tmp_path):
     ver = train_verifier._parser().parse_args(
         recipe.verifier_args(tmp_path, tmp_path / "n.onnx", tmp_path / "v.onnx", tmp_path / "c.npz", 1))
     assert ver.detector == tmp_path / "n.onnx" and ver.cache == tmp_path / "c.npz"
-    wide = [tmp_path / "train-wide", tmp_path / "train-wide-sgbm"]
-    assert ver.data == [tmp_path / "train", *sgbm, *wide]
+    wide = [tmp_path / n for n in ("train-wide", "train-wide-sgbm", "train-wide-2", "train-wide-2-sgbm")]
+    assert ver.data == [tmp_path / "train", *sgbm, *wide, tmp_path / "train-quad-3"]
     assert ver.val == [tmp_path / "val", tmp_path / "val-sgbm"] and ver.ignore_invisible
     assert ver.members == 1 and ver.seed == 0 and ver.box_weight == 5.0 and ver.flip_average
 
@@ -60,7 +60,7 @@ def test_make_model_runs_every_stage_once_and_ships_the_pair(tmp_path, monkeypat
 
     def fake_make(dir_, *, frames, seed, depth_source, models=None, distractors=None, **_):
         calls.append(f"data {Path(dir_).name} {seed} {depth_source}" + (f" {models[0]}" if models else ""))
-        assert (models is None) == (distractors is None)
+        assert models is None or distractors is not None  # every other airframe set has the boards
         _frames(Path(dir_), frames)
 
     def fake_trainer(name: str, shipped: str):
@@ -82,14 +82,18 @@ def test_make_model_runs_every_stage_once_and_ships_the_pair(tmp_path, monkeypat
     assert calls == ["data train 1 model", "data val 2 model", "data train-sgbm 3 sgbm",
                      "data val-sgbm 4 sgbm", "data train-sgbm-5 5 sgbm", "data train-sgbm-6 6 sgbm",
                      "data train-wide 62 model wide-airframes",
-                     "data train-wide-sgbm 63 sgbm wide-airframes", "network", "verifier"]
+                     "data train-wide-sgbm 63 sgbm wide-airframes",
+                     "data train-wide-2 74 model wide-airframes-more",
+                     "data train-wide-2-sgbm 75 sgbm wide-airframes-more",
+                     "data train-quad-3 76 model", "network", "verifier"]
     for name in ("depthnet.onnx", "verifier.onnx"):
         assert (tmp_path / "out" / name).read_bytes() == (SHIPPED / name).read_bytes()
     rec = json.loads((tmp_path / "out" / "recipe.json").read_text())
-    assert [s["status"] for s in rec["stages"]] == ["made"] * 8 + ["trained"] * 2
-    assert "--steps 10" in rec["stages"][8]["command"]
+    assert [s["status"] for s in rec["stages"]] == ["made"] * 11 + ["trained"] * 2
+    assert "--steps 10" in rec["stages"][11]["command"]
     assert rec["stages"][6]["command"].endswith("--models wide-airframes --distractors bird ball pole wire "
                                                 "branch balloon kite panel panel panel --workers 2")
+    assert " --seed 76 --depth model --distractors bird " in rec["stages"][10]["command"]  # quad + boards
     calls.clear()
     assert recipe.main(argv) == 0  # a rerun finds every stage done
     assert calls == []
