@@ -246,7 +246,8 @@ def test_a_scaled_box_keeps_its_centre_and_scales_its_sides(x0, y0, w, h, k):
     assert scale_box(box, 1.0) == box
     s = scale_box(box, k)
     assert abs((s[0] + s[2]) / 2 - (x0 + w / 2)) <= 0.5 and abs((s[1] + s[3]) / 2 - (y0 + h / 2)) <= 0.5
-    assert abs((s[2] - s[0]) - k * w) <= 1 and abs((s[3] - s[1]) - k * h) <= 1
+    tol = 1 + 1e-9  # each side rounds by at most half a pixel; k * w itself rounds in float
+    assert abs((s[2] - s[0]) - k * w) <= tol and abs((s[3] - s[1]) - k * h) <= tol
 
 
 def test_a_scale_averaged_verifier_means_its_views():
