@@ -36,7 +36,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from models import train_extra_missing
-from sitl.airframe_families import WIDE_AIRFRAMES, WIDE_AIRFRAMES_MORE
+from sitl.airframe_families import WIDE_AIRFRAMES, WIDE_AIRFRAMES_MORE, WIDE_RANGES
 
 log = logging.getLogger("models.recipe")
 
@@ -74,7 +74,7 @@ FRAMESETS = (
 # the real-stereo training sets: half of the network's draws, and verifier mining data
 SGBM_TRAIN = tuple(s.name for s in FRAMESETS if s.name.startswith("train-sgbm"))
 # the other airframe families (sessions 12, 14): verifier mining data only
-WIDE_TRAIN = tuple(s.name for s in FRAMESETS if {WIDE_AIRFRAMES, WIDE_AIRFRAMES_MORE} & set(s.models))
+WIDE_TRAIN = tuple(s.name for s in FRAMESETS if set(WIDE_RANGES) & set(s.models))
 # more frames of the training quad (session 14): verifier mining data only
 QUAD_VERIFIER_TRAIN = ("train-quad-3",)
 
