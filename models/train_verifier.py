@@ -103,7 +103,7 @@ def mine(frame_dirs: list[Path], detector, cfg: VerifierConfig, limit: int | Non
     aug = TrainConfig(appendage_p=cfg.appendage_p, zoom_max=2.5, aniso_max=cfg.aniso_max)
     rng = np.random.default_rng(cfg.seed)
     patches, scalars, best_iou, targets = [], [], [], []
-    n_frames = 0
+    n_frames = n_empty = 0
     t0 = time.time()
     for dir_ in frame_dirs:
         camera, _ = read_camera(dir_)
@@ -113,7 +113,11 @@ def mine(frame_dirs: list[Path], detector, cfg: VerifierConfig, limit: int | Non
                 d, boxes, ignore = augment(s, aug, rng)
                 gt = [tuple(int(round(v)) for v in b) for b in boxes]
                 frame = DepthFrame(t_ns=k, depth_m=d, camera=camera, seq=k)
-                preds = detector.candidates(frame, cfg.candidate_floor)
+                # a zoomed crop of open sky can leave no usable depth: nothing to detect there, so
+                # it is counted (and reported below) instead of a detector warning per frame
+                empty = not camera.has_valid_depth(d)
+                n_empty += empty
+                preds = [] if empty else detector.candidates(frame, cfg.candidate_floor)
                 r = score_frame("", d, [(b, 10.0, "") for b in gt], preds, ignore, False)
                 kept = [b for (b, _), ign in zip(preds, r.pred_ignored, strict=True) if not ign]
                 kept += [j for j in (_jitter_box(b, rng, cfg.jitter, d.shape[1], d.shape[0]) for b in gt)
@@ -132,6 +136,9 @@ def mine(frame_dirs: list[Path], detector, cfg: VerifierConfig, limit: int | Non
                 if n_frames % 500 == 0:
                     log.info("mined %d frames (%s pass %d), %d crops, %.0f s", n_frames, dir_, p,
                              len(best_iou), time.time() - t0)
+    if n_empty:
+        log.info("%d of %d augmented frames had no usable depth (no candidates mined there)",
+                 n_empty, n_frames)
     if not patches:
         raise ValueError(f"{[str(d) for d in frame_dirs]}: no candidates and no drones to learn from")
     return {"patch": np.concatenate(patches), "scalars": np.concatenate(scalars),

@@ -124,6 +124,38 @@ def test_the_mining_augmentation_follows_the_config(tmp_path, monkeypatch):
     assert seen == [(1.0, 2.0, 2.5)] * 2
 
 
+def test_frames_left_without_depth_are_counted_not_sent_to_the_detector(tmp_path, monkeypatch, caplog):
+    """An augmented frame with no usable depth (a zoomed crop of open sky) yields no candidates and
+    one summary line, not a detector warning per frame; the other frames are mined as before."""
+    import logging
+
+    import models.train
+    from sitl.dataset import make_frameset
+
+    make_frameset(tmp_path / "fs", frames=2, seed=5, progress=False)
+    real_augment, augmented = models.train.augment, []
+
+    def second_frame_empty(sample, aug, rng):
+        d, boxes, ignore = real_augment(sample, aug, rng)
+        augmented.append(d)
+        return (np.zeros_like(d) if len(augmented) == 2 else d), boxes, ignore
+
+    monkeypatch.setattr(models.train, "augment", second_frame_empty)
+    det = OnnxDetector(intra_op_threads=1, verifier=None)
+    real_candidates, asked = det.candidates, []
+
+    def candidates(frame, floor):
+        asked.append(frame.seq)
+        return real_candidates(frame, floor)
+
+    monkeypatch.setattr(det, "candidates", candidates)
+    with caplog.at_level(logging.INFO):
+        tv.mine([tmp_path / "fs"], det, tv.VerifierConfig(passes=1))
+    assert asked == [0]
+    assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
+    assert any("1 of 2 augmented frames had no usable depth" in r.getMessage() for r in caplog.records)
+
+
 def _crops(n: int, channels: int = PATCH_CHANNELS, seed: int = 0) -> dict[str, np.ndarray]:
     rng = np.random.default_rng(seed)
     return {"patch": rng.random((n, channels, PATCH_PX, PATCH_PX)).astype(np.float16),
