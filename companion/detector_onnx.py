@@ -63,7 +63,7 @@ def nms_boxes(boxes: list[tuple[tuple[int, int, int, int], float]], iou_threshol
 
 # Lowest calibrated network confidence a box needs to be shown to the verifier at run time.
 # 0.05 (session 7): faster than 0.02 at selection AP50 mean 0.441 against 0.450 with v6; 0.1
-# lost more (0.427). models/MODEL_CARD.md, "Session 7".
+# lost more (0.427). models/HISTORY.md, "Session 7".
 CANDIDATE_FLOOR = 0.05
 # Lowest network confidence of the candidates a verifier is trained and its combination
 # fitted on: below the run-time floor, so the verifier also learns from weak candidates.

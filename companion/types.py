@@ -66,7 +66,7 @@ class CameraModel:
         On a 2-D float32 image the mask comes from OpenCV's inRange over the range cast to
         float32, which is how numpy compares float32 with a Python float (NaN and inf fail a
         bound): the same mask as `valid_depth_reference`, several times faster on a frame and
-        with less fixed cost on the small windows the detector reads (MODEL_CARD, session 13)."""
+        with less fixed cost on the small windows the detector reads (models/HISTORY.md, session 13)."""
         bounds = self._f32_bounds(depth_m)
         if bounds is None:
             return self.valid_depth_reference(depth_m)
