@@ -348,6 +348,9 @@ def train(samples: list[Sample], cfg: TrainConfig, pool: int, checkpoint: Path |
 
     torch.manual_seed(cfg.seed)
     net = build(cfg.arch, enc.channels(cfg.encoding), cfg.width, enc.fold(cfg.encoding))
+    # channels-last (NHWC) convolutions: 1.3x faster a step on this CPU (bench/train_step.py);
+    # the same arithmetic in another order, so not the NCHW run's weights to the bit
+    net = net.to(memory_format=torch.channels_last)
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     rng = np.random.default_rng(cfg.seed)
     step = 0
@@ -389,7 +392,7 @@ def train(samples: list[Sample], cfg: TrainConfig, pool: int, checkpoint: Path |
         b = make_batch(samples, idx, cfg, pool, net.stride, net.multiple, rng, full)
         for g in opt.param_groups:
             g["lr"] = _lr_at(step, cfg)
-        out = net(torch.from_numpy(b["x"]))
+        out = net(torch.from_numpy(b["x"]).contiguous(memory_format=torch.channels_last))
         loss, parts = detection_loss(out, *(torch.from_numpy(b[k]) for k in
                                              ("heat", "reg", "reg_mask", "weight")))
         opt.zero_grad(set_to_none=True)
@@ -407,7 +410,7 @@ def train(samples: list[Sample], cfg: TrainConfig, pool: int, checkpoint: Path |
             finished = step >= cfg.steps
             break
     bar.close()
-    net.eval()
+    net = net.to(memory_format=torch.contiguous_format).eval()  # exported and saved as NCHW
     return net, finished, step
 
 

@@ -205,7 +205,8 @@ def train_net(data: dict[str, np.ndarray], cfg: VerifierConfig):
 
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed + 1)
-    net = build_net(cfg.width, cfg.channels)
+    # channels-last (NHWC) convolutions and pools: 1.6x faster a step on this CPU (bench/train_step.py)
+    net = build_net(cfg.width, cfg.channels).to(memory_format=torch.channels_last)
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     n = len(data["iou"])
     steps = cfg.epochs * max(1, n // cfg.batch)
@@ -227,7 +228,8 @@ def train_net(data: dict[str, np.ndarray], cfg: VerifierConfig):
         clear = (overlap >= cfg.positive_iou) | (overlap < cfg.negative_iou)
         w_cls = torch.from_numpy(clear.astype(np.float32))
         w_box = torch.from_numpy((overlap >= cfg.box_iou).astype(np.float32))
-        x, sc = torch.from_numpy(np.ascontiguousarray(patch)), torch.from_numpy(data["scalars"][idx])
+        x = torch.from_numpy(np.ascontiguousarray(patch)).contiguous(memory_format=torch.channels_last)
+        sc = torch.from_numpy(data["scalars"][idx])
         logit, pred = net(x, sc)
         cls = (torch.nn.functional.binary_cross_entropy_with_logits(logit, y, reduction="none") * w_cls).sum()
         cls = cls / w_cls.sum().clamp(min=1.0)
@@ -239,7 +241,7 @@ def train_net(data: dict[str, np.ndarray], cfg: VerifierConfig):
         if step % 200 == 0 or step == steps - 1:
             log.info("step %d/%d loss %.4f (class %.4f, box L1 %.4f) (%.0f s)", step, steps, loss.item(),
                      cls.item(), reg.item(), time.time() - t0)
-    return net.eval()
+    return net.to(memory_format=torch.contiguous_format).eval()  # exported as NCHW
 
 
 def export(net, path: Path, metadata: dict, patch_px: int, channels: int = PATCH_CHANNELS) -> None:
