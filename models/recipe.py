@@ -96,15 +96,17 @@ def network_args(data: Path, out: Path, ckpt: Path, steps: int, threads: int) ->
             "--checkpoint", str(ckpt), "--checkpoint-every", "500"]
 
 
-def verifier_args(data: Path, detector: Path, out: Path, cache: Path, threads: int) -> list[str]:
+def verifier_args(data: Path, detector: Path, out: Path, cache: Path, threads: int, workers: int = 1
+                  ) -> list[str]:
     """`companion train-verifier` arguments of the shipped verifier (each crop also read
     mirrored since session 9: `--flip-average`; mined on the other airframe families too
-    since session 12, on more of them and more quad frames since session 14)."""
+    since session 12, on more of them and more quad frames since session 14). `workers`
+    mining processes change its time, not its crops."""
     return ["--detector", str(detector), "--out", str(out), "--cache", str(cache),
             "--data", str(data / "train"),
             *(str(data / n) for n in SGBM_TRAIN + WIDE_TRAIN + QUAD_VERIFIER_TRAIN),
             "--val", str(data / "val"), str(data / "val-sgbm"),
-            "--passes", "3", "--flip-average", "--threads", str(threads)]
+            "--passes", "3", "--flip-average", "--threads", str(threads), "--workers", str(workers)]
 
 
 def _frameset_done(dir_: Path, frames: int) -> bool:
@@ -165,7 +167,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=30000, help="network training steps")
     # 2 threads: 12.4 against 9.7 training steps/s with 1 on this 2-core machine
     p.add_argument("--threads", type=int, default=2, help="torch / onnxruntime threads")
-    p.add_argument("--workers", type=int, default=2, help="processes rendering the frame-sets")
+    p.add_argument("--workers", type=int, default=2,
+                   help="processes rendering the frame-sets and mining the verifier's crops")
     return p
 
 
@@ -202,7 +205,8 @@ def main(argv: list[str] | None = None) -> int:
            lambda: _train(_network_done, net_out, train.main, net_argv))
 
     ver_out = args.work_dir / "verifier.onnx"
-    ver_argv = verifier_args(args.data_dir, net_out, ver_out, args.work_dir / "mined.npz", args.threads)
+    ver_argv = verifier_args(args.data_dir, net_out, ver_out, args.work_dir / "mined.npz", args.threads,
+                             args.workers)
 
     _stage(record, "verifier", "companion train-verifier " + " ".join(ver_argv),
            lambda: _train(_verifier_done, ver_out, train_verifier.main, ver_argv))

@@ -7,7 +7,8 @@
    a drone and that drone's box. Drones that left no trace in the depth map
    (companion.visibility) are "ignore" regions too unless `--no-ignore-invisible`. Each drone
    also gives one jittered box (IoU >= 0.5), so the verifier sees drones the network boxed
-   imprecisely or scored under the floor.
+   imprecisely or scored under the floor. `--workers N` runs the detector in N processes; the
+   random draws stay in one, so the crops are the same for any N.
 2. Training: `VerifierNet` on the crops of companion.verifier.crop_features. Class target:
    IoU >= 0.5 (the FRAMESET.md rule) 1, < 0.3 0, in between not scored; box target (L1, in
    window fractions) for every crop with IoU >= 0.3. AdamW with cosine decay, horizontal flips.
@@ -90,21 +91,16 @@ def _jitter_box(b, rng: np.random.Generator, amount: float, w: int, h: int):
     return None
 
 
-def mine(frame_dirs: list[Path], detector, cfg: VerifierConfig, limit: int | None = None
-         ) -> dict[str, np.ndarray]:
-    """Crops and labels from augmented frames of `frame_dirs` (see the module docstring)."""
-    from companion.detector import iou
-    from companion.eval_detector import score_frame
+def _mining_frames(frame_dirs: list[Path], cfg: VerifierConfig, limit: int | None):
+    """Every augmented frame mining sees, in order: (folder, pass, index, camera, depth, drone
+    boxes, ignore boxes, jittered drone boxes). All the randomness of mining is drawn here, from
+    one generator seeded by cfg.seed, so the crops do not depend on where the detector runs."""
     from companion.frameset import read_camera
-    from companion.types import DepthFrame
     from models.train import TrainConfig, augment, load_frameset
 
     # the v2/v3 network's training augmentation (appendages and stretch configurable)
     aug = TrainConfig(appendage_p=cfg.appendage_p, zoom_max=2.5, aniso_max=cfg.aniso_max)
     rng = np.random.default_rng(cfg.seed)
-    patches, scalars, best_iou, targets = [], [], [], []
-    n_frames = n_empty = 0
-    t0 = time.time()
     for dir_ in frame_dirs:
         camera, _ = read_camera(dir_)
         samples, _ = load_frameset(dir_, limit, cfg.ignore_invisible)
@@ -112,30 +108,112 @@ def mine(frame_dirs: list[Path], detector, cfg: VerifierConfig, limit: int | Non
             for k, s in enumerate(samples):
                 d, boxes, ignore = augment(s, aug, rng)
                 gt = [tuple(int(round(v)) for v in b) for b in boxes]
-                frame = DepthFrame(t_ns=k, depth_m=d, camera=camera, seq=k)
-                # a zoomed crop of open sky can leave no usable depth: nothing to detect there, so
-                # it is counted (and reported below) instead of a detector warning per frame
-                empty = not camera.has_valid_depth(d)
-                n_empty += empty
-                preds = [] if empty else detector.candidates(frame, cfg.candidate_floor)
-                r = score_frame("", d, [(b, 10.0, "") for b in gt], preds, ignore, False)
-                kept = [b for (b, _), ign in zip(preds, r.pred_ignored, strict=True) if not ign]
-                kept += [j for j in (_jitter_box(b, rng, cfg.jitter, d.shape[1], d.shape[0]) for b in gt)
-                         if j is not None]
-                if kept:
-                    pa, sc = crop_batch(d, kept, camera, cfg.patch_px)
-                    patches.append(pa.astype(np.float16))
-                    scalars.append(sc)
-                    for b in kept:
-                        overlap = [iou(b, g) for g in gt]
-                        j = int(np.argmax(overlap)) if overlap else -1
-                        best_iou.append(overlap[j] if j >= 0 else 0.0)
-                        targets.append(box_to_window(gt[j], crop_window(b)) if j >= 0 and overlap[j] > 0
-                                       else np.zeros(4, np.float32))
-                n_frames += 1
-                if n_frames % 500 == 0:
-                    log.info("mined %d frames (%s pass %d), %d crops, %.0f s", n_frames, dir_, p,
-                             len(best_iou), time.time() - t0)
+                jittered = [j for j in (_jitter_box(b, rng, cfg.jitter, d.shape[1], d.shape[0]) for b in gt)
+                            if j is not None]
+                yield dir_, p, k, camera, d, gt, ignore, jittered
+
+
+def _mine_frame(detector, job: tuple, floor: float, patch_px: int) -> tuple:
+    """Crops of one augmented frame of `_mining_frames`: (its folder and pass, patches as float16,
+    scalars, best IoU with a drone and that drone's box in window fractions per crop, whether
+    it had no usable depth)."""
+    from companion.detector import iou
+    from companion.eval_detector import score_frame
+    from companion.types import DepthFrame
+
+    dir_, p, k, camera, d, gt, ignore, jittered = job
+    frame = DepthFrame(t_ns=k, depth_m=d, camera=camera, seq=k)
+    # a zoomed crop of open sky can leave no usable depth: nothing to detect there, so it is
+    # counted (and reported by `mine`) instead of a detector warning per frame
+    empty = not camera.has_valid_depth(d)
+    preds = [] if empty else detector.candidates(frame, floor)
+    r = score_frame("", d, [(b, 10.0, "") for b in gt], preds, ignore, False)
+    kept = [b for (b, _), ign in zip(preds, r.pred_ignored, strict=True) if not ign] + jittered
+    if not kept:
+        return (dir_, p), None, None, [], [], empty
+    pa, sc = crop_batch(d, kept, camera, patch_px)
+    best_iou, targets = [], []
+    for b in kept:
+        overlap = [iou(b, g) for g in gt]
+        j = int(np.argmax(overlap)) if overlap else -1
+        best_iou.append(overlap[j] if j >= 0 else 0.0)
+        targets.append(box_to_window(gt[j], crop_window(b)) if j >= 0 and overlap[j] > 0
+                       else np.zeros(4, np.float32))
+    return (dir_, p), pa.astype(np.float16), sc, best_iou, targets, empty
+
+
+_WORKER_DETECTOR = None
+
+
+def _worker_init(detector_args: dict) -> None:
+    """A mining process's own detector (one onnxruntime thread), built like the parent's."""
+    global _WORKER_DETECTOR
+    from companion.detector_onnx import OnnxDetector
+
+    _WORKER_DETECTOR = OnnxDetector(**detector_args, intra_op_threads=1, verifier=None)
+
+
+def _worker_mine(args: tuple) -> tuple:
+    job, floor, patch_px = args
+    return _mine_frame(_WORKER_DETECTOR, job, floor, patch_px)
+
+
+def detector_args(detector) -> dict:
+    """What a mining process needs to build a detector whose candidates are `detector`'s."""
+    return {"model_path": detector.model_path, "max_boxes": detector.max_boxes, "scales": detector.scales,
+            "refine_boxes": detector.refine_boxes, "calibrated": detector._cal is not None,
+            "dedupe_iou": detector.dedupe_iou}
+
+
+def _ordered_map(pool, fn, items, window: int):
+    """`fn` over `items` in `pool`, results in order, at most `window` items in flight (Pool.imap
+    would draw the whole iterable at once: here each item is a frame of about 1 MB)."""
+    from collections import deque
+
+    pending = deque()
+    for item in items:
+        pending.append(pool.apply_async(fn, (item,)))
+        if len(pending) >= window:
+            yield pending.popleft().get()
+    while pending:
+        yield pending.popleft().get()
+
+
+def mine(frame_dirs: list[Path], detector, cfg: VerifierConfig, limit: int | None = None,
+         workers: int = 1) -> dict[str, np.ndarray]:
+    """Crops and labels from augmented frames of `frame_dirs` (see the module docstring).
+
+    With `workers` > 1 the detector runs in that many processes (one onnxruntime thread each,
+    built by `detector_args`), fed the frames in order: the crops are the same as with one."""
+    patches, scalars, best_iou, targets = [], [], [], []
+    n_frames = n_empty = 0
+    t0 = time.time()
+    jobs = _mining_frames(frame_dirs, cfg, limit)
+    pool = None
+    if workers > 1:
+        import multiprocessing as mp
+
+        # spawned, not forked: a forked onnxruntime (and torch) thread pool is not safe to use
+        pool = mp.get_context("spawn").Pool(workers, _worker_init, (detector_args(detector),))
+        results = _ordered_map(pool, _worker_mine, ((job, cfg.candidate_floor, cfg.patch_px) for job in jobs),
+                               window=4 * workers)
+    else:
+        results = (_mine_frame(detector, job, cfg.candidate_floor, cfg.patch_px) for job in jobs)
+    try:
+        for (dir_, p), pa, sc, ious, boxes, empty in results:
+            n_empty += empty
+            if pa is not None:
+                patches.append(pa)
+                scalars.append(sc)
+                best_iou += ious
+                targets += boxes
+            n_frames += 1
+            if n_frames % 500 == 0:
+                log.info("mined %d frames (%s pass %d), %d crops, %.0f s", n_frames, dir_, p,
+                         len(best_iou), time.time() - t0)
+    finally:
+        if pool is not None:
+            pool.terminate()
     if n_empty:
         log.info("%d of %d augmented frames had no usable depth (no candidates mined there)",
                  n_empty, n_frames)
@@ -313,6 +391,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="crops mined earlier (another run's --cache) to train on as well, so that "
                         "new --data extends an earlier verifier's crops without mining them again")
     p.add_argument("--threads", type=int, default=1, help="torch and onnxruntime threads")
+    p.add_argument("--workers", type=int, default=1,
+                   help="mining: processes running the detector (one onnxruntime thread each); "
+                        "the crops are the same for any count")
     p.add_argument("--refit", action="store_true", help="only refit the combination of the verifier at --out")
     for f in ("passes", "epochs", "batch", "width", "seed", "patch_px", "channels", "members"):
         p.add_argument(f"--{f}", type=int, default=getattr(VerifierConfig, f))
@@ -342,6 +423,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.members < 1:
         parser.error(f"--members must be at least 1, got {args.members}")
+    if args.workers < 1:
+        parser.error(f"--workers must be at least 1, got {args.workers}")
     if not 2 <= args.channels <= PATCH_CHANNELS:
         parser.error(f"--channels must be 2..{PATCH_CHANNELS} (crop_features' channels), got {args.channels}")
     if train_extra_missing("train-verifier"):
@@ -388,7 +471,7 @@ def _crops(args, det, cfg: VerifierConfig) -> dict[str, np.ndarray]:
             raise ValueError(f"{args.cache}: its crops have {data['patch'].shape[1]} channels, "
                              f"--channels {cfg.channels} needs more; mine again (another --cache)")
         return data
-    data = mine(args.data, det, cfg, args.limit)
+    data = mine(args.data, det, cfg, args.limit, args.workers)
     if args.cache is not None:
         args.cache.parent.mkdir(parents=True, exist_ok=True)
         np.savez(args.cache, **data)

@@ -35,12 +35,13 @@ def test_network_and_verifier_commands_parse_as_the_trainers_do(tmp_path):
     assert net.data == tmp_path / "train" and net.extra_data == sgbm
     assert net.val == tmp_path / "val" and net.checkpoint == tmp_path / "n.ckpt"
     ver = train_verifier._parser().parse_args(
-        recipe.verifier_args(tmp_path, tmp_path / "n.onnx", tmp_path / "v.onnx", tmp_path / "c.npz", 1))
+        recipe.verifier_args(tmp_path, tmp_path / "n.onnx", tmp_path / "v.onnx", tmp_path / "c.npz", 1, 2))
     assert ver.detector == tmp_path / "n.onnx" and ver.cache == tmp_path / "c.npz"
     wide = [tmp_path / n for n in ("train-wide", "train-wide-sgbm", "train-wide-2", "train-wide-2-sgbm")]
     assert ver.data == [tmp_path / "train", *sgbm, *wide, tmp_path / "train-quad-3"]
     assert ver.val == [tmp_path / "val", tmp_path / "val-sgbm"] and ver.ignore_invisible
     assert ver.members == 1 and ver.seed == 0 and ver.box_weight == 5.0 and ver.flip_average
+    assert ver.workers == 2
 
 
 def test_done_checks_read_the_last_step_of_each_stage(tmp_path):

@@ -156,6 +156,27 @@ def test_frames_left_without_depth_are_counted_not_sent_to_the_detector(tmp_path
     assert any("1 of 2 augmented frames had no usable depth" in r.getMessage() for r in caplog.records)
 
 
+def test_mining_in_worker_processes_gives_the_same_crops(tmp_path):
+    """--workers N runs the detector in N processes; every random draw stays in the parent, in
+    the same order, so the crops (and their order) are those of one process, to the bit."""
+    from sitl.dataset import make_frameset
+
+    make_frameset(tmp_path / "fs", frames=4, seed=5, progress=False)
+    det = OnnxDetector(intra_op_threads=2, verifier=None)  # as make-model's: 2 threads, workers 1 each
+    cfg = tv.VerifierConfig(passes=2)
+    one = tv.mine([tmp_path / "fs"], det, cfg)
+    two = tv.mine([tmp_path / "fs"], det, cfg, workers=2)
+    assert set(one) == set(two) and len(one["iou"]) > 0
+    for k in one:
+        assert np.array_equal(one[k], two[k]), k
+
+
+def test_a_worker_count_below_one_is_refused(capsys):
+    with pytest.raises(SystemExit):
+        tv.main(["--workers", "0"])
+    assert "--workers must be" in capsys.readouterr().err
+
+
 def _crops(n: int, channels: int = PATCH_CHANNELS, seed: int = 0) -> dict[str, np.ndarray]:
     rng = np.random.default_rng(seed)
     return {"patch": rng.random((n, channels, PATCH_PX, PATCH_PX)).astype(np.float16),
