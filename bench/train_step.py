@@ -57,11 +57,13 @@ def _detector_case(batch: int, h_px: int, w_px: int):
     from models.net import build
 
     pool = 2  # ZED VGA's input reduction (models/MODEL_CARD.md, "Input encoding")
-    shape = (batch, enc.channels("inv1"), h_px // pool, w_px // pool)
 
     def make_net():
         torch.manual_seed(0)
         return build("depthnet", enc.channels("inv1"), 16, enc.fold("inv1"))
+
+    # padded to the network's multiple, as models.encoding.encode pads a frame
+    shape = (batch, enc.channels("inv1"), *enc.input_shape(h_px, w_px, pool, make_net().multiple))
 
     def make_inputs(fmt):
         return (torch.rand(*shape, generator=torch.Generator().manual_seed(1)).contiguous(memory_format=fmt),)

@@ -12,10 +12,9 @@ from tests.bench_scripts import load_bench
 def test_train_step_reports_both_formats_for_every_case(capsys):
     pytest.importorskip("torch")
     bench = load_bench("train_step")
-    assert bench.main(["--steps", "1", "--threads", "1", "--cases", "verifier_crops_256",
-                       "detector_crops_16x192x320"]) == 0
+    assert bench.main(["--steps", "1", "--threads", "1"]) == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert set(out["cases_ms"]) == {"verifier_crops_256", "detector_crops_16x192x320"}
+    assert set(out["cases_ms"]) == set(bench.CASES)
     for case in out["cases_ms"].values():
         assert case["nchw"]["median"] > 0 and case["nhwc"]["median"] > 0
         assert case["ratio_nchw_over_nhwc"] == pytest.approx(case["nchw"]["median"] / case["nhwc"]["median"],
