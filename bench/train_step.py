@@ -2,10 +2,11 @@
 
 Times, in one process on the same synthetic inputs and thread count, forward + backward +
 AdamW step of
-- the detector network (`models.net.build`, the shipped recipe's arch/encoding/width) on the
-  two batch shapes `models.train.train` uses: 16 crops (192 x 320 image px) and 4 whole ZED
-  VGA frames, at the network's 2 x 2 input reduction;
-- the verifier (`models.train_verifier.build_net`) on a batch of 256 crops,
+- the detector network (`models.net.build`, `models.train.TrainConfig`'s arch, encoding and
+  width) on the two batch shapes `models.train.train` uses: a batch of crops and a quarter as
+  many whole ZED VGA frames, at the network's 2 x 2 input reduction;
+- the verifier (`models.train_verifier.build_net`, `VerifierConfig`'s width) on a batch of its
+  training batch size,
 in both memory formats, the formats alternated step by step so that a change in the
 machine's speed hits both alike. Batch making (augmentation) is not timed: it is the same in
 both. Inputs are random: the arithmetic per step does not depend on the values.
@@ -30,6 +31,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from models import encoding as enc  # noqa: E402
+from models.train import TrainConfig  # noqa: E402
+from models.train_verifier import VerifierConfig  # noqa: E402
 
 FORMATS = ("nchw", "nhwc")
 
@@ -57,13 +60,14 @@ def _detector_case(batch: int, h_px: int, w_px: int):
     from models.net import build
 
     pool = 2  # ZED VGA's input reduction (models/MODEL_CARD.md, "Input encoding")
+    channels = enc.channels(TRAIN.encoding)
 
     def make_net():
         torch.manual_seed(0)
-        return build("depthnet", enc.channels("inv1"), 16, enc.fold("inv1"))
+        return build(TRAIN.arch, channels, TRAIN.width, enc.fold(TRAIN.encoding))
 
     # padded to the network's multiple, as models.encoding.encode pads a frame
-    shape = (batch, enc.channels("inv1"), *enc.input_shape(h_px, w_px, pool, make_net().multiple))
+    shape = (batch, channels, *enc.input_shape(h_px, w_px, pool, make_net().multiple))
 
     def make_inputs(fmt):
         return (torch.rand(*shape, generator=torch.Generator().manual_seed(1)).contiguous(memory_format=fmt),)
@@ -81,7 +85,7 @@ def _verifier_case(batch: int):
 
     def make_net():
         torch.manual_seed(0)
-        return build_net(24, PATCH_CHANNELS)
+        return build_net(VerifierConfig.width, PATCH_CHANNELS)
 
     def make_inputs(fmt):
         g = torch.Generator().manual_seed(1)
@@ -93,9 +97,12 @@ def _verifier_case(batch: int):
     return make_net, make_inputs, loss
 
 
-CASES = {"detector_crops_16x192x320": lambda: _detector_case(16, 192, 320),
-         "detector_frames_4x376x672": lambda: _detector_case(4, 376, 672),
-         "verifier_crops_256": lambda: _verifier_case(256)}
+TRAIN = TrainConfig()
+_FRAMES = max(1, TRAIN.batch // 4)  # models.train.train's whole-frame batches
+CASES = {f"detector_crops_{TRAIN.batch}x{TRAIN.crop_h}x{TRAIN.crop_w}":
+         lambda: _detector_case(TRAIN.batch, TRAIN.crop_h, TRAIN.crop_w),
+         f"detector_frames_{_FRAMES}x376x672": lambda: _detector_case(_FRAMES, 376, 672),
+         f"verifier_crops_{VerifierConfig.batch}": lambda: _verifier_case(VerifierConfig.batch)}
 
 
 def time_case(name: str, steps: int, warmup: int = 3) -> dict:

@@ -194,6 +194,11 @@ class OnnxDetector:
                         "its scores may be miscalibrated", self.verifier.path,
                         self.verifier.metadata.get("detector", "?"), self.model_path)
 
+    @property
+    def calibrated(self) -> bool:
+        """Whether confidences go through the model's calibration (asked for, and present)."""
+        return self._cal is not None
+
     def _calibration(self, meta: dict) -> tuple[float, float, float, float] | None:
         """(a, b, c, size_ref_px) of the model's calibration; c = 0 for a score-only one."""
         if "calibration" not in meta:

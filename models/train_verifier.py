@@ -161,7 +161,7 @@ def _worker_mine(args: tuple) -> tuple:
 def detector_args(detector) -> dict:
     """What a mining process needs to build a detector whose candidates are `detector`'s."""
     return {"model_path": detector.model_path, "max_boxes": detector.max_boxes, "scales": detector.scales,
-            "refine_boxes": detector.refine_boxes, "calibrated": detector._cal is not None,
+            "refine_boxes": detector.refine_boxes, "calibrated": detector.calibrated,
             "dedupe_iou": detector.dedupe_iou}
 
 
