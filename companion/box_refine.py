@@ -20,19 +20,73 @@ from companion.types import CameraModel
 DEPTH_EXTENT_M = 0.6  # half of the largest airframe's depth extent we expect (~1.2 m octo/VTOL)
 
 
-def nearest_dense_depth(z: np.ndarray, min_count: int) -> float | None:
-    """Smallest depth that has at least `min_count` valid pixels within ±0.15 m of it."""
-    zs = np.sort(z)
-    if zs.size < min_count:
-        return None
-    hi = np.searchsorted(zs, zs + 0.3, side="right")
-    dense = np.nonzero(hi - np.arange(zs.size) >= min_count)[0]
+DENSE_SPAN_M = 0.3  # a dense run: min_count depths within this much of its nearest
+_BIN_M = 0.05  # histogram bins of `nearest_dense_depth`'s search
+_SORT_ALL_BELOW = 2048  # fewer depths than this: sort them all
+_MAX_TRIED_BINS = 16  # candidate bins tried before sorting all
+
+
+def _first_dense_run(zs: np.ndarray, m: int, starts: int) -> tuple[int, int] | None:
+    """(i, end) of the first run zs[i:end] of sorted depths holding at least `m` depths within
+    DENSE_SPAN_M of zs[i], for i < `starts`; None if none starts there."""
+    top = zs + DENSE_SPAN_M  # the float arithmetic of the run's far end, in z's own dtype
+    k = min(starts, zs.size - m + 1)
+    # sorted: zs[i..i+m-1] all lie within the span of zs[i] iff the (m-1)-th next one does
+    dense = np.flatnonzero(zs[m - 1:m - 1 + k] <= top[:k]) if k > 0 else np.zeros(0, np.intp)
     if dense.size == 0:
         return None
     i = int(dense[0])
-    run = zs[i:hi[i]]  # sorted already: its median is its middle, without np.median's partition
-    m = run.size // 2
-    return float(run[m] if run.size % 2 else (run[m - 1] + run[m]) / 2)
+    return i, int(np.searchsorted(zs, top[i], side="right"))
+
+
+def _median_of_run(zs: np.ndarray, i: int, end: int) -> float:
+    run = zs[i:end]  # sorted already: its median is its middle, without np.median's partition
+    h = run.size // 2
+    return float(run[h] if run.size % 2 else (run[h - 1] + run[h]) / 2)
+
+
+def nearest_dense_depth(z: np.ndarray, min_count: int) -> float | None:
+    """Smallest depth that has at least `min_count` valid depths within DENSE_SPAN_M above it,
+    as the median of that run of sorted depths; None without one.
+
+    Many depths (a near drone's box, the ground) are not sorted whole: a histogram of 5 cm
+    bins says which bins a run can start in (a run starting in bin f lies in bins f to f + 8,
+    so those must hold `min_count` between them), and only the depths of such a bin and the 8
+    after it are sorted, bin by bin from the nearest. Bins are contiguous in sorted order, so
+    a run found there is the run the full sort finds, to the bit (`tests/test_box_refine.py`)."""
+    n = int(z.size)
+    m = max(1, int(min_count))
+    if n < min_count or n == 0:
+        return None
+    if n >= _SORT_ALL_BELOW:
+        z_lo, z_hi = z.min(), z.max()
+        if np.isfinite(z_lo) and np.isfinite(z_hi) and (z_hi - z_lo) / _BIN_M < 1e6:
+            return _nearest_dense_by_bins(z, m, z_lo)
+    zs = np.sort(z)
+    found = _first_dense_run(zs, m, zs.size)
+    return None if found is None else _median_of_run(zs, *found)
+
+
+def _nearest_dense_by_bins(z: np.ndarray, m: int, z_lo) -> float | None:
+    """`nearest_dense_depth` of many finite depths through the histogram (see there)."""
+    bins = ((z - z_lo) / _BIN_M).astype(np.int64)  # monotone in z: each bin is a sorted range
+    counts = np.bincount(bins)
+    span = int(np.ceil(DENSE_SPAN_M / _BIN_M)) + 3  # bins a run can reach, with rounding slack
+    reach = np.convolve(counts, np.ones(span, np.int64))[span - 1:]  # counts[f:f + span].sum()
+    candidates = np.flatnonzero(reach >= m)
+    if candidates.size == 0:
+        return None  # no bin holds the start of a dense run
+    if candidates.size > _MAX_TRIED_BINS:
+        candidates = candidates[:_MAX_TRIED_BINS]
+    for f in candidates:
+        zs = np.sort(z[(bins >= f) & (bins < f + span)])
+        found = _first_dense_run(zs, m, int(counts[f]))  # bin f's depths come first
+        if found is not None:
+            return _median_of_run(zs, *found)
+    # not within the first candidate bins: the plain form on the depths beyond them
+    zs = np.sort(z[bins > candidates[-1]])
+    found = _first_dense_run(zs, m, zs.size)
+    return None if found is None else _median_of_run(zs, *found)
 
 
 def box_reference_depth(depth_m: np.ndarray, bbox: tuple[int, int, int, int], camera: CameraModel
@@ -95,10 +149,11 @@ def refine_box(depth_m: np.ndarray, bbox: tuple[int, int, int, int], camera: Cam
     n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8,
                                                            ltype=_label_type(mask.shape))
     sub = labels[y0 - wy0:y1 - wy0, x0 - wx0:x1 - wx0]
-    ids, counts = np.unique(sub[sub > 0], return_counts=True)
-    if ids.size == 0:
+    counts = np.bincount(sub.ravel(), minlength=1)  # pixels of each component in the box
+    counts[0] = 0  # the background
+    k = int(np.argmax(counts))  # the largest; on a tie the lowest label, as np.unique's order gave
+    if counts[k] == 0:
         return bbox
-    k = int(ids[np.argmax(counts)])
     sx, sy, sw, sh = (int(v) for v in stats[k, :4])
     nx0, ny0, nx1, ny1 = wx0 + sx, wy0 + sy, wx0 + sx + sw, wy0 + sy + sh
     touches = ((nx0 <= wx0 and wx0 > 0) or (ny0 <= wy0 and wy0 > 0)

@@ -155,6 +155,7 @@ class OnnxDetector:
             raise ValueError(f"scales must be positive integers, got {scales!r}")
         self.scales = tuple(int(k) for k in scales)
         self.refine_boxes = bool(refine_boxes)
+        self.providers = tuple(providers)  # as asked for; the session skips unavailable ones
         self._sess = _session(self.model_path, intra_op_threads, providers)
         meta = self._sess.get_modelmeta().custom_metadata_map
         try:

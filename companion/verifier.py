@@ -101,34 +101,101 @@ def scale_box(bbox, k: float) -> tuple[int, int, int, int]:
     return int(round(cx - hw)), int(round(cy - hh)), int(round(cx + hw)), int(round(cy + hh))
 
 
+# the three channels' values outside the image (inverse depth, state, relief)
+_OUTSIDE = (0.0, -1.0, 1.0)
+# Windows wider than this many patch sides are resampled from their image part alone
+# (`_area_resample_inside`); smaller ones by OpenCV's INTER_AREA on the whole window.
+LARGE_WINDOW_PATCHES = 12
+
+
+def _channels(win: np.ndarray, ok: np.ndarray, ref: np.float32, side_m: float) -> list[np.ndarray]:
+    """The image part of a window as three h x w float32 channels: ref / Z in [0, 3] (0 without
+    depth), valid (1 / 0), relief (Z - ref) / side_m in [-1, 1] (1 without depth). The
+    divisions run unmasked (IEEE division gives the same numbers wherever a mask would have let
+    it run) and the pixels without depth are set after, faster than numpy's `where=`."""
+    mask = ok.view(np.uint8)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        inv = np.asarray(ref / win, np.float32)
+        relief = np.asarray((win - ref) / np.float32(side_m), np.float32)
+    np.clip(inv, 0.0, 3.0, out=inv)
+    np.clip(relief, -1.0, 1.0, out=relief)
+    inv = cv2.copyTo(inv, mask, np.zeros_like(inv))
+    relief = cv2.copyTo(relief, mask, np.ones_like(relief))
+    return [inv, ok.astype(np.float32), relief]
+
+
+def _area_weights(n: int, patch_px: int, lo: int, hi: int) -> np.ndarray:
+    """(patch_px x (hi - lo)) weights of window pixels lo..hi-1 (of n) in each output pixel of
+    an area resampling of n pixels to patch_px: the overlap of pixel j's [j, j + 1) with output
+    k's [k n / p, (k + 1) n / p), over n / p (what INTER_AREA computes)."""
+    step = n / patch_px
+    edges = np.arange(patch_px + 1) * step
+    j = np.arange(lo, hi, dtype=np.float64)
+    overlap = np.minimum(edges[1:, None], j[None, :] + 1) - np.maximum(edges[:-1, None], j[None, :])
+    return (np.clip(overlap, 0.0, None) / step).astype(np.float32)
+
+
+def _area_resample_inside(inside: list[np.ndarray], offset_yx: tuple[int, int], n: int, patch_px: int
+                          ) -> np.ndarray:
+    """Area resampling of an n x n window to patch_px x patch_px x 3 from its image part
+    `inside` (its channels, at `offset_yx` in the window) alone: separable weights on the image part, and
+    the constant outside values times the weight the image part leaves. The same sums as
+    INTER_AREA in another order (equal to within float rounding, tested), at a cost that does
+    not grow with the window: a drone at 2 m has a window of 1000+ px, mostly off the image."""
+    oy, ox = offset_yx
+    h, w = inside[0].shape
+    wy = _area_weights(n, patch_px, oy, oy + h)  # p x h
+    wx = _area_weights(n, patch_px, ox, ox + w)  # p x w
+    left = 1.0 - np.outer(wy.sum(axis=1), wx.sum(axis=1))  # weight of the window off the image
+    patch = [wy @ c @ wx.T + np.float32(v) * left for c, v in zip(inside, _OUTSIDE, strict=True)]
+    return np.stack(patch, axis=-1).astype(np.float32)
+
+
+def _area_resample(window: np.ndarray, patch_px: int) -> np.ndarray:
+    """OpenCV INTER_AREA of a whole n x n x 3 window to patch_px x patch_px x 3. One 3-channel
+    resize gives each channel what resizing it alone gives (tested), except on the exact 2x
+    reduction, whose fast path rounds 3 channels differently by an ulp: per channel there, so
+    that every crop matches the crops the shipped verifier was trained on."""
+    if window.shape[0] == 2 * patch_px:
+        return np.stack([cv2.resize(np.ascontiguousarray(window[..., c]), (patch_px, patch_px),
+                                    interpolation=cv2.INTER_AREA) for c in range(PATCH_CHANNELS)], axis=-1)
+    return cv2.resize(window, (patch_px, patch_px), interpolation=cv2.INTER_AREA)
+
+
 def crop_features(depth_m: np.ndarray, bbox: tuple[int, int, int, int], camera: CameraModel,
                   patch_px: int = PATCH_PX) -> tuple[np.ndarray, np.ndarray]:
-    """(PATCH_CHANNELS x patch_px x patch_px float32 patch, N_SCALARS float32 scalars) for one box."""
+    """(PATCH_CHANNELS x patch_px x patch_px float32 patch, N_SCALARS float32 scalars) for one box.
+
+    Up to LARGE_WINDOW_PATCHES patch sides, the window is built whole (the image part by
+    `_channels`, the rest by an OpenCV constant border) and resampled by `_area_resample`:
+    the numbers of the plain per-channel form to the bit (`tests/test_verifier.py`). Larger
+    windows (boxes over 144 px with the default patch) are resampled from their image part
+    alone (`_area_resample_inside`), equal to within float rounding."""
     height, width = depth_m.shape
     wx0, wy0, n = crop_window(bbox)
     x0, y0, x1, y1 = bbox
     z_ref, valid_frac = box_reference_depth(depth_m, bbox, camera)
-    inv = np.zeros((n, n), np.float32)
-    state = np.full((n, n), -1.0, np.float32)
-    relief = np.ones((n, n), np.float32)
     sx0, sy0, sx1, sy1 = max(0, wx0), max(0, wy0), min(width, wx0 + n), min(height, wy0 + n)
     if sx1 > sx0 and sy1 > sy0:
-        win = depth_m[sy0:sy1, sx0:sx1]
-        ok = camera.valid_depth(win)
         ref = np.float32(z_ref if z_ref is not None else 1.0)
-        dst = inv[sy0 - wy0:sy1 - wy0, sx0 - wx0:sx1 - wx0]
-        np.divide(ref, win, out=dst, where=ok)  # elsewhere stays 0
-        np.clip(dst, 0.0, 3.0, out=dst)
-        state[sy0 - wy0:sy1 - wy0, sx0 - wx0:sx1 - wx0] = ok
         side_m = max(1, x1 - x0, y1 - y0) * float(ref) / camera.fx
-        rel = relief[sy0 - wy0:sy1 - wy0, sx0 - wx0:sx1 - wx0]
-        np.divide(win - ref, np.float32(side_m), out=rel, where=ok)  # elsewhere stays 1
-        np.clip(rel, -1.0, 1.0, out=rel)
-    patch = np.stack([cv2.resize(c, (patch_px, patch_px), interpolation=cv2.INTER_AREA)
-                      for c in (inv, state, relief)])
+        win = depth_m[sy0:sy1, sx0:sx1]
+        inside = _channels(win, camera.valid_depth(win), ref, side_m)
+        if n > LARGE_WINDOW_PATCHES * patch_px:
+            patch = _area_resample_inside(inside, (sy0 - wy0, sx0 - wx0), n, patch_px)
+        else:
+            window = cv2.copyMakeBorder(cv2.merge(inside), sy0 - wy0, wy0 + n - sy1, sx0 - wx0, wx0 + n - sx1,
+                                        cv2.BORDER_CONSTANT, value=_OUTSIDE)
+            patch = _area_resample(window, patch_px)
+    elif n > LARGE_WINDOW_PATCHES * patch_px:  # a window wholly off the image
+        patch = np.broadcast_to(np.asarray(_OUTSIDE, np.float32), (patch_px, patch_px, PATCH_CHANNELS))
+    else:  # resampled all the same: OpenCV's sums of a constant round it by an ulp
+        window = np.empty((n, n, PATCH_CHANNELS), np.float32)
+        window[...] = _OUTSIDE
+        patch = _area_resample(window, patch_px)
     edge = float(x0 <= 0 or y0 <= 0 or x1 >= width or y1 >= height)
     log_z = float(np.log((z_ref if z_ref is not None else 10.0) / 10.0))
-    return patch.astype(np.float32), np.array([log_z, valid_frac, edge], np.float32)
+    return np.ascontiguousarray(patch.transpose(2, 0, 1)), np.array([log_z, valid_frac, edge], np.float32)
 
 
 def crop_batch(depth_m: np.ndarray, boxes: Sequence[tuple[int, int, int, int]], camera: CameraModel,

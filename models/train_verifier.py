@@ -146,7 +146,8 @@ _WORKER_DETECTOR = None
 
 
 def _worker_init(detector_args: dict) -> None:
-    """A mining process's own detector (one onnxruntime thread), built like the parent's."""
+    """A mining process's own detector (one onnxruntime thread), built like the parent's, on
+    the same execution providers."""
     global _WORKER_DETECTOR
     from companion.detector_onnx import OnnxDetector
 
@@ -162,7 +163,7 @@ def detector_args(detector) -> dict:
     """What a mining process needs to build a detector whose candidates are `detector`'s."""
     return {"model_path": detector.model_path, "max_boxes": detector.max_boxes, "scales": detector.scales,
             "refine_boxes": detector.refine_boxes, "calibrated": detector.calibrated,
-            "dedupe_iou": detector.dedupe_iou}
+            "dedupe_iou": detector.dedupe_iou, "providers": detector.providers}
 
 
 def _ordered_map(pool, fn, items, window: int):

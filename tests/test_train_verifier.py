@@ -201,3 +201,15 @@ def test_added_crops_that_do_not_fit_are_refused_by_name(tmp_path):
                         ("keys.npz", "keys")):
         with pytest.raises(ValueError, match=f"{name}.*{match}|{match}"):
             tv._with_added(a, [tmp_path / name], tv.VerifierConfig(channels=2))
+
+
+def test_mining_processes_build_their_detector_like_the_parents():
+    """A worker's detector gets the parent's candidates settings and its execution providers
+    (CUDA or TensorRT on a Jetson), not the CPU whatever the parent ran on."""
+    det = OnnxDetector(intra_op_threads=1, verifier=None, scales=(1,), refine_boxes=False,
+                       providers=("CUDAExecutionProvider", "CPUExecutionProvider"))
+    args = tv.detector_args(det)
+    assert args["providers"] == ("CUDAExecutionProvider", "CPUExecutionProvider")
+    twin = OnnxDetector(**args, intra_op_threads=1, verifier=None)
+    assert (twin.scales, twin.refine_boxes, twin.calibrated) == ((1,), False, True)
+    assert twin.providers == det.providers

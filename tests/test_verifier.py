@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from bench_scripts import load_bench
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -309,3 +310,53 @@ def test_the_verifier_runs_on_the_detector_threads_and_they_do_not_change_its_ou
         assert got == two.detect_all(frame, 0.05)
         boxes += len(got)
     assert boxes > 0  # the frames give the verifier something to score
+
+
+def _cluttered(seed: int, camera) -> np.ndarray:
+    """Depth with blobs at drone ranges over a sloping background, holes and bad values."""
+    rng = np.random.default_rng(seed)
+    yy = np.arange(camera.height, dtype=np.float32)[:, None]
+    d = np.broadcast_to(30.0 - 25.0 * yy / camera.height, (camera.height, camera.width)).copy()
+    d += rng.normal(0, 0.05, d.shape).astype(np.float32)
+    for _ in range(6):
+        cx, cy = int(rng.integers(camera.width)), int(rng.integers(camera.height))
+        r = int(rng.integers(2, 120))
+        d[max(0, cy - r):cy + r, max(0, cx - r):cx + r] = rng.uniform(0.5, 19)
+    d[rng.random(d.shape) < 0.1] = 0.0
+    d[rng.random(d.shape) < 0.01] = np.nan
+    return d
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(-200, 700), st.integers(-200, 400), st.integers(1, 700),
+       st.integers(1, 400), st.sampled_from(["zed-vga", "zed-hd720"]))
+def test_crops_are_the_plain_forms_numbers(seed, x0, y0, w, h, preset):
+    """Windows up to LARGE_WINDOW_PATCHES patch sides: the very numbers the shipped verifier was
+    trained on; larger ones (resampled from the image part alone) equal to float32 rounding."""
+    from companion.verifier import LARGE_WINDOW_PATCHES
+
+    cam = camera_preset(preset)
+    d = _cluttered(seed, cam)
+    box = (x0, y0, x0 + w, y0 + h)
+    patch, scalars = crop_features(d, box, cam)
+    want_patch, want_scalars = load_bench("box_stages").crop_features_plain(d, box, cam)
+    assert np.array_equal(scalars, want_scalars)
+    if crop_window(box)[2] <= LARGE_WINDOW_PATCHES * PATCH_PX:
+        assert np.array_equal(patch, want_patch)
+    else:
+        np.testing.assert_allclose(patch, want_patch, rtol=0, atol=1e-4)  # float32 sums of 1e4 px
+
+
+@pytest.mark.parametrize("patch_px", [16, 24, 32])
+def test_one_three_channel_area_resize_is_three_one_channel_ones(patch_px):
+    """What crop_features' whole-window path relies on, for every window side it resamples."""
+    import cv2
+
+    from companion.verifier import LARGE_WINDOW_PATCHES, _area_resample
+
+    rng = np.random.default_rng(patch_px)
+    for n in range(12, LARGE_WINDOW_PATCHES * patch_px + 1):
+        window = (rng.random((n, n, 3), dtype=np.float32) * 4 - 1).astype(np.float32)
+        each = np.stack([cv2.resize(np.ascontiguousarray(window[..., c]), (patch_px, patch_px),
+                                    interpolation=cv2.INTER_AREA) for c in range(3)], axis=-1)
+        assert np.array_equal(_area_resample(window, patch_px), each), n
