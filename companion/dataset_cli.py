@@ -1,8 +1,9 @@
 """`companion dataset make|import|export`: labelled depth frame-sets (../shared/FRAMESET.md).
 
-- ``make OUT --frames N --seed S [--models ...] [--camera ...] [--depth model|sgbm] [--distractors ...]``:
+- ``make OUT --frames N --seed S [--models ...] [--camera ...] [--depth model|sgbm|bm] [--distractors ...]``:
   randomised frames from the simulator (sitl.dataset); ``--depth sgbm`` matches a rendered
-  stereo pair with OpenCV SGBM instead of the parametric noise model.
+  stereo pair with OpenCV SGBM instead of the parametric noise model, ``--depth bm`` with
+  OpenCV's block matcher (in no training set: a held-out matcher).
 - ``import SRC OUT --camera ...``: a folder of depth and segmentation images from another
   simulator (AirSim-style): ``SRC/depth/<stem>.{png,pfm,npy}`` and ``SRC/seg/<stem>.png``.
   Drone pixels are those whose segmentation value (grey level or id) is in ``--drone-ids``, or
@@ -179,8 +180,9 @@ def _parser() -> argparse.ArgumentParser:
                    "flying wings, none of them a held-out airframe, labelled by family (256 variants); "
                    "wide-airframes-more: 768 other variants of the same families)")
     m.add_argument("--camera", default="zed-vga", choices=CAMERA_PRESETS)
-    m.add_argument("--depth", default="model", choices=("model", "sgbm"),
-                   help="depth source: parametric stereo noise (model) or SGBM on a rendered pair")
+    m.add_argument("--depth", default="model", choices=("model", "sgbm", "bm"),
+                   help="depth source: parametric stereo noise (model), or OpenCV SGBM or block "
+                        "matching (bm: in no training set) on a rendered pair")
     m.add_argument("--distractors", nargs="+", default=None, metavar="KIND",
                    help="distractor kinds drawn, repeat one to weight it (default: the training kinds; "
                         "lamp sign bag disc are never in training frames; panel is a hard negative)")

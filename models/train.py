@@ -67,6 +67,8 @@ class TrainConfig:
     world_scale_min: float = 0.8
     world_scale_max: float = 1.25
     appendage_p: float = 0.0
+    fatten_p: float = 0.0  # share of frames whose nearer surfaces grow by 1..fatten_max_px (`_fatten`)
+    fatten_max_px: int = 6
     ignore_invisible: bool = False
     extra: dict = field(default_factory=dict)
 
@@ -147,6 +149,17 @@ def _holes(depth_m: np.ndarray, rng: np.random.Generator) -> None:
         hw, hh = int(rng.integers(4, max(5, w // 8))), int(rng.integers(4, max(5, h // 8)))
         x, y = int(rng.integers(0, max(1, w - hw))), int(rng.integers(0, max(1, h - hh)))
         depth_m[y:y + hh, x:x + hw] = 0.0
+
+
+def _fatten(depth_m: np.ndarray, rng: np.random.Generator, max_px: int) -> np.ndarray:
+    """A window matcher's foreground fattening: every surface's depth spreads over 1..`max_px`
+    pixels beyond its edges wherever it is nearer than what lies there (no depth loses to any
+    depth), as block matching with a window of twice that does. The labels keep the true
+    silhouette, so the nets learn that a blob is larger than its drone."""
+    r = int(rng.integers(1, max_px + 1))
+    z = np.where(depth_m > 0, depth_m, np.float32(np.inf)).astype(np.float32)
+    grown = cv2.erode(z, np.ones((2 * r + 1, 2 * r + 1), np.uint8), borderType=cv2.BORDER_REPLICATE)
+    return np.where(np.isfinite(grown), grown, np.float32(0.0)).astype(np.float32)
 
 
 def _stretch(d: np.ndarray, boxes: list, ignore: list, cfg: TrainConfig, rng: np.random.Generator
@@ -251,6 +264,8 @@ def augment(s: Sample, cfg: TrainConfig, rng: np.random.Generator) -> tuple[np.n
         # A world scaled by s: every depth times s at the same pixels, i.e. drones (and
         # everything else) 1/s times their modelled size. Varies the training quad's size.
         d *= np.float32(rng.uniform(cfg.world_scale_min, cfg.world_scale_max))
+    if cfg.fatten_p > 0 and rng.random() < cfg.fatten_p:  # no draw at all when off
+        d = _fatten(d, rng, cfg.fatten_max_px)
     if rng.random() < cfg.holes_p:
         _holes(d, rng)
     small = [b for b in boxes if (b[2] - b[0]) < MIN_BOX_PX or (b[3] - b[1]) < MIN_BOX_PX]
@@ -542,6 +557,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--appendage-p", type=float, default=0.0,
                    help="probability per frame of growing bars (wings, legs, masts) on its drones")
     p.add_argument("--zoom-max", type=float, default=1.5, help="largest consistent zoom (nearer drones)")
+    p.add_argument("--fatten-p", type=float, default=0.0,
+                   help="share of frames with a window matcher's foreground fattening (1-6 px)")
     p.add_argument("--full-frame-p", type=float, default=0.25, help="share of whole-frame steps")
     p.add_argument("--ignore-invisible", action="store_true",
                    help="drones that left no trace in the depth map (segmentation mask) are ignore boxes")
@@ -589,7 +606,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = TrainConfig(arch=args.arch, encoding=args.encoding, width=args.width, steps=args.steps,
                       batch=args.batch, lr=args.lr, seed=args.seed, appendage_p=args.appendage_p,
                       zoom_max=args.zoom_max, full_frame_p=args.full_frame_p,
-                      ignore_invisible=args.ignore_invisible)
+                      ignore_invisible=args.ignore_invisible, fatten_p=args.fatten_p)
     if args.init is not None:
         cfg.extra["init"] = str(args.init)
     if args.extra_data:

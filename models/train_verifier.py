@@ -73,6 +73,7 @@ class VerifierConfig:
     ignore_invisible: bool = True  # drones that left no trace in depth are ignore boxes (models.train)
     appendage_p: float = 0.5  # mining augmentation (models.train.TrainConfig): bars grown on drones
     aniso_max: float = 1.5  # ... and the largest anisotropic stretch
+    fatten_p: float = 0.0  # ... and the share of frames with foreground fattening (train._fatten)
 
 
 def _jitter_box(b, rng: np.random.Generator, amount: float, w: int, h: int):
@@ -99,7 +100,8 @@ def _mining_frames(frame_dirs: list[Path], cfg: VerifierConfig, limit: int | Non
     from models.train import TrainConfig, augment, load_frameset
 
     # the v2/v3 network's training augmentation (appendages and stretch configurable)
-    aug = TrainConfig(appendage_p=cfg.appendage_p, zoom_max=2.5, aniso_max=cfg.aniso_max)
+    aug = TrainConfig(appendage_p=cfg.appendage_p, zoom_max=2.5, aniso_max=cfg.aniso_max,
+                      fatten_p=cfg.fatten_p)
     rng = np.random.default_rng(cfg.seed)
     for dir_ in frame_dirs:
         camera, _ = read_camera(dir_)
@@ -403,6 +405,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="mining: probability of growing bars (wings, legs, arms) on a frame's drones")
     p.add_argument("--aniso-max", type=float, default=VerifierConfig.aniso_max,
                    help="mining: largest anisotropic stretch of a frame")
+    p.add_argument("--fatten-p", type=float, default=VerifierConfig.fatten_p,
+                   help="mining: share of frames with a window matcher's foreground fattening")
     p.add_argument("--box-weight", type=float, default=VerifierConfig.box_weight,
                    help="weight of the box L1 loss against the class loss")
     p.add_argument("--flip-average", action=argparse.BooleanOptionalAction, default=None,
@@ -439,7 +443,7 @@ def main(argv: list[str] | None = None) -> int:
                          seed=args.seed, lr=args.lr, patch_px=args.patch_px, channels=args.channels,
                          box_weight=args.box_weight, members=args.members,
                          ignore_invisible=args.ignore_invisible, appendage_p=args.appendage_p,
-                         aniso_max=args.aniso_max)
+                         aniso_max=args.aniso_max, fatten_p=args.fatten_p)
     det = OnnxDetector(args.detector or DEFAULT_MODEL, intra_op_threads=args.threads, verifier=None)
     if not args.refit:
         data = _with_added(_crops(args, det, cfg), args.add_crops, cfg)

@@ -18,7 +18,9 @@ are kept) and two seeds never share a frame. Per frame:
 - stereo noise from `StereoNoiseModel.randomised` (a different matcher every frame), or with
   ``depth_source="sgbm"`` depth matched by OpenCV SGBM on a rendered textured stereo pair
   (`sitl.stereo_sgbm.SgbmStereo.randomised`, a different matcher setting every frame; such
-  frames carry ``"depth": "sgbm"`` in their extra keys).
+  frames carry ``"depth": "sgbm"`` in their extra keys), or with ``depth_source="bm"`` by
+  OpenCV's block matcher on the same kind of pair (`BmStereo.randomised`; ``"depth": "bm"``),
+  which no training set uses: a held-out matcher for evaluation.
 
 Labels: a drone with at least `MIN_VISIBLE_PX` visible pixels, at most `MAX_OCCLUDED`
 hidden and Z <= the camera's max depth is a labelled drone; any other drone with a visible
@@ -53,7 +55,7 @@ from sitl.drones import (
 from sitl.render import DepthRenderer
 from sitl.scene import Box, Cylinder, Ground, Primitive, Sphere
 from sitl.stereo import StereoNoiseModel
-from sitl.stereo_sgbm import SgbmStereo
+from sitl.stereo_sgbm import BmStereo, SgbmStereo
 
 log = logging.getLogger(__name__)
 
@@ -65,7 +67,8 @@ DRAWN_MODELS: dict[str, tuple[str, int, int]] = {
 }
 MAX_OCCLUDED = 0.75
 SCENE_KINDS = ("outdoor", "indoor", "open")
-DEPTH_SOURCES = ("model", "sgbm")
+DEPTH_SOURCES = ("model", "sgbm", "bm")
+STEREO_MATCHERS = {"sgbm": SgbmStereo, "bm": BmStereo}  # depth sources that match a rendered pair
 
 
 @dataclass(frozen=True)
@@ -225,9 +228,9 @@ def _draw(rng: np.random.Generator, renderer: DepthRenderer, models: tuple[str, 
         extra_prims.extend(distractor_primitives(k, p, rng))
         kinds.append(k)
 
-    if depth_source == "sgbm":
-        depth, rendered = SgbmStereo.randomised(cam, rng).depth(scene, pose, drones, tuple(extra_prims),
-                                                                 rng=rng)
+    if depth_source in STEREO_MATCHERS:
+        matcher = STEREO_MATCHERS[depth_source].randomised(cam, rng)
+        depth, rendered = matcher.depth(scene, pose, drones, tuple(extra_prims), rng=rng)
     else:
         rendered = renderer.render(scene, pose, drones, tuple(extra_prims))
         depth = StereoNoiseModel.randomised(rng).apply(rendered, cam, rng)
@@ -245,8 +248,8 @@ def _draw(rng: np.random.Generator, renderer: DepthRenderer, models: tuple[str, 
             ignore.append(tuple(int(v) for v in t.bbox))
     extra = {"ignore": [list(b) for b in ignore], "distractors": kinds, "scene": kind,
              "models": [d.model for d in drones]}
-    if depth_source == "sgbm":
-        extra["depth"] = "sgbm"
+    if depth_source in STEREO_MATCHERS:
+        extra["depth"] = depth_source
     return SampledFrame(depth, labels, ignore, seg, extra)
 
 

@@ -169,6 +169,7 @@ class SgbmStereo:
         on or off, weak to strong texture, clean to noisy sensors."""
         block = int(rng.choice([3, 5, 7, 9]))
         p1 = float(rng.uniform(4.0, 16.0))
+        # keyword arguments are evaluated left to right: the look is drawn last, as it always was
         return cls(camera, num_disparities=int(rng.choice([64, 80])), block_size=block,
                    p1=p1, p2=p1 * float(rng.uniform(2.5, 8.0)),
                    uniqueness_ratio=int(rng.integers(3, 16)),
@@ -176,12 +177,7 @@ class SgbmStereo:
                    speckle_range=int(rng.integers(1, 3)),
                    disp12_max_diff=int(rng.choice([-1, 0, 1, 2])),
                    pre_filter_cap=int(rng.integers(15, 64)),
-                   mode=str(rng.choice(["3way", "3way", "sgbm"])),
-                   texture_contrast=float(rng.uniform(0.12, 0.6)),
-                   texel_m=float(np.exp(rng.uniform(np.log(0.004), np.log(0.03)))),
-                   noise_dn=float(rng.uniform(0.5, 4.0)), vignetting=float(rng.uniform(0.0, 0.4)),
-                   exposure_jitter=float(rng.uniform(0.0, 0.06)),
-                   sky_texture=float(rng.uniform(0.0, 0.2)))
+                   mode=str(rng.choice(["3way", "3way", "sgbm"])), **random_look(rng))
 
     # --- public -----------------------------------------------------------------------------
 
@@ -371,6 +367,62 @@ class SgbmStereo:
         if self.noise_dn > 0:
             img += rng.standard_normal(img.shape, dtype=_F32) * _F32(self.noise_dn)
         return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
+def random_look(rng: np.random.Generator) -> dict:
+    """Appearance and sensor keywords of a randomised stereo pair: weak to strong texture,
+    clean to noisy sensors (the same draws for every matcher)."""
+    return {"texture_contrast": float(rng.uniform(0.12, 0.6)),
+            "texel_m": float(np.exp(rng.uniform(np.log(0.004), np.log(0.03)))),
+            "noise_dn": float(rng.uniform(0.5, 4.0)), "vignetting": float(rng.uniform(0.0, 0.4)),
+            "exposure_jitter": float(rng.uniform(0.0, 0.06)),
+            "sky_texture": float(rng.uniform(0.0, 0.2))}
+
+
+class BmStereo(SgbmStereo):
+    """The same rendered stereo pair matched by OpenCV's block matcher (`cv2.StereoBM`): no
+    smoothness term, a texture threshold that leaves weakly textured windows empty, larger
+    windows that fatten edges more, and a prefilter of its own. No training set uses it: a
+    second real matcher, held out, to measure how the detector carries over to stereo errors it
+    never saw (a ZED's or a RealSense's matcher is neither of ours).
+
+    Keywords as `SgbmStereo` (p1, p2 and mode do not apply) plus `texture_threshold` and
+    `prefilter` ("xsobel" or "normalized"); `block_size` odd in 5..255.
+    """
+
+    def __init__(self, camera: CameraModel, *, block_size: int = 15, texture_threshold: int = 10,
+                 prefilter: str = "xsobel", prefilter_size: int = 9, **kwargs):
+        if block_size < 5 or block_size % 2 == 0:
+            raise ValueError("StereoBM needs an odd block_size >= 5")
+        if prefilter not in ("xsobel", "normalized"):
+            raise ValueError("prefilter must be xsobel or normalized")
+        super().__init__(camera, block_size=block_size, **kwargs)
+        bm = cv2.StereoBM_create(numDisparities=self.num_disparities, blockSize=block_size)
+        bm.setPreFilterType(cv2.STEREO_BM_PREFILTER_XSOBEL if prefilter == "xsobel"
+                            else cv2.STEREO_BM_PREFILTER_NORMALIZED_RESPONSE)
+        bm.setPreFilterSize(int(prefilter_size))
+        bm.setPreFilterCap(int(kwargs.get("pre_filter_cap", 31)))
+        bm.setTextureThreshold(int(texture_threshold))
+        bm.setUniquenessRatio(int(kwargs.get("uniqueness_ratio", 10)))
+        bm.setSpeckleWindowSize(int(kwargs.get("speckle_window_px", 100)))
+        bm.setSpeckleRange(int(kwargs.get("speckle_range", 2)))
+        bm.setDisp12MaxDiff(int(kwargs.get("disp12_max_diff", 1)))
+        self._matcher = bm
+
+    @classmethod
+    def randomised(cls, camera: CameraModel, rng: np.random.Generator) -> BmStereo:
+        """Varied block-matcher settings (window 7-21 px, texture threshold, uniqueness,
+        speckle filter, left-right check, prefilter) and the same looks as SGBM's."""
+        return cls(camera, num_disparities=int(rng.choice([64, 80])),
+                   block_size=int(rng.choice([7, 9, 11, 15, 21])),
+                   texture_threshold=int(rng.integers(3, 25)),
+                   prefilter=str(rng.choice(["xsobel", "normalized"])),
+                   prefilter_size=int(rng.choice([5, 9, 15])),
+                   uniqueness_ratio=int(rng.integers(3, 20)),
+                   speckle_window_px=int(rng.choice([0, 50, 100, 200])),
+                   speckle_range=int(rng.integers(1, 4)),
+                   disp12_max_diff=int(rng.choice([-1, 0, 1, 2])),
+                   pre_filter_cap=int(rng.integers(15, 64)), **random_look(rng))
 
 
 def _wrap(u: np.ndarray) -> np.ndarray:

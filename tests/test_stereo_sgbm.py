@@ -201,3 +201,39 @@ def test_isolated_pixels_shade_without_overflow():
         warnings.simplefilter("error")
         img_l, img_r = stereo.images(pair, np.random.default_rng(10))
     assert img_l.dtype == np.uint8 and img_r.shape == img_l.shape
+
+
+def test_block_matching_sees_a_textured_wall_and_not_a_plain_one():
+    """BmStereo: the same pair through cv2.StereoBM, whose texture threshold empties weakly
+    textured windows (a held-out matcher: no training set uses it)."""
+    from sitl.stereo_sgbm import BmStereo
+
+    bm = BmStereo(HALF, num_disparities=32, block_size=9)
+    textured, left = bm.depth((_wall(4.0),), LEVEL, rng=np.random.default_rng(2))
+    plain, _ = bm.depth((_wall(4.0, textured=False),), LEVEL, rng=np.random.default_rng(2))
+    sigma_z = 4.0 * 4.0 * 0.5 / FB_HALF
+    assert np.mean(np.abs(textured - 4.0) <= sigma_z) > 0.8
+    assert np.count_nonzero(plain) < 0.2 * plain.size
+
+
+def test_block_matching_settings_are_checked_and_randomised_ones_run():
+    from sitl.stereo_sgbm import BmStereo
+
+    with pytest.raises(ValueError, match="odd"):
+        BmStereo(SMALL, block_size=4)
+    with pytest.raises(ValueError, match="prefilter"):
+        BmStereo(SMALL, prefilter="median")
+    rng = np.random.default_rng(7)
+    for _ in range(3):
+        depth, left = BmStereo.randomised(SMALL, rng).depth((Ground(0.0), _wall(12.0)), LEVEL, rng=rng)
+        assert depth.dtype == np.float32 and depth.shape == (SMALL.height, SMALL.width)
+        valid = depth > 0
+        assert valid.any() and np.all(depth[valid] <= np.float32(SMALL.max_depth_m))
+
+
+def test_dataset_make_with_block_matching(tmp_path):
+    from companion.dataset_cli import main
+
+    assert main(["make", str(tmp_path / "bm"), "--frames", "1", "--seed", "4", "--depth", "bm",
+                 "--no-progress"]) == 0
+    assert json.loads((tmp_path / "bm" / "frames" / "000000.json").read_text())["depth"] == "bm"

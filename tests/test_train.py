@@ -140,3 +140,24 @@ def test_load_frameset_can_ignore_drones_the_depth_map_lost(tmp_path):
     s, _ = tr.load_frameset(tmp_path, ignore_invisible=True)
     assert s[0].boxes == [tuple(map(float, seen))]
     assert s[0].ignore == [(0.0, 0.0, 5.0, 5.0), tuple(map(float, lost))]
+
+
+def test_fattening_grows_the_nearer_surface_over_its_edges_and_into_holes():
+    d = np.full((60, 80), 30.0, np.float32)
+    d[20:30, 30:40] = 5.0  # a drone before a far wall
+    d[:, :5] = 0.0  # no depth at the left edge
+    d[2, 60] = 0.0  # one hole in the wall
+    out = tr._fatten(d, np.random.default_rng(0), max_px=3)
+    r = int(np.random.default_rng(0).integers(1, 4))
+    assert np.all(out[20 - r:30 + r, 30 - r:40 + r] == 5.0)  # the drone grew r px on every side
+    assert out[20 - r - 1, 35] == 30.0 and out[25, 40 + r] == 30.0  # and no further
+    assert out[2, 60] == 30.0 and np.all(out[:, 5 + r:] > 0)  # holes next to depth fill
+    assert np.all(out[:, :5 - r] == 0.0)  # holes wider than the reach stay holes
+
+
+def test_fattening_off_draws_nothing():
+    """fatten_p = 0 (every shipped recipe) draws no random number: augmentation is unchanged."""
+    s = _sample()
+    a = tr.augment(s, tr.TrainConfig(), np.random.default_rng(3))
+    b = tr.augment(s, tr.TrainConfig(fatten_p=0.0, fatten_max_px=9), np.random.default_rng(3))
+    assert np.array_equal(a[0], b[0]) and a[1:] == b[1:]
