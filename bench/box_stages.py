@@ -17,12 +17,11 @@ Usage: python bench/box_stages.py [--frames DIR] [--n 200] [--threads 2]
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
 from collections.abc import Callable
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from pathlib import Path
 
 import cv2
@@ -30,11 +29,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from detector import _frames, _stats  # noqa: E402  (bench/detector.py: the same inputs and figures)
+from detector_stages import _stats_mean, setup  # noqa: E402  (the same inputs, detector and figures)
 
-import companion.detector_onnx as det_mod  # noqa: E402
 from companion import box_refine, verifier  # noqa: E402
-from companion.types import CameraModel, DepthFrame, camera_preset  # noqa: E402
+from companion.types import CameraModel, DepthFrame  # noqa: E402
 
 
 def nearest_dense_depth_plain(z: np.ndarray, min_count: int) -> float | None:
@@ -52,48 +50,10 @@ def nearest_dense_depth_plain(z: np.ndarray, min_count: int) -> float | None:
     return float(run[m] if run.size % 2 else (run[m - 1] + run[m]) / 2)
 
 
-def box_reference_depth_plain(depth_m: np.ndarray, bbox: tuple[int, int, int, int], camera: CameraModel
-                              ) -> tuple[float | None, float]:
-    """`box_refine.box_reference_depth` on `nearest_dense_depth_plain`."""
-    x0, y0, x1, y1 = (int(v) for v in bbox)
-    inner = depth_m[max(0, y0):max(0, y1), max(0, x0):max(0, x1)]
-    if inner.size == 0:
-        return None, 0.0
-    ok = camera.valid_depth(inner)
-    z = inner[ok]
-    return nearest_dense_depth_plain(z, max(3, z.size // 20)), float(ok.mean())
-
-
-def refine_box_plain(depth_m: np.ndarray, bbox: tuple[int, int, int, int], camera: CameraModel,
-                     *, grow: float = 1.5) -> tuple[int, int, int, int]:
-    """`box_refine.refine_box` with the plain reference depth and np.unique's label count."""
-    height, width = depth_m.shape
-    x0, y0, x1, y1 = bbox
-    z_ref, _ = box_reference_depth_plain(depth_m, bbox, camera)
-    if z_ref is None:
-        return bbox
-    tol = box_refine.DEPTH_EXTENT_M + 3.0 * float(camera.depth_sigma_m(z_ref))
-    wx0, wy0, wx1, wy1 = box_refine._window(bbox, width, height, grow)
-    win = depth_m[wy0:wy1, wx0:wx1]
-    with np.errstate(invalid="ignore"):
-        mask = (camera.valid_depth(win) & (np.abs(win - z_ref) <= tol)).astype(np.uint8)
-    if not mask.any():
-        return bbox
-    mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8,
-                                                           ltype=box_refine._label_type(mask.shape))
-    sub = labels[y0 - wy0:y1 - wy0, x0 - wx0:x1 - wx0]
-    ids, counts = np.unique(sub[sub > 0], return_counts=True)
-    if ids.size == 0:
-        return bbox
-    k = int(ids[np.argmax(counts)])
-    sx, sy, sw, sh = (int(v) for v in stats[k, :4])
-    nx0, ny0, nx1, ny1 = wx0 + sx, wy0 + sy, wx0 + sx + sw, wy0 + sy + sh
-    touches = ((nx0 <= wx0 and wx0 > 0) or (ny0 <= wy0 and wy0 > 0)
-               or (nx1 >= wx1 and wx1 < width) or (ny1 >= wy1 and wy1 < height))
-    if touches:
-        return bbox
-    return (min(x0, nx0), min(y0, ny0), max(x1, nx1), max(y1, ny1))
+def largest_component_plain(labels: np.ndarray) -> int:
+    """`box_refine.largest_component` by np.unique (sessions 4-17)."""
+    ids, counts = np.unique(labels[labels > 0], return_counts=True)
+    return int(ids[np.argmax(counts)]) if ids.size else 0
 
 
 def crop_features_plain(depth_m: np.ndarray, bbox: tuple[int, int, int, int], camera: CameraModel,
@@ -103,7 +63,7 @@ def crop_features_plain(depth_m: np.ndarray, bbox: tuple[int, int, int, int], ca
     height, width = depth_m.shape
     wx0, wy0, n = verifier.crop_window(bbox)
     x0, y0, x1, y1 = bbox
-    z_ref, valid_frac = box_reference_depth_plain(depth_m, bbox, camera)
+    z_ref, valid_frac = box_refine.box_reference_depth(depth_m, bbox, camera)  # plain inside plain_stages
     inv = np.zeros((n, n), np.float32)
     state = np.full((n, n), -1.0, np.float32)
     relief = np.ones((n, n), np.float32)
@@ -127,13 +87,17 @@ def crop_features_plain(depth_m: np.ndarray, bbox: tuple[int, int, int, int], ca
     return patch.astype(np.float32), np.array([log_z, valid_frac, edge], np.float32)
 
 
-# (module, attribute, plain form): what the detector calls, swapped by `plain_stages`
-SWAPS = ((verifier, "crop_features", crop_features_plain), (det_mod, "refine_box", refine_box_plain))
+# (module, attribute, plain form): what the detector's stages call, swapped by `plain_stages`;
+# `refine_box` and `box_reference_depth` themselves run unchanged on the plain pieces
+SWAPS = ((verifier, "crop_features", crop_features_plain),
+         (box_refine, "nearest_dense_depth", nearest_dense_depth_plain),
+         (box_refine, "largest_component", largest_component_plain))
 
 
 @contextmanager
 def plain_stages():
-    """The detector runs the plain forms while inside."""
+    """The detector (and `box_refine.refine_box`, `verifier.crop_features`) runs the plain forms
+    while inside."""
     saved = [(mod, name, getattr(mod, name)) for mod, name, _ in SWAPS]
     try:
         for mod, name, fn in SWAPS:
@@ -162,12 +126,12 @@ def per_box(frames: list[DepthFrame], detector) -> dict:
     rows = []
     for f in frames:
         for b, _ in detector.candidates(f, detector.candidate_floor):
-            d, cam = f.depth_m, f.camera
-            rows.append((verifier.crop_window(b)[2],
-                         _best_ms(lambda: verifier.crop_features(d, b, cam)),  # noqa: B023
-                         _best_ms(lambda: crop_features_plain(d, b, cam)),  # noqa: B023
-                         _best_ms(lambda: box_refine.refine_box(d, b, cam)),  # noqa: B023
-                         _best_ms(lambda: refine_box_plain(d, b, cam))))  # noqa: B023
+            crop = _best_ms(lambda: verifier.crop_features(f.depth_m, b, f.camera))  # noqa: B023
+            refine = _best_ms(lambda: box_refine.refine_box(f.depth_m, b, f.camera))  # noqa: B023
+            with plain_stages():  # the same two calls on the plain forms
+                crop_plain = _best_ms(lambda: verifier.crop_features(f.depth_m, b, f.camera))  # noqa: B023
+                refine_plain = _best_ms(lambda: box_refine.refine_box(f.depth_m, b, f.camera))  # noqa: B023
+            rows.append((verifier.crop_window(b)[2], crop, crop_plain, refine, refine_plain))
     table = np.array(rows).reshape(-1, 5)
     out = {}
     for lo, hi in WINDOW_BINS:
@@ -187,7 +151,7 @@ def whole_detector(frames: list[DepthFrame], detector) -> dict:
     for i, f in enumerate(frames):
         got = {}
         for name in (("fast", "plain") if i % 2 == 0 else ("plain", "fast")):
-            with plain_stages() if name == "plain" else _nothing():
+            with plain_stages() if name == "plain" else nullcontext():
                 t0 = time.perf_counter()
                 got[name] = detector.detect(f)
                 t[name].append(1e3 * (time.perf_counter() - t0))
@@ -199,27 +163,13 @@ def whole_detector(frames: list[DepthFrame], detector) -> dict:
 
 
 def _stats_all(ms: np.ndarray) -> dict:
-    return {**_stats(ms), "mean": round(float(ms.mean()), 3), "max": round(float(ms.max()), 3)}
-
-
-@contextmanager
-def _nothing():
-    yield
+    return {**_stats_mean(ms), "max": round(float(ms.max()), 3)}
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--frames", type=Path, default=None, help="FRAMESET folder (default: generated)")
-    p.add_argument("--n", type=int, default=200)
-    p.add_argument("--threads", type=int, default=2)
-    args = p.parse_args(argv)
-    cam = camera_preset("zed-vga")
-    depths = _frames(args.frames, args.n)
-    frames = [DepthFrame(t_ns=i, depth_m=d, camera=cam, seq=i) for i, d in enumerate(depths)]
-    detector = det_mod.OnnxDetector(intra_op_threads=args.threads)
-    for f in frames[:10]:  # warm both forms up
-        detector.detect(f)
-        with plain_stages():
+    args, frames, detector = setup(__doc__, argv)  # warmed up on the fast forms
+    with plain_stages():
+        for f in frames[:10]:
             detector.detect(f)
     out = {"frames": len(frames), "threads": args.threads,
            "whole_detector": whole_detector(frames, detector),

@@ -74,8 +74,11 @@ def _stats_mean(ms: list[float]) -> dict:
     return {**_stats(np.asarray(ms)), "mean": round(float(np.mean(ms)), 3)}
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def setup(doc: str, argv: list[str] | None
+          ) -> tuple[argparse.Namespace, list[DepthFrame], det_mod.OnnxDetector]:
+    """The options (--frames, --n, --threads), frames and warmed-up shipped detector of a
+    benchmark of the detector's stages (this one and bench/box_stages.py)."""
+    p = argparse.ArgumentParser(description=doc.splitlines()[0])
     p.add_argument("--frames", type=Path, default=None, help="FRAMESET folder (default: generated)")
     p.add_argument("--n", type=int, default=200)
     p.add_argument("--threads", type=int, default=2)
@@ -86,6 +89,11 @@ def main(argv: list[str] | None = None) -> int:
     detector = det_mod.OnnxDetector(intra_op_threads=args.threads)
     for f in frames[:10]:
         detector.detect(f)
+    return args, frames, detector
+
+
+def main(argv: list[str] | None = None) -> int:
+    args, frames, detector = setup(__doc__, argv)
     per_stage: dict[str, list[float]] = defaultdict(list)
     total: list[float] = []
     for f in frames:

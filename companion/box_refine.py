@@ -129,6 +129,13 @@ def _label_type(shape: tuple[int, int]) -> int:
     return cv2.CV_16U if (h + 1) // 2 * ((w + 1) // 2) < 65535 else cv2.CV_32S
 
 
+def largest_component(labels: np.ndarray) -> int:
+    """The label (> 0) covering most pixels of `labels`, the lowest on a tie; 0 if none does."""
+    counts = np.bincount(labels.ravel(), minlength=1)
+    counts[0] = 0  # the background
+    return int(np.argmax(counts))
+
+
 def refine_box(depth_m: np.ndarray, bbox: tuple[int, int, int, int], camera: CameraModel,
                *, grow: float = 1.5) -> tuple[int, int, int, int]:
     """The box of the depth silhouette around `bbox`, or `bbox` itself when none is plausible."""
@@ -148,11 +155,8 @@ def refine_box(depth_m: np.ndarray, bbox: tuple[int, int, int, int], camera: Cam
     mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
     n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8,
                                                            ltype=_label_type(mask.shape))
-    sub = labels[y0 - wy0:y1 - wy0, x0 - wx0:x1 - wx0]
-    counts = np.bincount(sub.ravel(), minlength=1)  # pixels of each component in the box
-    counts[0] = 0  # the background
-    k = int(np.argmax(counts))  # the largest; on a tie the lowest label, as np.unique's order gave
-    if counts[k] == 0:
+    k = largest_component(labels[y0 - wy0:y1 - wy0, x0 - wx0:x1 - wx0])
+    if k == 0:
         return bbox
     sx, sy, sw, sh = (int(v) for v in stats[k, :4])
     nx0, ny0, nx1, ny1 = wx0 + sx, wy0 + sy, wx0 + sx + sw, wy0 + sy + sh

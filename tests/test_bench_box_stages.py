@@ -6,16 +6,16 @@ import json
 
 from bench_scripts import load_bench
 
-import companion.detector_onnx as det_mod
-from companion import verifier
+from companion import box_refine, verifier
 
 
 def test_it_times_both_forms_and_restores_what_it_swapped(tmp_path, capsys):
     from sitl.dataset import make_frameset
 
     make_frameset(tmp_path / "fs", frames=4, seed=5, progress=False)
-    before = (verifier.crop_features, det_mod.refine_box)
     mod = load_bench("box_stages")
+    before = [getattr(m, name) for m, name, _ in mod.SWAPS]
+    assert before[0] is verifier.crop_features and before[1] is box_refine.nearest_dense_depth
     assert mod.main(["--frames", str(tmp_path / "fs"), "--n", "4", "--threads", "1"]) == 0
     r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     whole = r["whole_detector"]
@@ -23,4 +23,4 @@ def test_it_times_both_forms_and_restores_what_it_swapped(tmp_path, capsys):
     assert whole["fast_ms"]["median"] > 0 and whole["plain_ms"]["median"] > 0
     for row in r["per_box_by_window"].values():
         assert row["boxes"] > 0 and row["crop_ms"] > 0 and row["refine_plain_ms"] > 0
-    assert (verifier.crop_features, det_mod.refine_box) == before
+    assert [getattr(m, name) for m, name, _ in mod.SWAPS] == before

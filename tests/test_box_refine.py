@@ -110,4 +110,6 @@ def test_the_refined_box_is_the_plain_forms(seed, x0, y0, w, h):
               max(0, cx - int(rng.integers(1, 140))):cx + int(rng.integers(1, 140))] = rng.uniform(1, 15)
     depth[rng.random(depth.shape) < 0.1] = 0.0
     box = (x0, y0, x0 + w, y0 + h)
-    assert refine_box(depth, box, CAM) == load_bench("box_stages").refine_box_plain(depth, box, CAM)
+    got = refine_box(depth, box, CAM)
+    with load_bench("box_stages").plain_stages():
+        assert got == refine_box(depth, box, CAM)

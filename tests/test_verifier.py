@@ -339,7 +339,9 @@ def test_crops_are_the_plain_forms_numbers(seed, x0, y0, w, h, preset):
     d = _cluttered(seed, cam)
     box = (x0, y0, x0 + w, y0 + h)
     patch, scalars = crop_features(d, box, cam)
-    want_patch, want_scalars = load_bench("box_stages").crop_features_plain(d, box, cam)
+    bench = load_bench("box_stages")
+    with bench.plain_stages():  # its reference depth by one full sort, too
+        want_patch, want_scalars = bench.crop_features_plain(d, box, cam)
     assert np.array_equal(scalars, want_scalars)
     if crop_window(box)[2] <= LARGE_WINDOW_PATCHES * PATCH_PX:
         assert np.array_equal(patch, want_patch)
