@@ -22,7 +22,7 @@ FRAMESET.md folder it records:
   boxing what the depth shows can pass; background at the drone's depth counts as drone).
 
 Fractions per range bin and per airframe. Prints one JSON object as the last line.
-Usage: python bench/detector_losses.py --frames DIR [--threshold 0.7] [--verifier PATH]
+Usage: python bench/detector_losses.py --frames DIR [--threshold 0.7] [--model PATH] [--verifier PATH]
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from companion.detector import iou, logit
-from companion.detector_onnx import OnnxDetector
+from companion.detector_onnx import DEFAULT_MODEL, OnnxDetector
 from companion.frameset import RANGE_BINS_M, iter_frames, range_bin, read_camera
 from companion.types import DepthFrame
 from companion.verifier import combine
@@ -113,10 +113,11 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--frames", type=Path, required=True)
     p.add_argument("--threshold", type=float, default=0.7)
+    p.add_argument("--model", type=Path, default=DEFAULT_MODEL, help="ONNX network (default: shipped)")
     p.add_argument("--verifier", default="auto", help="a path, or 'auto' (the shipped one)")
     p.add_argument("--threads", type=int, default=1)
     args = p.parse_args(argv)
-    det = OnnxDetector(intra_op_threads=args.threads, verifier=args.verifier)
+    det = OnnxDetector(args.model, intra_op_threads=args.threads, verifier=args.verifier)
     if det.verifier is None:
         print("bench/detector_losses.py needs a verifier", file=sys.stderr)
         return 2
