@@ -284,17 +284,7 @@ class SgbmStereo:
         z = depth.reshape(-1)[idx]
         x, y = self._x_flat[idx], self._y_flat[idx]
         gu, gv = _slopes(np.where(surface, depth, _F32(1e6)))
-        # Normal of the surface Z(u, v) behind a pinhole: dP/du x dP/dv up to scale, facing
-        # the camera, is (f_x Z_u, f_y Z_v, -(Z + x f_x Z_u + y f_y Z_v)). Component arrays
-        # throughout: numpy is several times slower on (N, 3) rows.
-        # a pixel with sky or a jump on both sides has no slope to measure: cap it at a
-        # surface seen at ~89 deg, so the normal stays finite
-        cap = _F32(100.0) * z
-        fzu = _F32(cam.fx) * np.clip(gu.reshape(-1)[idx], -cap, cap)
-        fzv = _F32(cam.fy) * np.clip(gv.reshape(-1)[idx], -cap, cap)
-        nz = -(z + x * fzu + y * fzv)
-        inv = _F32(1.0) / np.sqrt(fzu * fzu + fzv * fzv + nz * nz)
-        n_cam = (fzu * inv, fzv * inv, nz * inv)
+        n_cam = _surface_normal_cam(z, gu.reshape(-1)[idx], gv.reshape(-1)[idx], x, y, cam.fx, cam.fy)
         inv_ray = self._inv_ray_norm.reshape(-1)[idx]
         cos = np.abs(n_cam[0] * x + n_cam[1] * y + n_cam[2]) * inv_ray
         foot_m = z / (_F32(cam.fx) * np.maximum(cos, _F32(0.2)))
@@ -388,6 +378,11 @@ class BmStereo(SgbmStereo):
 
     Keywords as `SgbmStereo` (p1, p2 and mode do not apply) plus `texture_threshold` and
     `prefilter` ("xsobel" or "normalized"); `block_size` odd in 5..255.
+
+    Not bit-reproducible: OpenCV 5.1's StereoBM reads memory it did not initialise for some
+    settings (seen with a 7 px window and a 15 px prefilter), so a few pixels of such a frame
+    (3-85 of 252 672 in ZED VGA frames) change with the process's heap, from run to run and
+    with the thread count. SGBM frames are reproducible to the bit.
     """
 
     def __init__(self, camera: CameraModel, *, block_size: int = 15, texture_threshold: int = 10,
@@ -447,6 +442,30 @@ def _remap(tile: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     out = cv2.remap(tile, mu.reshape(rows, 1024), mv.reshape(rows, 1024), cv2.INTER_LINEAR,
                     borderMode=cv2.BORDER_REPLICATE)
     return out.reshape(-1)[:n]
+
+
+# Depth beyond which a surface's normal is worked out as if at this depth (a grazing ray-cast
+# hit far past every camera's range); below it the normal is computed exactly as before.
+_NORMAL_Z_MAX_M = _F32(1e6)
+
+
+def _surface_normal_cam(z: np.ndarray, gu: np.ndarray, gv: np.ndarray, x: np.ndarray, y: np.ndarray,
+                        fx: float, fy: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Unit normal (camera frame, component arrays) of the surface Z(u, v) at depths `z` (m,
+    float32) with slopes dZ/du `gu`, dZ/dv `gv` at normalised image coordinates `x`, `y`.
+
+    Behind a pinhole, dP/du x dP/dv up to scale, facing the camera, is (f_x Z_u, f_y Z_v,
+    -(Z + x f_x Z_u + y f_y Z_v)). Component arrays throughout: numpy is several times slower
+    on (N, 3) rows. A pixel with sky or a jump on both sides has no slope to measure: it is
+    capped at a surface seen at ~89 deg, so the normal stays finite; depths past
+    `_NORMAL_Z_MAX_M` are clipped to it first, so the squares cannot overflow float32."""
+    z = np.minimum(z, _NORMAL_Z_MAX_M)
+    cap = _F32(100.0) * z
+    fzu = _F32(fx) * np.clip(gu, -cap, cap)
+    fzv = _F32(fy) * np.clip(gv, -cap, cap)
+    nz = -(z + x * fzu + y * fzv)
+    inv = _F32(1.0) / np.sqrt(fzu * fzu + fzv * fzv + nz * nz)
+    return fzu * inv, fzv * inv, nz * inv
 
 
 def _slopes(depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -237,3 +237,30 @@ def test_dataset_make_with_block_matching(tmp_path):
     assert main(["make", str(tmp_path / "bm"), "--frames", "1", "--seed", "4", "--depth", "bm",
                  "--no-progress"]) == 0
     assert json.loads((tmp_path / "bm" / "frames" / "000000.json").read_text())["depth"] == "bm"
+
+
+def test_surface_normal_is_finite_and_unit_for_far_grazing_hits():
+    """A ray-cast hit far past any camera's range (a grazing ray) must not overflow float32
+    in the normal's squares; ordinary depths give the formula's normal unchanged."""
+    import warnings
+
+    from sitl.stereo_sgbm import _NORMAL_Z_MAX_M, _surface_normal_cam
+
+    f32 = np.float32
+    z = np.array([0.7, 12.0, 4e5, 1e15, 3e37], f32)
+    gu = np.array([0.01, -3.0, 1e9, 1e17, 1e38], f32)
+    gv = np.array([0.0, 2.0, -1e9, 1e17, -1e38], f32)
+    x = np.array([0.1, -0.9, 0.5, 0.99, -0.99], f32)
+    y = np.array([-0.2, 0.4, 0.3, 0.5, 0.5], f32)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        n = np.stack(_surface_normal_cam(z, gu, gv, x, y, 350.0, 350.0))
+    assert np.all(np.isfinite(n))
+    assert np.allclose(np.linalg.norm(n.astype(float), axis=0), 1.0, atol=1e-5)
+    near = z < _NORMAL_Z_MAX_M  # below the clip: exactly the formula, in float32
+    cap = f32(100.0) * z[near]
+    fzu = f32(350.0) * np.clip(gu[near], -cap, cap)
+    fzv = f32(350.0) * np.clip(gv[near], -cap, cap)
+    nz = -(z[near] + x[near] * fzu + y[near] * fzv)
+    inv = f32(1.0) / np.sqrt(fzu * fzu + fzv * fzv + nz * nz)
+    assert np.array_equal(n[:, near], np.stack((fzu * inv, fzv * inv, nz * inv)))
