@@ -221,8 +221,12 @@ class SgbmStereo:
         if img_l.shape != (self._wide.height, self._wide.width) or img_r.shape != img_l.shape \
                 or img_l.dtype != np.uint8 or img_r.dtype != np.uint8:
             raise ValueError(f"need two uint8 images of {(self._wide.height, self._wide.width)}")
-        disp = self._matcher.compute(img_l, img_r)[:, self.pad:].astype(_F32)
+        disp = self._disparity_16(img_l, img_r)[:, self.pad:].astype(_F32)
         return self.depth_from_disparity(disp * _F32(1.0 / 16.0))
+
+    def _disparity_16(self, img_l: np.ndarray, img_r: np.ndarray) -> np.ndarray:
+        """The matcher's fixed-point disparity (16 x pixels, int16) of the widened pair."""
+        return self._matcher.compute(img_l, img_r)
 
     def depth_from_disparity(self, disp_px: np.ndarray) -> np.ndarray:
         """Z = f B / d in metres; d <= 0 (SGBM's invalid) or Z outside the camera's range -> 0."""
@@ -379,10 +383,13 @@ class BmStereo(SgbmStereo):
     Keywords as `SgbmStereo` (p1, p2 and mode do not apply) plus `texture_threshold` and
     `prefilter` ("xsobel" or "normalized"); `block_size` odd in 5..255.
 
-    Not bit-reproducible: OpenCV 5.1's StereoBM reads memory it did not initialise for some
-    settings (seen with a 7 px window and a 15 px prefilter), so a few pixels of such a frame
-    (3-85 of 252 672 in ZED VGA frames) change with the process's heap, from run to run and
-    with the thread count. SGBM frames are reproducible to the bit.
+    The left-right check and the speckle filter run here, after the matcher, not inside
+    `cv2.StereoBM`: OpenCV 5.1's own left-right check reads memory it did not initialise, so a
+    few pixels of a frame (3-85 of 252 672 in ZED VGA frames) changed with the process's heap,
+    from run to run. The right view's disparity comes from matching the mirrored pair; a left
+    pixel is dropped when the right view's disparity where it lands differs by more than
+    `disp12_max_diff` px (OpenCV's rule; < 0 turns the check off); then speckles are removed
+    as OpenCV does (`cv2.filterSpeckles`).
     """
 
     def __init__(self, camera: CameraModel, *, block_size: int = 15, texture_threshold: int = 10,
@@ -399,10 +406,24 @@ class BmStereo(SgbmStereo):
         bm.setPreFilterCap(int(kwargs.get("pre_filter_cap", 31)))
         bm.setTextureThreshold(int(texture_threshold))
         bm.setUniquenessRatio(int(kwargs.get("uniqueness_ratio", 10)))
-        bm.setSpeckleWindowSize(int(kwargs.get("speckle_window_px", 100)))
-        bm.setSpeckleRange(int(kwargs.get("speckle_range", 2)))
-        bm.setDisp12MaxDiff(int(kwargs.get("disp12_max_diff", 1)))
+        bm.setSpeckleWindowSize(0)  # both after the matcher (`_disparity_16`)
+        bm.setDisp12MaxDiff(-1)
+        self._speckle_window_px = int(kwargs.get("speckle_window_px", 100))
+        self._speckle_range = int(kwargs.get("speckle_range", 2))
+        self._disp12_max_diff = int(kwargs.get("disp12_max_diff", 1))
         self._matcher = bm
+
+    def _disparity_16(self, img_l: np.ndarray, img_r: np.ndarray) -> np.ndarray:
+        """Block matching, then the left-right check and the speckle filter (class docstring)."""
+        invalid = np.int16(-16)  # OpenCV's (minDisparity - 1) * 16
+        disp = self._matcher.compute(img_l, img_r)
+        if self._disp12_max_diff >= 0:
+            disp = _left_right_checked(disp, self._matcher.compute(img_r[:, ::-1].copy(),
+                                                                   img_l[:, ::-1].copy())[:, ::-1],
+                                       self._disp12_max_diff, invalid)
+        if self._speckle_window_px > 0:
+            cv2.filterSpeckles(disp, int(invalid), self._speckle_window_px, 16 * self._speckle_range)
+        return disp
 
     @classmethod
     def randomised(cls, camera: CameraModel, rng: np.random.Generator) -> BmStereo:
@@ -418,6 +439,21 @@ class BmStereo(SgbmStereo):
                    speckle_range=int(rng.integers(1, 4)),
                    disp12_max_diff=int(rng.choice([-1, 0, 1, 2])),
                    pre_filter_cap=int(rng.integers(15, 64)), **random_look(rng))
+
+
+def _left_right_checked(disp_l16: np.ndarray, disp_r16: np.ndarray, max_diff_px: int,
+                        invalid: np.int16) -> np.ndarray:
+    """`disp_l16` (left view, 16 x px, int16) with `invalid` where the right view's disparity
+    `disp_r16` at the matched pixel x - d is invalid or differs by more than `max_diff_px`."""
+    h, w = disp_l16.shape
+    d_px = np.where(disp_l16 >= 0, (disp_l16.astype(np.int32) + 8) >> 4, -1)
+    x_r = np.arange(w)[None, :] - d_px
+    ok = (d_px >= 0) & (x_r >= 0)
+    rows = np.broadcast_to(np.arange(h)[:, None], (h, w))
+    d_r = disp_r16[rows[ok], x_r[ok]].astype(np.int32)
+    keep = np.zeros((h, w), bool)
+    keep[ok] = (d_r >= 0) & (np.abs(((d_r + 8) >> 4) - d_px[ok]) <= max_diff_px)
+    return np.where(keep, disp_l16, invalid).astype(np.int16)
 
 
 def _wrap(u: np.ndarray) -> np.ndarray:

@@ -264,3 +264,26 @@ def test_surface_normal_is_finite_and_unit_for_far_grazing_hits():
     nz = -(z[near] + x[near] * fzu + y[near] * fzv)
     inv = f32(1.0) / np.sqrt(fzu * fzu + fzv * fzv + nz * nz)
     assert np.array_equal(n[:, near], np.stack((fzu * inv, fzv * inv, nz * inv)))
+
+
+def test_left_right_check_keeps_consistent_and_drops_inconsistent_pixels():
+    """BmStereo's own left-right check: a left pixel with disparity d stays when the right
+    view at x - d agrees within the limit, and becomes invalid (-16) when it disagrees, has no
+    disparity there, or lands outside the image."""
+    from sitl.stereo_sgbm import _left_right_checked
+
+    bad = np.int16(-16)
+    d_l = np.full((2, 8), 3 * 16, np.int16)  # 3 px everywhere
+    d_r = np.full((2, 8), 3 * 16, np.int16)
+    d_r[0, 2] = 6 * 16  # disagrees by 3 px with left x = 5
+    d_r[1, 4] = bad     # no right disparity under left x = 7
+    d_l[1, 1] = bad     # already invalid
+    out = _left_right_checked(d_l, d_r, 1, bad)
+    assert out.dtype == np.int16
+    assert out[0, 5] == bad and out[1, 7] == bad and out[1, 1] == bad
+    assert np.all(out[:, :3] == bad)  # x - 3 < 0: lands outside the image
+    keep = np.ones((2, 8), bool)
+    keep[:, :3] = False
+    keep[0, 5] = keep[1, 7] = keep[1, 1] = False
+    assert np.array_equal(out[keep], d_l[keep])
+    assert _left_right_checked(d_l, d_r, 3, bad)[0, 5] == d_l[0, 5]  # within a 3 px limit
