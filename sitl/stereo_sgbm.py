@@ -386,10 +386,11 @@ class BmStereo(SgbmStereo):
     The left-right check and the speckle filter run here, after the matcher, not inside
     `cv2.StereoBM`: OpenCV 5.1's own left-right check reads memory it did not initialise, so a
     few pixels of a frame (3-85 of 252 672 in ZED VGA frames) changed with the process's heap,
-    from run to run. The right view's disparity comes from matching the mirrored pair; a left
-    pixel is dropped when the right view's disparity where it lands differs by more than
-    `disp12_max_diff` px (OpenCV's rule; < 0 turns the check off); then speckles are removed
-    as OpenCV does (`cv2.filterSpeckles`).
+    from run to run. The right view's disparity comes from matching the mirrored pair (OpenCV
+    derives it from its cost volume instead); a left pixel is dropped when the right view has no
+    disparity where it lands, or one that differs by more than `disp12_max_diff` px (< 0 turns
+    the check off); then speckles are removed with the arguments StereoBM gives
+    `cv2.filterSpeckles`.
     """
 
     def __init__(self, camera: CameraModel, *, block_size: int = 15, texture_threshold: int = 10,
@@ -422,7 +423,8 @@ class BmStereo(SgbmStereo):
                                                                    img_l[:, ::-1].copy())[:, ::-1],
                                        self._disp12_max_diff, invalid)
         if self._speckle_window_px > 0:
-            cv2.filterSpeckles(disp, int(invalid), self._speckle_window_px, 16 * self._speckle_range)
+            # OpenCV's StereoBM passes speckleRange as it is, in 1/16 px (SGBM scales it by 16)
+            cv2.filterSpeckles(disp, int(invalid), self._speckle_window_px, self._speckle_range)
         return disp
 
     @classmethod
