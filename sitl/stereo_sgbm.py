@@ -447,14 +447,11 @@ def _left_right_checked(disp_l16: np.ndarray, disp_r16: np.ndarray, max_diff_px:
                         invalid: np.int16) -> np.ndarray:
     """`disp_l16` (left view, 16 x px, int16) with `invalid` where the right view's disparity
     `disp_r16` at the matched pixel x - d is invalid or differs by more than `max_diff_px`."""
-    h, w = disp_l16.shape
     d_px = np.where(disp_l16 >= 0, (disp_l16.astype(np.int32) + 8) >> 4, -1)
-    x_r = np.arange(w)[None, :] - d_px
+    x_r = np.arange(disp_l16.shape[1]) - d_px
     ok = (d_px >= 0) & (x_r >= 0)
-    rows = np.broadcast_to(np.arange(h)[:, None], (h, w))
-    d_r = disp_r16[rows[ok], x_r[ok]].astype(np.int32)
-    keep = np.zeros((h, w), bool)
-    keep[ok] = (d_r >= 0) & (np.abs(((d_r + 8) >> 4) - d_px[ok]) <= max_diff_px)
+    d_r = np.take_along_axis(disp_r16, np.where(ok, x_r, 0), axis=1).astype(np.int32)
+    keep = ok & (d_r >= 0) & (np.abs(((d_r + 8) >> 4) - d_px) <= max_diff_px)
     return np.where(keep, disp_l16, invalid).astype(np.int16)
 
 
