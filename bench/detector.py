@@ -9,7 +9,9 @@ CPU from the frame timed after it (`--yolo-spinning` reproduces that).
 - shipped: `OnnxDetector.detect` end to end (encoding, inference, decoding, box refinement,
   the second-stage verifier, NMS) on the 672 x 376 frame; `also_ms.without_verifier` is the
   same detector without the verifier, `also_ms["verifier:PATH"]` the same with another
-  verifier (`--also-verifier PATH ...`, e.g. a candidate's);
+  verifier (`--also-verifier PATH ...`, e.g. a candidate's); with an int8 network (the CPU
+  default), `also_ms.float_network` is the same detector with the float network it was made
+  from, and `float_over_int8_median` their ratio;
 - paper: Tiny YOLOv2 (VOC layout: 16-512 channel 3x3 convolutions with 2x2 max-pools, a
   stride-1 max-pool, two 1024-channel 3x3 convolutions, a 1x1 to 5 anchors x 6 outputs for
   one class) at 672 x 672 with random weights (batch norm folded), fed the paper's 8-bit
@@ -30,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.detector_onnx import DEFAULT_MODEL, OnnxDetector, session_options
+from companion.detector_onnx import FLOAT_MODEL, OnnxDetector, session_options
 from companion.types import DepthFrame, camera_preset
 from models import encoding as enc
 
@@ -112,7 +114,7 @@ def _stats(ms: np.ndarray) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--model", type=Path, default=DEFAULT_MODEL)
+    p.add_argument("--model", type=Path, default=None, help="ONNX network (default: the shipped one on CPU)")
     p.add_argument("--frames", type=Path, default=None, help="FRAMESET folder (default: generated)")
     p.add_argument("--n", type=int, default=60)
     p.add_argument("--threads", type=int, default=2)
@@ -130,12 +132,15 @@ def main(argv: list[str] | None = None) -> int:
     cam = camera_preset("zed-vga")
     depths = _frames(args.frames, args.n)
     det = OnnxDetector(args.model, intra_op_threads=args.threads)
+    args.model = det.model_path
     so = session_options(args.threads, allow_spinning=args.yolo_spinning)  # the shipped detector's
     yolo = ort.InferenceSession(tiny_yolo_v2_onnx(args.size, np.random.default_rng(0)), so,
                                 providers=["CPUExecutionProvider"])
     others = {str(m): OnnxDetector(m, intra_op_threads=args.threads) for m in args.also}
     if det.verifier is not None:  # the same detector without its second stage, for the verifier's cost
         others["without_verifier"] = OnnxDetector(args.model, intra_op_threads=args.threads, verifier=None)
+    if "quantized_from_sha256" in det.metadata and FLOAT_MODEL.is_file():  # what int8 buys
+        others["float_network"] = OnnxDetector(FLOAT_MODEL, intra_op_threads=args.threads)
     for v in args.also_verifier:
         others[f"verifier:{v}"] = OnnxDetector(args.model, intra_op_threads=args.threads, verifier=v)
     frames = [DepthFrame(t_ns=i, depth_m=d, camera=cam, seq=i) for i, d in enumerate(depths)]
@@ -170,6 +175,9 @@ def main(argv: list[str] | None = None) -> int:
     }
     if others:
         result["also_ms"] = {k: _stats(1000 * np.asarray(v)) for k, v in t_others.items()}
+    if "float_network" in t_others:
+        ratio = np.median(t_others["float_network"]) / np.median(t_ours)
+        result["float_over_int8_median"] = round(float(ratio), 2)
     print(json.dumps(result))
     return 0
 

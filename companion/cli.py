@@ -16,6 +16,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "dataset": ("companion.dataset_cli", "make, import or export labelled depth frame-sets"),
     "train": ("models.train", "generate data, train and export the ONNX detector (needs the train extra)"),
     "train-verifier": ("models.train_verifier", "train and export the second-stage box verifier"),
+    "quantize": ("models.quantize", "the detector network in int8 for faster CPU inference (needs onnx)"),
     "make-model": ("models.recipe", "the shipped detector from nothing: data, network, verifier"),
     "eval-detector": ("companion.eval_detector", "score a detector on a frame-set"),
     "eval-localizer": ("companion.eval_localizer", "score 3D localization on a frame-set"),

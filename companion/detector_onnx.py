@@ -27,7 +27,23 @@ from models import encoding as enc
 
 log = logging.getLogger(__name__)
 
-DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "depthnet.onnx"
+# the trained network, float32: the source of the int8 file, and the one for GPU providers
+FLOAT_MODEL = Path(__file__).resolve().parent.parent / "models" / "depthnet.onnx"
+# the same network quantized to int8 (`companion quantize`, models/quantize.py): faster on CPUs
+INT8_MODEL = FLOAT_MODEL.with_name("depthnet-int8.onnx")
+SHIPPED_MODELS = (FLOAT_MODEL, INT8_MODEL)
+CPU_PROVIDER = "CPUExecutionProvider"
+
+
+def default_model(providers: Sequence[str] = (CPU_PROVIDER,)) -> Path:
+    """The shipped network for these execution providers: the int8 one (faster on CPUs) when
+    only the CPU provider is asked for and the file is there, else the float one (GPU providers
+    run float; TensorRT would need symmetric int8 activations, which the int8 file does not have)."""
+    cpu_only = all(p == CPU_PROVIDER for p in providers)
+    return INT8_MODEL if cpu_only and INT8_MODEL.is_file() else FLOAT_MODEL
+
+
+DEFAULT_MODEL = default_model()  # on CPU
 
 
 def nms_keep(boxes: Sequence[tuple[int, int, int, int]], scores: Sequence[float], iou_threshold: float
@@ -138,16 +154,17 @@ class OnnxDetector:
     the network scores at or above `candidate_floor` is re-scored and re-boxed from its depth
     crop before the threshold and NMS. `providers` are onnxruntime execution providers in
     order of preference (e.g. ``("TensorrtExecutionProvider", "CUDAExecutionProvider",
-    "CPUExecutionProvider")`` on a Jetson); unavailable ones are skipped.
+    "CPUExecutionProvider")`` on a Jetson); unavailable ones are skipped. `model_path` None:
+    the shipped network for those providers (`default_model`).
     """
 
-    def __init__(self, model_path: str | Path = DEFAULT_MODEL, *, confidence: float = 0.7,
+    def __init__(self, model_path: str | Path | None = None, *, confidence: float = 0.7,
                  nms_iou: float = 0.5, intra_op_threads: int = 2,
                  providers: Sequence[str] = ("CPUExecutionProvider",), max_boxes: int = 50,
                  calibrated: bool = True, scales: Sequence[int] = (1, 2), refine_boxes: bool = True,
                  verifier: str | Path | None = "auto", candidate_floor: float = CANDIDATE_FLOOR,
                  dedupe_iou: float = DEDUPE_IOU):
-        self.model_path = Path(model_path)
+        self.model_path = Path(model_path) if model_path is not None else default_model(providers)
         self.confidence = float(confidence)
         self.nms_iou = float(nms_iou)
         self.max_boxes = int(max_boxes)
@@ -175,8 +192,9 @@ class OnnxDetector:
         self._cal = self._calibration(meta) if calibrated else None
         self.candidate_floor = float(candidate_floor)
         self.dedupe_iou = float(dedupe_iou)
-        if verifier == "auto":  # the shipped verifier was trained on the shipped model's boxes
-            verifier = DEFAULT_VERIFIER if self.model_path.resolve() == DEFAULT_MODEL.resolve() else None
+        if verifier == "auto":  # the shipped verifier was trained on the shipped network's boxes
+            shipped = self.model_path.resolve() in {m.resolve() for m in SHIPPED_MODELS}
+            verifier = DEFAULT_VERIFIER if shipped else None
         # as many threads as the network: it runs after the network, when they are free again, and
         # even a batch of two crops runs faster on two (0.24 -> 0.17 ms; six: 0.66 -> 0.40 ms)
         self.verifier = (Verifier(verifier, threads=intra_op_threads, providers=providers)
@@ -186,11 +204,13 @@ class OnnxDetector:
 
     def _check_pairing(self) -> None:
         """Warn when the verifier was mined on another network's candidates (its metadata holds
-        that network's sha256): it still runs, but its combination was fitted for that network."""
+        that network's sha256): it still runs, but its combination was fitted for that network.
+        A quantized network pairs with the verifier of the float network it was made from (its
+        `quantized_from_sha256`)."""
         want = self.verifier.metadata.get("detector_sha256")
         if want is None:
             return
-        if model_sha256(self.model_path) != want:
+        if want not in (model_sha256(self.model_path), self.metadata.get("quantized_from_sha256")):
             log.warning("verifier %s was trained on the candidates of another network (%s), not %s; "
                         "its scores may be miscalibrated", self.verifier.path,
                         self.verifier.metadata.get("detector", "?"), self.model_path)

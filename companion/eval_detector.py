@@ -234,10 +234,10 @@ def summarize(results: list[FrameResult], threshold: float = CONF_REPORT) -> dic
 
 def _make_detector(name: str, model: Path | None, threads: int, verifier: str = "auto"):
     if name == "onnx":
-        from companion.detector_onnx import DEFAULT_MODEL, OnnxDetector
+        from companion.detector_onnx import OnnxDetector
 
         ver = None if verifier == "none" else verifier
-        return OnnxDetector(model or DEFAULT_MODEL, intra_op_threads=threads, verifier=ver)
+        return OnnxDetector(model, intra_op_threads=threads, verifier=ver)  # None: the shipped one
     if name == "classical":
         from companion.detector_classical import ClassicalDetector
 

@@ -16,10 +16,13 @@ checkpoint, mid-training):
 2. the network (`companion train`, from random weights, on the quad's sets), calibrated on `val`;
 3. the verifier (`companion train-verifier`) mined on that network's candidates in every
    training set, marked to read each crop also mirrored, its combination fitted on `val` +
-   `val-sgbm`.
+   `val-sgbm`;
+4. since session 20, the network in int8 (`companion quantize`), its activation ranges
+   calibrated on 60 frames each of `train` and `train-sgbm`: the CPU default at run time.
 
-Writes `OUT_DIR/depthnet.onnx`, `OUT_DIR/verifier.onnx` and `OUT_DIR/recipe.json` (every stage's
-command and wall time). The default `--out-dir models` replaces the shipped pair.
+Writes `OUT_DIR/depthnet.onnx`, `OUT_DIR/depthnet-int8.onnx`, `OUT_DIR/verifier.onnx` and
+`OUT_DIR/recipe.json` (every stage's command and wall time). The default `--out-dir models`
+replaces the shipped files.
 
 Needs the `train` extra (torch, onnx).
 """
@@ -109,6 +112,12 @@ def verifier_args(data: Path, detector: Path, out: Path, cache: Path, threads: i
             "--passes", "3", "--flip-average", "--threads", str(threads), "--workers", str(workers)]
 
 
+def quantize_args(data: Path, network: Path, out: Path) -> list[str]:
+    """`companion quantize` arguments of the shipped int8 network (session 20)."""
+    return ["--model", str(network), "--out", str(out),
+            "--data", str(data / "train"), str(data / "train-sgbm"), "--frames", "60"]
+
+
 def _frameset_done(dir_: Path, frames: int) -> bool:
     from companion.frameset import frame_names
 
@@ -125,6 +134,16 @@ def _onnx_metadata(path: Path) -> dict[str, str]:
 def _network_done(path: Path) -> bool:
     """True when `path` is an exported network whose calibration was fitted (its last step)."""
     return path.is_file() and "calibration" in _onnx_metadata(path)
+
+
+def _int8_done(path: Path, network: Path) -> bool:
+    """True when `path` is the int8 form of the network file `network` as it is now."""
+    import hashlib
+
+    if not path.is_file() or not network.is_file():
+        return False
+    want = hashlib.sha256(network.read_bytes()).hexdigest()
+    return _onnx_metadata(path).get("quantized_from_sha256") == want
 
 
 def _verifier_done(path: Path) -> bool:
@@ -177,7 +196,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     if train_extra_missing("make-model"):
         return 2
-    from models import train, train_verifier
+    from models import quantize, train, train_verifier
     from sitl.dataset import make_frameset
 
     args.out_dir.mkdir(parents=True, exist_ok=True)
@@ -211,8 +230,14 @@ def main(argv: list[str] | None = None) -> int:
     _stage(record, "verifier", "companion train-verifier " + " ".join(ver_argv),
            lambda: _train(_verifier_done, ver_out, train_verifier.main, ver_argv))
 
-    # the pair goes out together: a verifier belongs to the network it was mined on
-    for src, name in ((net_out, "depthnet.onnx"), (ver_out, "verifier.onnx")):
+    int8_out = args.work_dir / "depthnet-int8.onnx"
+    q_argv = quantize_args(args.data_dir, net_out, int8_out)
+    _stage(record, "int8", "companion quantize " + " ".join(q_argv),
+           lambda: _train(lambda p: _int8_done(p, net_out), int8_out, quantize.main, q_argv))
+
+    # the files go out together: a verifier and an int8 network belong to the network they came from
+    shipped = ((net_out, "depthnet.onnx"), (int8_out, "depthnet-int8.onnx"), (ver_out, "verifier.onnx"))
+    for src, name in shipped:
         (args.out_dir / name).write_bytes(src.read_bytes())
     record["total_wall_s"] = round(time.monotonic() - t0, 1)
     (args.out_dir / "recipe.json").write_text(json.dumps(record, indent=1) + "\n")

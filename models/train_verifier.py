@@ -385,7 +385,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="training frame-set folders to mine")
     p.add_argument("--val", type=Path, nargs="+", default=[Path("data/val"), Path("data/val-sgbm")],
                    help="frame-sets the combination is fitted on")
-    p.add_argument("--detector", type=Path, default=None, help="detector ONNX (default: the shipped one)")
+    p.add_argument("--detector", type=Path, default=None,
+                   help="detector ONNX (default: the shipped float network)")
     p.add_argument("--out", type=Path, default=Path("models/verifier.onnx"))
     p.add_argument("--limit", type=int, default=None, help="use only the first N frames of each folder")
     p.add_argument("--cache", type=Path, default=None,
@@ -437,14 +438,14 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(args.threads)
-    from companion.detector_onnx import DEFAULT_MODEL, OnnxDetector
+    from companion.detector_onnx import FLOAT_MODEL, OnnxDetector
 
     cfg = VerifierConfig(passes=args.passes, epochs=args.epochs, batch=args.batch, width=args.width,
                          seed=args.seed, lr=args.lr, patch_px=args.patch_px, channels=args.channels,
                          box_weight=args.box_weight, members=args.members,
                          ignore_invisible=args.ignore_invisible, appendage_p=args.appendage_p,
                          aniso_max=args.aniso_max, fatten_p=args.fatten_p)
-    det = OnnxDetector(args.detector or DEFAULT_MODEL, intra_op_threads=args.threads, verifier=None)
+    det = OnnxDetector(args.detector or FLOAT_MODEL, intra_op_threads=args.threads, verifier=None)
     if not args.refit:
         data = _with_added(_crops(args, det, cfg), args.add_crops, cfg)
         net = train_members(data, cfg)

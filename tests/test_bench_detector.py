@@ -21,7 +21,9 @@ def test_it_times_the_shipped_detector_the_paper_net_and_another_verifier(tmp_pa
                      "--also-verifier", str(DEFAULT_VERIFIER)]) == 0
     r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert r["frames"] == 3 and r["shipped_ms"]["median"] > 0 and r["speedup_median"] > 0
-    assert set(r["also_ms"]) == {"without_verifier", f"verifier:{DEFAULT_VERIFIER}"}
+    assert set(r["also_ms"]) >= {"without_verifier", f"verifier:{DEFAULT_VERIFIER}"}
+    if "float_network" in r["also_ms"]:  # the shipped default is the int8 network
+        assert r["float_over_int8_median"] > 0
     assert r["yolo_spinning"] is False  # Tiny YOLOv2 gets the shipped detector's session options
     assert mod.main(["--frames", str(tmp_path / "fs"), "--n", "2", "--threads", "1", "--size", "96",
                      "--yolo-spinning"]) == 0

@@ -15,7 +15,7 @@ import pytest
 
 from companion.frameset import write_camera, write_frame
 from companion.types import CameraModel
-from models import recipe, train, train_verifier
+from models import quantize, recipe, train, train_verifier
 
 SHIPPED = Path(__file__).resolve().parents[1] / "models"
 
@@ -42,10 +42,17 @@ def test_network_and_verifier_commands_parse_as_the_trainers_do(tmp_path):
     assert ver.val == [tmp_path / "val", tmp_path / "val-sgbm"] and ver.ignore_invisible
     assert ver.members == 1 and ver.seed == 0 and ver.box_weight == 5.0 and ver.flip_average
     assert ver.workers == 2
+    q_argv = recipe.quantize_args(tmp_path, tmp_path / "n.onnx", tmp_path / "q.onnx")
+    q = quantize._parser().parse_args(q_argv)
+    assert q.model == tmp_path / "n.onnx" and q.out == tmp_path / "q.onnx" and q.frames == 60
+    assert q.data == [tmp_path / "train", tmp_path / "train-sgbm"] and q.method == "entropy"
 
 
 def test_done_checks_read_the_last_step_of_each_stage(tmp_path):
     assert recipe._network_done(SHIPPED / "depthnet.onnx")  # calibrated
+    assert recipe._int8_done(SHIPPED / "depthnet-int8.onnx", SHIPPED / "depthnet.onnx")  # made from it
+    assert not recipe._int8_done(SHIPPED / "depthnet-int8.onnx", SHIPPED / "verifier.onnx")
+    assert not recipe._int8_done(tmp_path / "missing.onnx", SHIPPED / "depthnet.onnx")
     assert recipe._verifier_done(SHIPPED / "verifier.onnx")  # combination fitted, flip_average
     assert not recipe._verifier_done(SHIPPED / "depthnet.onnx")
     assert not recipe._network_done(tmp_path / "missing.onnx")
@@ -75,6 +82,7 @@ def test_make_model_runs_every_stage_once_and_ships_the_pair(tmp_path, monkeypat
     monkeypatch.setattr("sitl.dataset.make_frameset", fake_make)
     monkeypatch.setattr(train, "main", fake_trainer("network", "depthnet.onnx"))
     monkeypatch.setattr(train_verifier, "main", fake_trainer("verifier", "verifier.onnx"))
+    monkeypatch.setattr(quantize, "main", fake_trainer("int8", "depthnet-int8.onnx"))
     if "torch" not in sys.modules:
         monkeypatch.setitem(sys.modules, "torch", types.ModuleType("torch"))
     argv = ["--data-dir", str(tmp_path / "data"), "--out-dir", str(tmp_path / "out"),
@@ -86,11 +94,12 @@ def test_make_model_runs_every_stage_once_and_ships_the_pair(tmp_path, monkeypat
                      "data train-wide-sgbm 63 sgbm wide-airframes",
                      "data train-wide-2 74 model wide-airframes-more",
                      "data train-wide-2-sgbm 75 sgbm wide-airframes-more",
-                     "data train-quad-3 76 model", "network", "verifier"]
-    for name in ("depthnet.onnx", "verifier.onnx"):
+                     "data train-quad-3 76 model", "network", "verifier", "int8"]
+    for name in ("depthnet.onnx", "depthnet-int8.onnx", "verifier.onnx"):
         assert (tmp_path / "out" / name).read_bytes() == (SHIPPED / name).read_bytes()
     rec = json.loads((tmp_path / "out" / "recipe.json").read_text())
-    assert [s["status"] for s in rec["stages"]] == ["made"] * 11 + ["trained"] * 2
+    assert [s["status"] for s in rec["stages"]] == ["made"] * 11 + ["trained"] * 3
+    assert rec["stages"][13]["command"].startswith("companion quantize --model ")
     assert "--steps 10" in rec["stages"][11]["command"]
     assert rec["stages"][6]["command"].endswith("--models wide-airframes --distractors bird ball pole wire "
                                                 "branch balloon kite panel panel panel --workers 2")

@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from companion.detector import iou
-from companion.detector_onnx import DEFAULT_MODEL, ModelError, OnnxDetector
+from companion.detector_onnx import DEFAULT_MODEL, FLOAT_MODEL, ModelError, OnnxDetector
 from companion.types import DepthFrame, camera_preset
 from companion.verifier import (
     DEFAULT_VERIFIER,
@@ -160,7 +160,10 @@ def test_the_shipped_pair_matches_and_another_network_is_warned_about(caplog):
 
     with caplog.at_level("WARNING", logger="companion.detector_onnx"):
         det = OnnxDetector(intra_op_threads=1)
-    assert det.verifier.metadata["detector_sha256"] == hashlib.sha256(DEFAULT_MODEL.read_bytes()).hexdigest()
+    float_sha = hashlib.sha256(FLOAT_MODEL.read_bytes()).hexdigest()
+    assert det.verifier.metadata["detector_sha256"] == float_sha  # mined on the float network
+    if det.model_path != FLOAT_MODEL:  # the int8 default, made from it
+        assert det.metadata["quantized_from_sha256"] == float_sha
     assert "another network" not in caplog.text
     det.verifier.metadata["detector_sha256"] = "0" * 64  # as if mined on another network
     with caplog.at_level("WARNING", logger="companion.detector_onnx"):
