@@ -72,7 +72,7 @@ def main(argv: list[str]) -> int:
             return 1
         clock, monitor = ScenarioClock(), SeparationMonitor()
         opts = SessionOptions(output=args.mode, detector=args.detector, model_path=args.model,
-                              confidence=args.confidence,
+                              confidence=args.confidence, providers=args.providers,
                               seed=args.seed, log_dir=args.log)
         comp = build_companion(link, scenario, opts, clock, monitor)
         comp.start()

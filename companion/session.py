@@ -7,8 +7,10 @@ pose heard over MAVLink, so the summary is the same whichever autopilot flew.
 
 from __future__ import annotations
 
+import argparse
 import logging
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -35,12 +37,18 @@ log = logging.getLogger(__name__)
 # (seed 7), both with no failure inside the envelope, 6 against 17 runs with a spurious track
 # (README, "Encounter campaign"); at 0.7 the previous model missed intruders the loop needed.
 TRACKING_CONFIDENCE = 0.4
+# onnxruntime's CPU provider; e.g. "TensorrtExecutionProvider,CUDAExecutionProvider,CPUExecutionProvider"
+# on a Jetson (`--providers`)
+DEFAULT_PROVIDERS: tuple[str, ...] = ("CPUExecutionProvider",)
 
 
 def make_detector(name: str, *, model_path: str | None = None, threads: int = 1,
-                  confidence: float | None = None) -> Detector:
+                  confidence: float | None = None,
+                  providers: Sequence[str] = DEFAULT_PROVIDERS) -> Detector:
     """`onnx` (the shipped model, default) or `classical` (depth discontinuities). `confidence`:
-    the ONNX detector's threshold (default TRACKING_CONFIDENCE); the classical one has its own."""
+    the ONNX detector's threshold (default TRACKING_CONFIDENCE); the classical one has its own.
+    `providers`: onnxruntime execution providers in order of preference (unavailable ones are
+    skipped); they also choose the shipped network (`companion.detector_onnx.default_model`)."""
     if name == "classical":
         from companion.detector_classical import ClassicalDetector
 
@@ -50,16 +58,29 @@ def make_detector(name: str, *, model_path: str | None = None, threads: int = 1,
 
         path = {"model_path": model_path} if model_path else {}  # else the class's shipped default
         conf = TRACKING_CONFIDENCE if confidence is None else float(confidence)
-        return OnnxDetector(**path, intra_op_threads=threads, confidence=conf)
+        return OnnxDetector(**path, intra_op_threads=threads, confidence=conf, providers=tuple(providers))
     raise ValueError(f"unknown detector {name!r} (onnx | classical)")
 
 
+def parse_providers(text: str) -> tuple[str, ...]:
+    """`--providers` "A,B,C" -> ("A", "B", "C"); an empty list is an error."""
+    names = tuple(p.strip() for p in text.split(",") if p.strip())
+    if not names:
+        raise argparse.ArgumentTypeError("--providers needs at least one execution provider name")
+    return names
+
+
 def add_detector_arguments(ap) -> None:
-    """`--detector`, `--model` and `--confidence`, as `companion sim`, `run` and `campaign` take them."""
+    """`--detector`, `--model`, `--confidence` and `--providers`, as `companion sim`, `run` and
+    `campaign` take them."""
     ap.add_argument("--detector", default="onnx", choices=("onnx", "classical"))
     ap.add_argument("--model", default=None, help="ONNX model path (default: the shipped one)")
     ap.add_argument("--confidence", type=float, default=None,
                     help=f"ONNX detector threshold in the loop (default: {TRACKING_CONFIDENCE})")
+    ap.add_argument("--providers", type=parse_providers, default=DEFAULT_PROVIDERS, metavar="A,B,...",
+                    help="onnxruntime execution providers, in order of preference (default: CPU; "
+                         "e.g. TensorrtExecutionProvider,CUDAExecutionProvider,CPUExecutionProvider "
+                         "on a Jetson, which also picks the float network over the int8 one)")
 
 
 @dataclass
@@ -68,6 +89,7 @@ class SessionOptions:
     detector: str = "onnx"
     model_path: str | None = None
     confidence: float | None = None  # ONNX detector threshold; None = TRACKING_CONFIDENCE
+    providers: tuple[str, ...] = DEFAULT_PROVIDERS
     seed: int = 1
     camera_hz: float = 15.0
     avoidance: AvoidanceConfig = field(default_factory=AvoidanceConfig)
@@ -111,7 +133,8 @@ def build_companion(link, scenario: Scenario, opts: SessionOptions, clock: Scena
 
     comp = Companion(
         link=link, capture=source.capture,
-        detector=make_detector(opts.detector, model_path=opts.model_path, confidence=opts.confidence),
+        detector=make_detector(opts.detector, model_path=opts.model_path, confidence=opts.confidence,
+                               providers=opts.providers),
         localizer=Localizer(), tracker=Tracker(), avoider=Avoider(opts.avoidance),
         handover=Handover(autopilot=lambda: (link.vehicle.autopilot if link.vehicle else "px4")),
         intent=MissionIntent(list(scenario.mission_ned_m), cruise_speed_m_s=scenario.cruise_speed_m_s),

@@ -98,7 +98,7 @@ def main(argv: list[str]) -> int:
             raise RuntimeError(f"no HEARTBEAT from the simulated autopilot on {url}")
         clock, monitor = ScenarioClock(), SeparationMonitor()
         opts = SessionOptions(output=mode, detector=args.detector, model_path=args.model,
-                              confidence=args.confidence,
+                              confidence=args.confidence, providers=args.providers,
                               seed=args.seed, log_dir=args.log)
         comp = build_companion(link, scenario, opts, clock, monitor)
         comp.start()  # stream OBSTACLE_DISTANCE from the start (ArduPilot needs proximity data)

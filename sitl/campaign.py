@@ -102,6 +102,7 @@ def run_spec(job: dict) -> dict:
     opts = LockstepOptions(output=job["mode"], flavour=job.get("flavour", "px4"),
                            detector=job.get("detector", "onnx"), model_path=job.get("model_path"),
                            confidence=job.get("confidence"),
+                           providers=tuple(job.get("providers", ("CPUExecutionProvider",))),
                            camera_hz=job.get("camera_hz", 10.0),
                            perception=job["mode"] != "none")
     try:
@@ -139,7 +140,8 @@ def make_jobs(args: argparse.Namespace) -> list[dict]:
         for m in modes:
             jobs.append({"geometry": g, "seed": seed, "mode": m, "flavour": args.flavour,
                          "detector": args.detector, "model_path": args.model,
-                         "confidence": args.confidence, "camera_hz": args.camera_hz,
+                         "confidence": args.confidence, "providers": list(args.providers),
+                         "camera_hz": args.camera_hz,
                          "detection_range_m": args.detection_range, "latency_s": args.latency,
                          "record_trajectory": bool(args.plots) and i - args.start < 6})
     return jobs

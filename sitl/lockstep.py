@@ -43,6 +43,7 @@ class LockstepOptions:
     detector: str = "onnx"
     model_path: str | None = None
     confidence: float | None = None  # ONNX detector threshold; None = session.TRACKING_CONFIDENCE
+    providers: tuple[str, ...] = ("CPUExecutionProvider",)  # onnxruntime execution providers
     camera_hz: float = 15.0
     avoid_hz: float = 20.0
     out_hz: float = 20.0
@@ -102,7 +103,8 @@ def _build(world: LockstepWorld, scenario: Scenario, opts: LockstepOptions, seed
                              rng=np.random.default_rng(seed))
     comp = Companion(
         link=link, capture=source.capture,
-        detector=make_detector(opts.detector, model_path=opts.model_path, confidence=opts.confidence),
+        detector=make_detector(opts.detector, model_path=opts.model_path, confidence=opts.confidence,
+                               providers=opts.providers),
         localizer=Localizer(), tracker=Tracker(), avoider=Avoider(opts.avoidance),
         handover=Handover(autopilot=opts.flavour),
         intent=MissionIntent(list(scenario.mission_ned_m), cruise_speed_m_s=scenario.cruise_speed_m_s),

@@ -15,3 +15,23 @@ def test_replay_rebuilds_the_recorded_confidence():
                         avoidance=AvoidanceConfig(), mission_ned_m=[[10.0, 0.0, -5.0]], cruise_speed_m_s=2.0)
     comp, _ = build_replay_companion(info)
     assert comp.detector.confidence == 0.33
+
+
+def test_providers_reach_the_detector_and_pick_its_network():
+    import argparse
+
+    import pytest
+
+    from companion.detector_onnx import FLOAT_MODEL, default_model
+    from companion.session import add_detector_arguments, parse_providers
+
+    ap = argparse.ArgumentParser()
+    add_detector_arguments(ap)
+    assert ap.parse_args([]).providers == ("CPUExecutionProvider",)
+    gpu = ap.parse_args(["--providers", "CUDAExecutionProvider, CPUExecutionProvider"]).providers
+    assert gpu == ("CUDAExecutionProvider", "CPUExecutionProvider")
+    with pytest.raises(argparse.ArgumentTypeError, match="at least one"):
+        parse_providers(" , ")
+    det = make_detector("onnx", providers=gpu)  # CUDA absent here: skipped, the float network on CPU
+    assert det.providers == gpu and det.model_path == FLOAT_MODEL
+    assert make_detector("onnx").model_path == default_model()
