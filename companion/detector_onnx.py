@@ -11,6 +11,7 @@ pixels. No state between frames, no clock, no I/O after construction.
 
 from __future__ import annotations
 
+import argparse
 import hashlib
 import json
 import logging
@@ -33,6 +34,17 @@ FLOAT_MODEL = Path(__file__).resolve().parent.parent / "models" / "depthnet.onnx
 INT8_MODEL = FLOAT_MODEL.with_name("depthnet-int8.onnx")
 SHIPPED_MODELS = (FLOAT_MODEL, INT8_MODEL)
 CPU_PROVIDER = "CPUExecutionProvider"
+# onnxruntime's CPU provider; e.g. "TensorrtExecutionProvider,CUDAExecutionProvider,CPUExecutionProvider"
+# on a Jetson (`--providers`)
+DEFAULT_PROVIDERS: tuple[str, ...] = (CPU_PROVIDER,)
+
+
+def parse_providers(text: str) -> tuple[str, ...]:
+    """`--providers` "A,B,C" -> ("A", "B", "C"); an empty list is an error."""
+    names = tuple(p.strip() for p in text.split(",") if p.strip())
+    if not names:
+        raise argparse.ArgumentTypeError("--providers needs at least one execution provider name")
+    return names
 
 
 def default_model(providers: Sequence[str] = (CPU_PROVIDER,)) -> Path:

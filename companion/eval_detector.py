@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from companion.detector import iou
+from companion.detector_onnx import DEFAULT_PROVIDERS, parse_providers
 from companion.frameset import (
     RANGE_BINS_M,
     LabelledFrame,
@@ -232,12 +233,14 @@ def summarize(results: list[FrameResult], threshold: float = CONF_REPORT) -> dic
     return out
 
 
-def _make_detector(name: str, model: Path | None, threads: int, verifier: str = "auto"):
+def _make_detector(name: str, model: Path | None, threads: int, verifier: str = "auto",
+                   providers: tuple[str, ...] = ("CPUExecutionProvider",)):
     if name == "onnx":
         from companion.detector_onnx import OnnxDetector
 
         ver = None if verifier == "none" else verifier
-        return OnnxDetector(model, intra_op_threads=threads, verifier=ver)  # None: the shipped one
+        # model None: the shipped network for these providers (int8 on CPU, float on a GPU)
+        return OnnxDetector(model, intra_op_threads=threads, verifier=ver, providers=providers)
     if name == "classical":
         from companion.detector_classical import ClassicalDetector
 
@@ -320,6 +323,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--detector", default="onnx", choices=("onnx", "classical"))
     p.add_argument("--model", type=Path, default=None, help="ONNX model (default: the shipped one)")
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--providers", type=parse_providers, default=DEFAULT_PROVIDERS, metavar="A,B,...",
+                   help="onnxruntime execution providers, in order of preference (default: CPU)")
     p.add_argument("--verifier", default="auto",
                    help="box verifier: a path, 'none', or 'auto' (the shipped one with the shipped model)")
     p.add_argument("--threshold", type=float, default=CONF_REPORT)
@@ -330,7 +335,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     try:
-        detector = _make_detector(args.detector, args.model, args.threads, args.verifier)
+        detector = _make_detector(args.detector, args.model, args.threads, args.verifier, args.providers)
         preds: dict = {}
         report = evaluate(args.dir, detector, args.threshold, args.floor, preds, progress=not args.json)
     except (FileNotFoundError, ValueError, RuntimeError) as e:

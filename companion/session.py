@@ -7,7 +7,6 @@ pose heard over MAVLink, so the summary is the same whichever autopilot flew.
 
 from __future__ import annotations
 
-import argparse
 import logging
 import time
 from collections.abc import Sequence
@@ -19,6 +18,7 @@ from avoidance.planner import AvoidanceConfig, Avoider
 from companion.app import Companion, CompanionConfig
 from companion.camera_sim import ScenarioClock, SimCameraSource
 from companion.detector import Detector
+from companion.detector_onnx import DEFAULT_PROVIDERS, parse_providers
 from companion.handover import Handover
 from companion.intent import MissionIntent
 from companion.localizer import Localizer
@@ -37,9 +37,6 @@ log = logging.getLogger(__name__)
 # (seed 7), both with no failure inside the envelope, 6 against 17 runs with a spurious track
 # (README, "Encounter campaign"); at 0.7 the previous model missed intruders the loop needed.
 TRACKING_CONFIDENCE = 0.4
-# onnxruntime's CPU provider; e.g. "TensorrtExecutionProvider,CUDAExecutionProvider,CPUExecutionProvider"
-# on a Jetson (`--providers`)
-DEFAULT_PROVIDERS: tuple[str, ...] = ("CPUExecutionProvider",)
 
 
 def make_detector(name: str, *, model_path: str | None = None, threads: int = 1,
@@ -60,14 +57,6 @@ def make_detector(name: str, *, model_path: str | None = None, threads: int = 1,
         conf = TRACKING_CONFIDENCE if confidence is None else float(confidence)
         return OnnxDetector(**path, intra_op_threads=threads, confidence=conf, providers=tuple(providers))
     raise ValueError(f"unknown detector {name!r} (onnx | classical)")
-
-
-def parse_providers(text: str) -> tuple[str, ...]:
-    """`--providers` "A,B,C" -> ("A", "B", "C"); an empty list is an error."""
-    names = tuple(p.strip() for p in text.split(",") if p.strip())
-    if not names:
-        raise argparse.ArgumentTypeError("--providers needs at least one execution provider name")
-    return names
 
 
 def add_detector_arguments(ap) -> None:

@@ -156,3 +156,12 @@ def test_evaluate_judges_visibility_from_the_segmentation_mask(tmp_path):
     r = ev.evaluate(tmp_path, _Oracle({}))
     assert r["depth_visible"]["judged"] == 2 and r["depth_visible"]["drones"] == 1
     assert r["depth_visible"]["recall"] == 0.0
+
+
+def test_providers_pick_the_network_it_scores():
+    from companion.detector_onnx import FLOAT_MODEL, default_model
+    from companion.eval_detector import _make_detector
+
+    gpu = ("CUDAExecutionProvider", "CPUExecutionProvider")  # CUDA absent here: skipped
+    assert _make_detector("onnx", None, 1, "auto", gpu).model_path == FLOAT_MODEL
+    assert _make_detector("onnx", None, 1).model_path == default_model()

@@ -22,8 +22,8 @@ def test_providers_reach_the_detector_and_pick_its_network():
 
     import pytest
 
-    from companion.detector_onnx import FLOAT_MODEL, default_model
-    from companion.session import add_detector_arguments, parse_providers
+    from companion.detector_onnx import FLOAT_MODEL, default_model, parse_providers
+    from companion.session import add_detector_arguments
 
     ap = argparse.ArgumentParser()
     add_detector_arguments(ap)
