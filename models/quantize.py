@@ -1,11 +1,12 @@
 """`companion quantize`: the detector network in 8-bit integers, for faster CPU inference.
 
 Static post-training quantization with onnxruntime (QDQ format: QuantizeLinear /
-DequantizeLinear pairs around each convolution, which the CPU provider runs as integer kernels
-and TensorRT reads as int8): weights int8 per output channel, activations uint8 with ranges
-calibrated on encoded training frames at every scale the detector runs. `reduce_range` (7-bit
-weights) is on so that hosts without AVX512-VNNI, whose uint8 x int8 kernels can saturate at
-full range, compute the same thing as hosts with it.
+DequantizeLinear pairs around each convolution, which the CPU provider fuses into integer
+kernels): weights int8 (one scale per tensor by default), activations uint8 with ranges
+calibrated on encoded training frames (entropy by default, on the full-scale inputs; minmax
+on every scale the detector runs). The first two convolutions and the output convolution stay
+float by default. `reduce_range` (7-bit weights) is on so that hosts without AVX512-VNNI, whose
+uint8 x int8 kernels can saturate at full range, compute the same thing as hosts with it.
 
 The int8 file keeps the float model's metadata (encoding, calibration, ...) and adds
 `quantized_from_sha256` (the float file's hash, which pairs it with the float network's
@@ -201,16 +202,27 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from companion.detector_onnx import FLOAT_MODEL
+    import sys
+
+    from companion.detector_onnx import FLOAT_MODEL, ModelError
 
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     args = _parser().parse_args(argv)
+    try:
+        import onnx  # noqa: F401
+    except ImportError:
+        print("companion quantize needs the onnx package: pip install -e '.[train]'", file=sys.stderr)
+        return 2
     model = args.model or FLOAT_MODEL
     scales = (1, 2) if args.method == "minmax" else (1,)
-    inputs = calibration_inputs(args.data, args.frames, model, scales)
-    settings = quantize_network(model, args.out, inputs, method=args.method,
-                                per_channel=args.per_channel, float_head=not args.int8_head,
-                                float_first=args.float_first)
+    try:
+        inputs = calibration_inputs(args.data, args.frames, model, scales)
+        settings = quantize_network(model, args.out, inputs, method=args.method,
+                                    per_channel=args.per_channel, float_head=not args.int8_head,
+                                    float_first=args.float_first)
+    except (OSError, ValueError, ModelError) as e:  # a missing folder or model, too few frames
+        print(f"companion quantize: {e}", file=sys.stderr)
+        return 2
     log.info("wrote %s (%s)", args.out, json.dumps(settings))
     return 0
 

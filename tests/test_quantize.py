@@ -84,6 +84,17 @@ def test_bad_input_gets_a_clear_error(tmp_path, frameset):
         quantize.calibration_inputs([frameset], 100, FLOAT_MODEL)
 
 
+def test_the_command_names_what_is_wrong(tmp_path, frameset, capsys):
+    out = ["--out", str(tmp_path / "q.onnx")]
+    assert quantize.main([*out, "--data", str(tmp_path / "nothere")]) == 2
+    assert "nothere" in capsys.readouterr().err
+    assert quantize.main([*out, "--data", str(frameset), "--frames", "100"]) == 2
+    assert "frames from index" in capsys.readouterr().err
+    assert quantize.main([*out, "--data", str(frameset), "--model", str(tmp_path / "none.onnx")]) == 2
+    assert "none.onnx" in capsys.readouterr().err
+    assert not (tmp_path / "q.onnx").exists()
+
+
 def test_the_shipped_int8_network_is_made_from_the_shipped_float_one():
     if not INT8_MODEL.is_file():
         pytest.skip("no int8 network shipped")
