@@ -350,6 +350,10 @@ def main(argv: list[str] | None = None) -> int:
         log.warning("could not write the plot %s: %s", plot, e)
     report.pop("pr_curve")
     report["detector"] = args.detector
+    if hasattr(detector, "model_path"):  # which files were scored: the default depends on the providers
+        verifier = getattr(detector, "verifier", None)
+        report["model"] = str(detector.model_path)
+        report["verifier"] = str(verifier.path) if verifier is not None else None
     report["plot"] = str(plot)
     if args.json:
         print(json.dumps(report))

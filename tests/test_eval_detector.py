@@ -165,3 +165,15 @@ def test_providers_pick_the_network_it_scores():
     gpu = ("CUDAExecutionProvider", "CPUExecutionProvider")  # CUDA absent here: skipped
     assert _make_detector("onnx", None, 1, "auto", gpu).model_path == FLOAT_MODEL
     assert _make_detector("onnx", None, 1).model_path == default_model()
+
+
+def test_the_report_names_the_files_it_scored(tmp_path, capsys):
+    from companion.detector_onnx import default_model
+    from companion.verifier import DEFAULT_VERIFIER
+    from sitl.dataset import make_frameset
+
+    make_frameset(tmp_path / "fs", frames=2, seed=5, progress=False)
+    argv = [str(tmp_path / "fs"), "--json", "--threads", "1", "--plot", str(tmp_path / "pr.png")]
+    assert ev.main(argv) == 0
+    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert report["model"] == str(default_model()) and report["verifier"] == str(DEFAULT_VERIFIER)
