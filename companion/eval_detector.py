@@ -234,7 +234,7 @@ def summarize(results: list[FrameResult], threshold: float = CONF_REPORT) -> dic
 
 
 def _make_detector(name: str, model: Path | None, threads: int, verifier: str = "auto",
-                   providers: tuple[str, ...] = ("CPUExecutionProvider",)):
+                   providers: tuple[str, ...] = DEFAULT_PROVIDERS):
     if name == "onnx":
         from companion.detector_onnx import OnnxDetector
 

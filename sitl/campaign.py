@@ -95,6 +95,7 @@ def envelope_check(spec: EncounterSpec, *, detection_range_m: float = DETECTION_
 
 def run_spec(job: dict) -> dict:
     """One run. `job` = {"geometry", "seed", "mode", "flavour", "detector", ...} (plain data)."""
+    from companion.detector_onnx import DEFAULT_PROVIDERS
     from sitl.lockstep import LockstepOptions, run_encounter
 
     spec = make_spec(job["geometry"], job["seed"])
@@ -102,7 +103,7 @@ def run_spec(job: dict) -> dict:
     opts = LockstepOptions(output=job["mode"], flavour=job.get("flavour", "px4"),
                            detector=job.get("detector", "onnx"), model_path=job.get("model_path"),
                            confidence=job.get("confidence"),
-                           providers=tuple(job.get("providers", ("CPUExecutionProvider",))),
+                           providers=tuple(job.get("providers", DEFAULT_PROVIDERS)),
                            camera_hz=job.get("camera_hz", 10.0),
                            perception=job["mode"] != "none")
     try:

@@ -35,6 +35,7 @@ def _land_and_wait(link, timeout_s: float = 120.0) -> None:
 
 
 def run_one_external(url: str, job: dict) -> dict:
+    from companion.detector_onnx import DEFAULT_PROVIDERS
     from companion.mavlink_link import MavlinkLink
     from companion.mission_client import arm_and_takeoff, start_mission, upload_mission
 
@@ -50,7 +51,7 @@ def run_one_external(url: str, job: dict) -> dict:
         clock, monitor = ScenarioClock(), SeparationMonitor()
         opts = SessionOptions(output=job["mode"], detector=job["detector"], model_path=job.get("model_path"),
                               confidence=job.get("confidence"), seed=job["seed"],
-                              providers=tuple(job.get("providers", ("CPUExecutionProvider",))))
+                              providers=tuple(job.get("providers", DEFAULT_PROVIDERS)))
         comp = build_companion(link, scenario, opts, clock, monitor)
         comp.start()
         upload_mission(link, list(scenario.mission_ned_m), speed_m_s=scenario.cruise_speed_m_s)

@@ -21,6 +21,7 @@ import numpy as np
 from avoidance.planner import AvoidanceConfig, Avoider
 from companion.app import Companion, CompanionConfig, TrackSet
 from companion.camera_sim import ScenarioClock, SimCameraSource
+from companion.detector_onnx import DEFAULT_PROVIDERS
 from companion.handover import Handover
 from companion.intent import MissionIntent
 from companion.localizer import Localizer
@@ -43,7 +44,7 @@ class LockstepOptions:
     detector: str = "onnx"
     model_path: str | None = None
     confidence: float | None = None  # ONNX detector threshold; None = session.TRACKING_CONFIDENCE
-    providers: tuple[str, ...] = ("CPUExecutionProvider",)  # onnxruntime execution providers
+    providers: tuple[str, ...] = DEFAULT_PROVIDERS  # onnxruntime execution providers
     camera_hz: float = 15.0
     avoid_hz: float = 20.0
     out_hz: float = 20.0
