@@ -20,7 +20,6 @@ through a sigmoid inside the graph.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import logging
 import tempfile
@@ -99,10 +98,6 @@ def float_nodes(model, *, head: bool, first: int) -> list[str]:
     return sorted(set(names))
 
 
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
 def quantize_network(src: str | Path, dst: str | Path, inputs: Sequence[np.ndarray], *,
                      method: str = "entropy", per_channel: bool = False, float_head: bool = True,
                      float_first: int = 2, reduce_range: bool = True) -> dict:
@@ -113,6 +108,8 @@ def quantize_network(src: str | Path, dst: str | Path, inputs: Sequence[np.ndarr
     import onnx
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    from companion.detector_onnx import model_sha256
 
     if method not in METHODS:
         raise ValueError(f"unknown calibration method {method!r}; known: {', '.join(METHODS)}")
@@ -143,7 +140,7 @@ def quantize_network(src: str | Path, dst: str | Path, inputs: Sequence[np.ndarr
                 "calibration_inputs": len(inputs)}
     q = onnx.load(str(dst))
     meta = {p.key: p.value for p in model.metadata_props}  # the float model's, whatever the tool kept
-    meta.update({"quantized_from_sha256": _sha256(src), "quantization": json.dumps(settings)})
+    meta.update({"quantized_from_sha256": model_sha256(src), "quantization": json.dumps(settings)})
     del q.metadata_props[:]
     for k, v in meta.items():
         q.metadata_props.add(key=k, value=v)
@@ -151,19 +148,14 @@ def quantize_network(src: str | Path, dst: str | Path, inputs: Sequence[np.ndarr
     return settings
 
 
-def _logit(p: np.ndarray) -> np.ndarray:
-    p = np.clip(p, 1e-6, 1 - 1e-6)
-    return np.log(p / (1 - p))
-
-
 def fidelity(float_path: str | Path, int8_path: str | Path, inputs: Sequence[np.ndarray],
              raw_floor: float) -> dict:
     """How closely the int8 network follows the float one on `inputs`: at the float network's
     3 x 3 heat peaks at or above `raw_floor`, the mean and 99th percentile |logit difference| of
     the heat, and the mean |difference| of the regression channels there."""
-    import cv2
     import onnxruntime as ort
 
+    from companion.detector import logit
     from companion.detector_onnx import session_options
 
     sf, sq = (ort.InferenceSession(str(p), session_options(1), providers=["CPUExecutionProvider"])
@@ -173,10 +165,9 @@ def fidelity(float_path: str | Path, int8_path: str | Path, inputs: Sequence[np.
     for x in inputs:
         hf, rf = sf.run(None, {name: x})
         hq, rq = sq.run(None, {name: x})
-        h = hf[0, 0]
-        peak = (h >= raw_floor) & (h == cv2.dilate(h, np.ones((3, 3), np.uint8)))
-        d_logit.append(np.abs(_logit(hq[0, 0][peak]) - _logit(h[peak])))
-        d_reg.append(np.abs(rq[0][:, peak] - rf[0][:, peak]).ravel())
+        peak = enc.local_peaks(hf[0, 0], raw_floor)
+        d_logit.append(np.abs(logit(hq[0, 0][peak]) - logit(hf[0, 0][peak])))
+        d_reg.append(np.abs(rq[0][:, peak[0], peak[1]] - rf[0][:, peak[0], peak[1]]).ravel())
     dl, dr = np.concatenate(d_logit), np.concatenate(d_reg)
     if dl.size == 0:
         raise ValueError("no heat peak at or above the floor in these inputs")

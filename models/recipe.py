@@ -138,12 +138,11 @@ def _network_done(path: Path) -> bool:
 
 def _int8_done(path: Path, network: Path) -> bool:
     """True when `path` is the int8 form of the network file `network` as it is now."""
-    import hashlib
+    from companion.detector_onnx import model_sha256
 
     if not path.is_file() or not network.is_file():
         return False
-    want = hashlib.sha256(network.read_bytes()).hexdigest()
-    return _onnx_metadata(path).get("quantized_from_sha256") == want
+    return _onnx_metadata(path).get("quantized_from_sha256") == model_sha256(network)
 
 
 def _verifier_done(path: Path) -> bool:
