@@ -47,7 +47,7 @@ def parse_providers(text: str) -> tuple[str, ...]:
     return names
 
 
-def default_model(providers: Sequence[str] = (CPU_PROVIDER,)) -> Path:
+def default_model(providers: Sequence[str] = DEFAULT_PROVIDERS) -> Path:
     """The shipped network for these execution providers: the int8 one (faster on CPUs) when
     only the CPU provider is asked for and the file is there, else the float one (GPU providers
     run float; TensorRT would need symmetric int8 activations, which the int8 file does not have)."""
@@ -172,7 +172,7 @@ class OnnxDetector:
 
     def __init__(self, model_path: str | Path | None = None, *, confidence: float = 0.7,
                  nms_iou: float = 0.5, intra_op_threads: int = 2,
-                 providers: Sequence[str] = ("CPUExecutionProvider",), max_boxes: int = 50,
+                 providers: Sequence[str] = DEFAULT_PROVIDERS, max_boxes: int = 50,
                  calibrated: bool = True, scales: Sequence[int] = (1, 2), refine_boxes: bool = True,
                  verifier: str | Path | None = "auto", candidate_floor: float = CANDIDATE_FLOOR,
                  dedupe_iou: float = DEDUPE_IOU):
