@@ -7,6 +7,13 @@ them where the scenario puts them at the current scenario time.
 
 Scenario time 0 is the moment the host is first seen armed in its mission mode (see
 sitl/scenario.py); before that the intruders sit at their first knot.
+
+The depth comes from the parametric stereo noise model (`depth_source="model"`, the default)
+or from a real stereo matcher run on a rendered, textured pair ("sgbm": OpenCV semi-global
+matching, "bm": OpenCV block matching; `sitl.stereo_sgbm`), the matcher's and the images'
+settings drawn once per source from its rng (`randomised`), as one camera keeps its settings
+through a flight. Matching costs about 130 ms (SGBM) or 80 ms (BM) a ZED VGA frame on one
+core: real time at the live camera rate it is not, but lockstep runs wait for it.
 """
 
 from __future__ import annotations
@@ -23,6 +30,7 @@ from sitl.drones import DroneInstance
 from sitl.render import DepthRenderer
 from sitl.scenario import Scenario
 from sitl.stereo import StereoNoiseModel
+from sitl.stereo_sgbm import DEPTH_SOURCES, STEREO_MATCHERS
 
 log = logging.getLogger(__name__)
 
@@ -73,16 +81,26 @@ class SimCameraSource:
     """Renders depth frames of a scenario at the host pose at capture time.
 
     `pose_at(t_ns)` gives the host pose at capture (interpolated by the link); frames for
-    which no pose is known yet are skipped with a logged reason.
+    which no pose is known yet are skipped with a logged reason. `depth_source`: one of
+    `sitl.stereo_sgbm.DEPTH_SOURCES` (module docstring); `noise` applies to "model" only.
+    Not thread-safe: one capturing thread per source.
     """
 
     def __init__(self, *, scenario: Scenario, pose_at: Callable[[int], Pose | None],
                  clock: ScenarioClock, rng: np.random.Generator,
-                 camera: CameraModel | None = None, noise: StereoNoiseModel | None = None) -> None:
+                 camera: CameraModel | None = None, noise: StereoNoiseModel | None = None,
+                 depth_source: str = "model") -> None:
+        if depth_source not in DEPTH_SOURCES:
+            raise ValueError(f"depth source must be one of {', '.join(DEPTH_SOURCES)}, "
+                             f"got {depth_source!r}")
         self.scenario = scenario
         self.camera = camera or camera_preset(scenario.camera)
+        self.depth_source = depth_source
         self._renderer = DepthRenderer(self.camera)
         self._noise = noise or StereoNoiseModel()
+        # drawn only for a matcher, so "model" runs keep the rng stream they always had
+        self._matcher = (STEREO_MATCHERS[depth_source].randomised(self.camera, rng)
+                         if depth_source in STEREO_MATCHERS else None)
         self._pose_at = pose_at
         self._clock = clock
         self._rng = rng
@@ -105,8 +123,12 @@ class SimCameraSource:
                 log.info("camera: no host pose yet at capture; frame skipped (%d so far)",
                          self.skipped_no_pose)
             return None
-        rendered = self._renderer.render(self.scenario.scene, pose, drones=self.intruders_at(t_ns))
-        depth_m = self._noise.apply(rendered, self.camera, self._rng)
+        drones = self.intruders_at(t_ns)
+        if self._matcher is not None:
+            depth_m, _ = self._matcher.depth(self.scenario.scene, pose, drones, rng=self._rng)
+        else:
+            rendered = self._renderer.render(self.scenario.scene, pose, drones=drones)
+            depth_m = self._noise.apply(rendered, self.camera, self._rng)
         self._seq += 1
         return DepthFrame(t_ns=int(t_ns), depth_m=depth_m, camera=self.camera, pose=pose,
                           seq=self._seq)

@@ -27,6 +27,7 @@ import numpy as np
 
 from companion.frameset import DroneLabel, iter_frames, read_camera, write_camera, write_frame
 from companion.types import CAMERA_PRESETS, CameraModel, camera_preset
+from sitl.stereo_sgbm import DEPTH_SOURCES
 
 log = logging.getLogger(__name__)
 
@@ -180,7 +181,7 @@ def _parser() -> argparse.ArgumentParser:
                    "flying wings, none of them a held-out airframe, labelled by family (256 variants); "
                    "wide-airframes-more: 768 other variants of the same families)")
     m.add_argument("--camera", default="zed-vga", choices=CAMERA_PRESETS)
-    m.add_argument("--depth", default="model", choices=("model", "sgbm", "bm"),
+    m.add_argument("--depth", default="model", choices=DEPTH_SOURCES,
                    help="depth source: parametric stereo noise (model), or OpenCV SGBM or block "
                         "matching (bm: in no training set) on a rendered pair")
     m.add_argument("--distractors", nargs="+", default=None, metavar="KIND",

@@ -20,6 +20,7 @@ from companion.camera_sim import ScenarioClock
 from companion.separation import SeparationMonitor, plot_top_down
 from companion.session import (
     SessionOptions,
+    add_depth_argument,
     add_detector_arguments,
     build_companion,
     run_until_done,
@@ -40,6 +41,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--mode", default="velocity", choices=("velocity", "obstacle-distance", "none"))
     add_detector_arguments(ap)
+    add_depth_argument(ap)
     ap.add_argument("--fly-mission", action="store_true",
                     help="upload the scenario's mission, arm, take off and start it")
     ap.add_argument("--start-timeout", type=float, default=300.0,
@@ -73,7 +75,7 @@ def main(argv: list[str]) -> int:
         clock, monitor = ScenarioClock(), SeparationMonitor()
         opts = SessionOptions(output=args.mode, detector=args.detector, model_path=args.model,
                               confidence=args.confidence, providers=args.providers,
-                              seed=args.seed, log_dir=args.log)
+                              seed=args.seed, depth_source=args.depth, log_dir=args.log)
         comp = build_companion(link, scenario, opts, clock, monitor)
         comp.start()
         if args.fly_mission:

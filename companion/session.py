@@ -26,6 +26,7 @@ from companion.separation import SeparationMonitor
 from companion.tracker import Tracker
 from companion.types import VehicleState
 from sitl.scenario import Scenario
+from sitl.stereo_sgbm import DEPTH_SOURCES
 
 log = logging.getLogger(__name__)
 
@@ -72,6 +73,15 @@ def add_detector_arguments(ap) -> None:
                          "on a Jetson, which also picks the float network over the int8 one)")
 
 
+def add_depth_argument(ap) -> None:
+    """`--depth`: where the simulated camera's depth comes from, as `companion sim`, `run` and
+    `campaign` take it (`companion.camera_sim`)."""
+    ap.add_argument("--depth", default="model", choices=DEPTH_SOURCES,
+                    help="simulated camera's depth: parametric stereo noise (model, default), or a "
+                         "rendered textured pair matched by OpenCV SGBM (sgbm) or block matching (bm); "
+                         "about 130 / 80 ms a frame to match")
+
+
 @dataclass
 class SessionOptions:
     output: str = "velocity"
@@ -81,6 +91,7 @@ class SessionOptions:
     providers: tuple[str, ...] = DEFAULT_PROVIDERS
     seed: int = 1
     camera_hz: float = 15.0
+    depth_source: str = "model"  # the simulated camera's depth (sitl.stereo_sgbm.DEPTH_SOURCES)
     avoidance: AvoidanceConfig = field(default_factory=AvoidanceConfig)
     log_dir: str | None = None  # record a flight log there (companion.flightlog)
 
@@ -98,7 +109,7 @@ def make_recorder(link, scenario: Scenario, opts: SessionOptions):
                         camera_hz=opts.camera_hz, avoidance=opts.avoidance,
                         mission_ned_m=list(scenario.mission_ned_m),
                         cruise_speed_m_s=scenario.cruise_speed_m_s, scenario=scenario.name,
-                        seed=opts.seed)
+                        seed=opts.seed, depth_source=opts.depth_source)
     # the link's clock is time.monotonic_ns unless injected: the tlog wants Unix time
     live = getattr(link, "clock_ns", None) is time.monotonic_ns
     offset = time.time_ns() - time.monotonic_ns() if live else 0
@@ -111,7 +122,8 @@ def make_recorder(link, scenario: Scenario, opts: SessionOptions):
 def build_companion(link, scenario: Scenario, opts: SessionOptions, clock: ScenarioClock,
                     monitor: SeparationMonitor) -> Companion:
     rng = np.random.default_rng(opts.seed)
-    source = SimCameraSource(scenario=scenario, pose_at=link.pose_at, clock=clock, rng=rng)
+    source = SimCameraSource(scenario=scenario, pose_at=link.pose_at, clock=clock, rng=rng,
+                             depth_source=opts.depth_source)
 
     def on_tick(t_ns: int, vehicle: VehicleState | None) -> None:
         clock.observe(vehicle, t_ns)

@@ -23,6 +23,7 @@ from companion.camera_sim import ScenarioClock
 from companion.separation import SeparationMonitor, plot_top_down
 from companion.session import (
     SessionOptions,
+    add_depth_argument,
     add_detector_arguments,
     build_companion,
     run_until_done,
@@ -49,6 +50,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                     help="avoidance output (none = no avoidance)")
     ap.add_argument("--no-avoidance", action="store_true", help="same as --mode none")
     add_detector_arguments(ap)
+    add_depth_argument(ap)
     ap.add_argument("--cp-dist", type=float, default=None,
                     help="collision-prevention distance of the simulated autopilot "
                          "(default: 3 m in obstacle-distance mode, off otherwise)")
@@ -99,7 +101,7 @@ def main(argv: list[str]) -> int:
         clock, monitor = ScenarioClock(), SeparationMonitor()
         opts = SessionOptions(output=mode, detector=args.detector, model_path=args.model,
                               confidence=args.confidence, providers=args.providers,
-                              seed=args.seed, log_dir=args.log)
+                              seed=args.seed, depth_source=args.depth, log_dir=args.log)
         comp = build_companion(link, scenario, opts, clock, monitor)
         comp.start()  # stream OBSTACLE_DISTANCE from the start (ArduPilot needs proximity data)
         upload_mission(link, list(scenario.mission_ned_m), speed_m_s=scenario.cruise_speed_m_s)

@@ -105,6 +105,7 @@ def run_spec(job: dict) -> dict:
                            confidence=job.get("confidence"),
                            providers=tuple(job.get("providers", DEFAULT_PROVIDERS)),
                            camera_hz=job.get("camera_hz", 10.0),
+                           depth_source=job.get("depth_source", "model"),
                            perception=job["mode"] != "none")
     try:
         result = run_encounter(scenario, seed=job["seed"], opts=opts,
@@ -142,7 +143,7 @@ def make_jobs(args: argparse.Namespace) -> list[dict]:
             jobs.append({"geometry": g, "seed": seed, "mode": m, "flavour": args.flavour,
                          "detector": args.detector, "model_path": args.model,
                          "confidence": args.confidence, "providers": list(args.providers),
-                         "camera_hz": args.camera_hz,
+                         "camera_hz": args.camera_hz, "depth_source": args.depth,
                          "detection_range_m": args.detection_range, "latency_s": args.latency,
                          "record_trajectory": bool(args.plots) and i - args.start < 6})
     return jobs
@@ -266,7 +267,7 @@ def write_plots(results: list[dict], out_dir: str, safety_radius_m: float = 2.0)
 
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
-    from companion.session import add_detector_arguments
+    from companion.session import add_depth_argument, add_detector_arguments
 
     ap = argparse.ArgumentParser(prog="companion campaign", description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=24, help="encounters (each flown in every --mode)")
@@ -283,6 +284,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                          "mission delay needs the none runs")
     ap.add_argument("--flavour", default="px4", choices=("px4", "ardupilot"))
     add_detector_arguments(ap)
+    add_depth_argument(ap)
     ap.add_argument("--camera-hz", type=float, default=10.0)
     ap.add_argument("--detection-range", type=float, default=DETECTION_RANGE_M,
                     help="detection range assumed by the envelope [m]")

@@ -55,7 +55,7 @@ from sitl.drones import (
 from sitl.render import DepthRenderer
 from sitl.scene import Box, Cylinder, Ground, Primitive, Sphere
 from sitl.stereo import StereoNoiseModel
-from sitl.stereo_sgbm import BmStereo, SgbmStereo
+from sitl.stereo_sgbm import DEPTH_SOURCES, STEREO_MATCHERS
 
 log = logging.getLogger(__name__)
 
@@ -67,8 +67,6 @@ DRAWN_MODELS: dict[str, tuple[str, int, int]] = {
 }
 MAX_OCCLUDED = 0.75
 SCENE_KINDS = ("outdoor", "indoor", "open")
-DEPTH_SOURCES = ("model", "sgbm", "bm")
-STEREO_MATCHERS = {"sgbm": SgbmStereo, "bm": BmStereo}  # depth sources that match a rendered pair
 
 
 @dataclass(frozen=True)

@@ -46,6 +46,7 @@ class LockstepOptions:
     confidence: float | None = None  # ONNX detector threshold; None = session.TRACKING_CONFIDENCE
     providers: tuple[str, ...] = DEFAULT_PROVIDERS  # onnxruntime execution providers
     camera_hz: float = 15.0
+    depth_source: str = "model"  # the simulated camera's depth (sitl.stereo_sgbm.DEPTH_SOURCES)
     avoid_hz: float = 20.0
     out_hz: float = 20.0
     physics_dt_s: float = 0.01
@@ -101,7 +102,7 @@ def _build(world: LockstepWorld, scenario: Scenario, opts: LockstepOptions, seed
            clock: ScenarioClock) -> tuple[Companion, SimCameraSource]:
     link = world.link
     source = SimCameraSource(scenario=scenario, pose_at=link.pose_at, clock=clock,
-                             rng=np.random.default_rng(seed))
+                             rng=np.random.default_rng(seed), depth_source=opts.depth_source)
     comp = Companion(
         link=link, capture=source.capture,
         detector=make_detector(opts.detector, model_path=opts.model_path, confidence=opts.confidence,

@@ -564,3 +564,10 @@ def _mip_atlas(size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarra
     atlas.flags.writeable = False
     scale = np.array([0.5 ** k for k in range(len(mips))], _F32)
     return atlas, scale, np.array(ox, _F32), np.array(oy, _F32)
+
+
+# Depth sources by name, as `companion dataset make --depth` and the simulated camera
+# (`--depth` on `companion sim`, `run` and `campaign`) take them: "model" is the parametric
+# noise model of `sitl.stereo`; the others match a rendered pair with these classes.
+STEREO_MATCHERS: dict[str, type[SgbmStereo]] = {"sgbm": SgbmStereo, "bm": BmStereo}
+DEPTH_SOURCES = ("model", *STEREO_MATCHERS)
