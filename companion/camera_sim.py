@@ -13,7 +13,8 @@ or from a real stereo matcher run on a rendered, textured pair ("sgbm": OpenCV s
 matching, "bm": OpenCV block matching; `sitl.stereo_sgbm`), the matcher's and the images'
 settings drawn once per source from its rng (`randomised`), as one camera keeps its settings
 through a flight. Matching costs about 130 ms (SGBM) or 80 ms (BM) a ZED VGA frame on one
-core: real time at the live camera rate it is not, but lockstep runs wait for it.
+core, too slow for a live 15 Hz camera (live, the frames then come at the rate matching allows;
+lockstep runs wait for it).
 """
 
 from __future__ import annotations
