@@ -34,10 +34,14 @@ log = logging.getLogger(__name__)
 # Operating point of the ONNX detector inside the companion (calibrated confidence). Lower than the
 # 0.7 at which detectors are scored (FRAMESET.md): a box is not yet a decision, the tracker's M-of-N
 # confirmation and clutter model stand between it and avoidance, and a missed intruder costs more
-# than a false tentative track. Chosen by campaign: 0.4 against 0.3 on 48 development encounters
-# (seed 7), both with no failure inside the envelope, 6 against 17 runs with a spurious track
-# (README, "Encounter campaign"); at 0.7 the previous model missed intruders the loop needed.
-TRACKING_CONFIDENCE = 0.4
+# than a false tentative track. 0.4 until session 21 (chosen against 0.3 on 48 development
+# encounters of seed 7 with the noise model's depth: both without failure inside the envelope, 6
+# against 17 runs with a spurious track). 0.2 since: on real stereo matching (`--depth sgbm`) 0.4
+# confirmed intruders at a median 8.3 m and let 5 of 65 in-envelope encounters collide (seed 21);
+# 0.2 confirmed at 14.4 m, 2 collisions, and on the noise model's depth kept 0 in-envelope runs below
+# 2 m (150 encounters) with 1 run with a spurious track against 0 (README, "The loop on real stereo
+# matching"; on SGBM depth 50 of 80 runs had one, against 19).
+TRACKING_CONFIDENCE = 0.2
 
 
 def make_detector(name: str, *, model_path: str | None = None, threads: int = 1,
@@ -104,7 +108,10 @@ def make_recorder(link, scenario: Scenario, opts: SessionOptions):
     from companion.flightlog import FlightLogWriter
     from companion.replay import session_info
 
-    info = session_info(detector=opts.detector, model_path=opts.model_path, confidence=opts.confidence,
+    # the threshold the detector runs at, so that a replay after a change of default runs the same
+    confidence = opts.confidence if opts.confidence is not None or opts.detector != "onnx" \
+        else TRACKING_CONFIDENCE
+    info = session_info(detector=opts.detector, model_path=opts.model_path, confidence=confidence,
                         output=opts.output,
                         camera_hz=opts.camera_hz, avoidance=opts.avoidance,
                         mission_ned_m=list(scenario.mission_ned_m),

@@ -35,3 +35,20 @@ def test_providers_reach_the_detector_and_pick_its_network():
     det = make_detector("onnx", providers=gpu)  # CUDA absent here: skipped, the float network on CPU
     assert det.providers == gpu and det.model_path == FLOAT_MODEL
     assert make_detector("onnx").model_path == default_model()
+
+
+def test_a_flight_log_records_the_threshold_the_detector_ran_at(tmp_path):
+    """A default threshold is written out, so a replay after the default changes runs the same."""
+    from companion.session import SessionOptions, make_recorder
+    from sitl.scenario import get_scenario
+
+    scenario = get_scenario("head-on", 1)
+    for opts, want in ((SessionOptions(log_dir=str(tmp_path / "a")), TRACKING_CONFIDENCE),
+                       (SessionOptions(confidence=0.55, log_dir=str(tmp_path / "b")), 0.55),
+                       (SessionOptions(detector="classical", log_dir=str(tmp_path / "c")), None)):
+        recorder = make_recorder(object(), scenario, opts)
+        try:
+            assert recorder.session["confidence"] == want
+            assert recorder.session["depth_source"] == "model"
+        finally:
+            recorder.close()
