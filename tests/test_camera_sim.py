@@ -13,8 +13,10 @@ from sitl.stereo_sgbm import DEPTH_SOURCES
 
 ALT_M = 4.0
 AHEAD_M = 6.0
-BELOW_M = 1.5  # so that the ground, textured, is behind it: a matcher loses a drone on the sky more often
-SEED = 6  # a camera (matcher settings, textures) that matches this drone; some settings lose it
+BELOW_M = 1.5  # the textured ground lies behind it
+SEED = 6  # a camera (matcher settings, textures) that matches this drone: of seeds 5-10, 1 of 6
+# SGBM and 1 of 6 BM settings lost it entirely (a speckle window larger than the drone's blob, a wide
+# block), as a real matcher can
 
 
 def _scenario() -> Scenario:
