@@ -31,7 +31,7 @@ from sitl.drones import DroneInstance
 from sitl.render import DepthRenderer
 from sitl.scenario import Scenario
 from sitl.stereo import StereoNoiseModel
-from sitl.stereo_sgbm import DEPTH_SOURCES, STEREO_MATCHERS
+from sitl.stereo_sgbm import randomised_matcher
 
 log = logging.getLogger(__name__)
 
@@ -91,17 +91,12 @@ class SimCameraSource:
                  clock: ScenarioClock, rng: np.random.Generator,
                  camera: CameraModel | None = None, noise: StereoNoiseModel | None = None,
                  depth_source: str = "model") -> None:
-        if depth_source not in DEPTH_SOURCES:
-            raise ValueError(f"depth source must be one of {', '.join(DEPTH_SOURCES)}, "
-                             f"got {depth_source!r}")
         self.scenario = scenario
         self.camera = camera or camera_preset(scenario.camera)
-        self.depth_source = depth_source
         self._renderer = DepthRenderer(self.camera)
         self._noise = noise or StereoNoiseModel()
         # drawn only for a matcher, so "model" runs keep the rng stream they always had
-        self._matcher = (STEREO_MATCHERS[depth_source].randomised(self.camera, rng)
-                         if depth_source in STEREO_MATCHERS else None)
+        self._matcher = randomised_matcher(depth_source, self.camera, rng)
         self._pose_at = pose_at
         self._clock = clock
         self._rng = rng

@@ -44,6 +44,12 @@ log = logging.getLogger(__name__)
 TRACKING_CONFIDENCE = 0.2
 
 
+def loop_confidence(detector: str, confidence: float | None) -> float | None:
+    """The threshold `make_detector(detector, confidence=confidence)` runs at: the ONNX
+    detector's TRACKING_CONFIDENCE when none is given; anything else passes through."""
+    return TRACKING_CONFIDENCE if detector == "onnx" and confidence is None else confidence
+
+
 def make_detector(name: str, *, model_path: str | None = None, threads: int = 1,
                   confidence: float | None = None,
                   providers: Sequence[str] = DEFAULT_PROVIDERS) -> Detector:
@@ -59,7 +65,7 @@ def make_detector(name: str, *, model_path: str | None = None, threads: int = 1,
         from companion.detector_onnx import OnnxDetector
 
         path = {"model_path": model_path} if model_path else {}  # else the class's shipped default
-        conf = TRACKING_CONFIDENCE if confidence is None else float(confidence)
+        conf = float(loop_confidence(name, confidence))
         return OnnxDetector(**path, intra_op_threads=threads, confidence=conf, providers=tuple(providers))
     raise ValueError(f"unknown detector {name!r} (onnx | classical)")
 
@@ -109,9 +115,8 @@ def make_recorder(link, scenario: Scenario, opts: SessionOptions):
     from companion.replay import session_info
 
     # the threshold the detector runs at, so that a replay after a change of default runs the same
-    confidence = opts.confidence if opts.confidence is not None or opts.detector != "onnx" \
-        else TRACKING_CONFIDENCE
-    info = session_info(detector=opts.detector, model_path=opts.model_path, confidence=confidence,
+    info = session_info(detector=opts.detector, model_path=opts.model_path,
+                        confidence=loop_confidence(opts.detector, opts.confidence),
                         output=opts.output,
                         camera_hz=opts.camera_hz, avoidance=opts.avoidance,
                         mission_ned_m=list(scenario.mission_ned_m),

@@ -55,7 +55,7 @@ from sitl.drones import (
 from sitl.render import DepthRenderer
 from sitl.scene import Box, Cylinder, Ground, Primitive, Sphere
 from sitl.stereo import StereoNoiseModel
-from sitl.stereo_sgbm import DEPTH_SOURCES, STEREO_MATCHERS
+from sitl.stereo_sgbm import STEREO_MATCHERS, check_depth_source, randomised_matcher
 
 log = logging.getLogger(__name__)
 
@@ -226,8 +226,8 @@ def _draw(rng: np.random.Generator, renderer: DepthRenderer, models: tuple[str, 
         extra_prims.extend(distractor_primitives(k, p, rng))
         kinds.append(k)
 
-    if depth_source in STEREO_MATCHERS:
-        matcher = STEREO_MATCHERS[depth_source].randomised(cam, rng)
+    matcher = randomised_matcher(depth_source, cam, rng)
+    if matcher is not None:
         depth, rendered = matcher.depth(scene, pose, drones, tuple(extra_prims), rng=rng)
     else:
         rendered = renderer.render(scene, pose, drones, tuple(extra_prims))
@@ -266,8 +266,7 @@ def make_frameset(out_dir: str | Path, *, frames: int, seed: int, models: list[s
         raise ValueError("frames must be >= 0")
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
-    if depth_source not in DEPTH_SOURCES:
-        raise ValueError(f"depth source must be one of {', '.join(DEPTH_SOURCES)}, got {depth_source!r}")
+    check_depth_source(depth_source)
     cam = camera_preset(camera) if isinstance(camera, str) else camera
     models_t = tuple(models) if models else TRAIN_MODELS
     kinds_t = tuple(distractors) if distractors else DISTRACTOR_KINDS

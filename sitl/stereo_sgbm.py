@@ -571,3 +571,18 @@ def _mip_atlas(size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarra
 # noise model of `sitl.stereo`; the others match a rendered pair with these classes.
 STEREO_MATCHERS: dict[str, type[SgbmStereo]] = {"sgbm": SgbmStereo, "bm": BmStereo}
 DEPTH_SOURCES = ("model", *STEREO_MATCHERS)
+
+
+def check_depth_source(depth_source: str) -> str:
+    """`depth_source` if it names one of DEPTH_SOURCES, else a ValueError listing them."""
+    if depth_source not in DEPTH_SOURCES:
+        raise ValueError(f"depth source must be one of {', '.join(DEPTH_SOURCES)}, got {depth_source!r}")
+    return depth_source
+
+
+def randomised_matcher(depth_source: str, camera: CameraModel, rng: np.random.Generator
+                       ) -> SgbmStereo | None:
+    """A matcher of `depth_source` with settings drawn from `rng` (`randomised`); None, drawing
+    nothing, for "model"."""
+    cls = STEREO_MATCHERS.get(check_depth_source(depth_source))
+    return None if cls is None else cls.randomised(camera, rng)
