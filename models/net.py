@@ -14,6 +14,8 @@ channel (a logit; sigmoid is applied inside the exported graph) and four regress
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import torch
 from torch import nn
 from torch.nn import functional as F
@@ -69,6 +71,65 @@ class DepthNet(nn.Module):
         p8 = self.lat8(f8) + F.interpolate(self.top16(f16), scale_factor=2.0, mode="nearest")
         p4 = self.lat4(f4) + F.interpolate(p8, scale_factor=2.0, mode="nearest")
         return self.head(F.relu(p4))
+
+
+def _conv_bn_pairs(net: nn.Module) -> list[tuple[nn.Conv2d, nn.BatchNorm2d]]:
+    """Each 3x3 convolution of `conv_bn` with its batch norm, in module (= forward) order."""
+    pairs = []
+    for m in net.modules():
+        if isinstance(m, nn.Sequential) and len(m) >= 2 and isinstance(m[0], nn.Conv2d) \
+                and isinstance(m[1], nn.BatchNorm2d):
+            pairs.append((m[0], m[1]))
+    return pairs
+
+
+def load_folded_onnx(net: nn.Module, path: Path) -> None:
+    """Load the weights of an exported DepthNet (`Exported`, batch norms folded into the
+    convolutions by the exporter) into `net`: each conv_bn convolution takes the folded weight,
+    its batch norm becomes y = x + folded bias (unit scale, zero mean, unit variance), the 1x1
+    convolutions their own weights. Exact in eval mode; keep the batch norms in eval mode while
+    training (`freeze_batch_norms`), since batch statistics would change the function.
+    Assumes the graph runs the folded convolutions in module order (checked by shape)."""
+    import onnx
+    from onnx import numpy_helper
+
+    graph = onnx.load(str(path)).graph
+    inits = {i.name: numpy_helper.to_array(i) for i in graph.initializer}
+    for n in graph.node:  # equal tensors may be stored once: a constant, or another's identity
+        if n.op_type == "Constant" and n.attribute and n.attribute[0].name == "value":
+            inits[n.output[0]] = numpy_helper.to_array(n.attribute[0].t)
+        elif n.op_type == "Identity" and n.input[0] in inits:
+            inits[n.output[0]] = inits[n.input[0]]
+    named = {k[len("net."):]: v for k, v in inits.items() if k.startswith("net.")}
+    # the folded 3x3 convolutions, as the graph runs them (the exporter shares equal tensors
+    # between nodes, so the initialisers alone do not say which layer holds which)
+    folded = [(inits[n.input[1]], inits[n.input[2]]) for n in graph.node
+              if n.op_type == "Conv" and not n.input[1].startswith("net.")]
+    pairs = _conv_bn_pairs(net)
+    if len(folded) != len(pairs):
+        raise ValueError(f"{path}: {len(folded)} folded convolutions for {len(pairs)} conv-bn layers")
+    state = net.state_dict()
+    with torch.no_grad():
+        for (conv, bn), (w, b) in zip(pairs, folded, strict=True):
+            if tuple(w.shape) != tuple(conv.weight.shape) or tuple(b.shape) != (bn.num_features,):
+                raise ValueError(f"{path}: folded weight {w.shape} does not fit {tuple(conv.weight.shape)}")
+            conv.weight.copy_(torch.from_numpy(w.copy()))
+            bn.weight.fill_(1.0)
+            bn.bias.copy_(torch.from_numpy(b.copy()))
+            bn.running_mean.zero_()
+            bn.running_var.fill_(1.0 - bn.eps)
+        for k, v in named.items():
+            if k not in state or tuple(state[k].shape) != tuple(v.shape):
+                raise ValueError(f"{path}: initialiser net.{k} does not fit the network")
+            state[k].copy_(torch.from_numpy(v.copy()))
+
+
+def freeze_batch_norms(net: nn.Module) -> None:
+    """Every batch norm of `net` in eval mode (running statistics used and not updated); its
+    scale and shift still learn."""
+    for m in net.modules():
+        if isinstance(m, nn.BatchNorm2d):
+            m.eval()
 
 
 class TinyYoloV2(nn.Module):

@@ -69,6 +69,9 @@ class TrainConfig:
     appendage_p: float = 0.0
     fatten_p: float = 0.0  # share of frames whose nearer surfaces grow by 1..fatten_max_px (`_fatten`)
     fatten_max_px: int = 6
+    streak_p: float = 0.0  # share of frames with synthetic sky streaks (`_sky_streaks`)
+    sky_field_p: float = 0.0  # share of frames whose no-depth pixels get a real SGBM sky (`_paste_sky`)
+    sky_fields: int = 128  # how many SGBM skies `make_sky_fields` matches for that
     ignore_invisible: bool = False
     extra: dict = field(default_factory=dict)
 
@@ -162,6 +165,77 @@ def _fatten(depth_m: np.ndarray, rng: np.random.Generator, max_px: int) -> np.nd
     return np.where(np.isfinite(grown), grown, np.float32(0.0)).astype(np.float32)
 
 
+def _sky_streaks(depth_m: np.ndarray, boxes: list, rng: np.random.Generator) -> None:
+    """A semi-global matcher's streaks in a featureless sky, drawn into the no-depth pixels (in
+    place): short horizontal runs 1-4 px tall and 3-40 px long, each at one far depth (6-40 m,
+    uniform in disparity) with 2 % noise, covering 0.5-5 % of the frame. SGBM fills a sky
+    without texture with such runs of arbitrary disparity (session 22 measured drones in frames
+    where more than 1 % of the pixels are such specks found 4x less often). Never drawn inside a
+    labelled box: the drone's own pixels stay as they were matched."""
+    h, w = depth_m.shape
+    free = depth_m <= 0
+    for b in boxes:
+        x0, y0, x1, y1 = (int(round(v)) for v in b)
+        free[max(0, y0):max(0, y1), max(0, x0):max(0, x1)] = False
+    if free.mean() < 0.05:
+        return
+    target = rng.uniform(0.005, 0.05) * h * w
+    drawn = 0.0
+    for _ in range(2000):
+        if drawn >= target:
+            break
+        sh, sw = int(rng.integers(1, 5)), int(round(np.exp(rng.uniform(np.log(3), np.log(40)))))
+        x, y = int(rng.integers(0, max(1, w - sw))), int(rng.integers(0, max(1, h - sh)))
+        region, ok = depth_m[y:y + sh, x:x + sw], free[y:y + sh, x:x + sw]
+        z = 1.0 / rng.uniform(1.0 / 40.0, 1.0 / 6.0)
+        vals = (z * (1.0 + rng.normal(0.0, 0.02, region.shape))).astype(np.float32)
+        np.copyto(region, vals, where=ok)
+        drawn += float(ok.sum())
+
+
+def make_sky_fields(camera, n: int, seed: int, min_valid: float = 0.01) -> np.ndarray:
+    """`n` depth maps (float32 metres, 0 = none) of an empty sky matched by randomised SGBM
+    matchers (`sitl.stereo_sgbm.SgbmStereo.randomised`, camera pitched up 0-30 deg), keeping only
+    those with at least `min_valid` of their pixels given a depth: what a semi-global matcher
+    makes of a sky with little texture (streaks and patches of arbitrary disparity). About a
+    third of the draws qualify; 0.1 s each at ZED VGA. Deterministic per seed."""
+    from companion.types import Pose
+    from sitl.stereo_sgbm import SgbmStereo
+
+    rng = np.random.default_rng([seed, 2207])
+    out = np.zeros((n, camera.height, camera.width), np.float32)
+    k = 0
+    for _ in range(50 * n):
+        if k == n:
+            break
+        matcher = SgbmStereo.randomised(camera, rng)
+        yaw, pitch = rng.uniform(0.0, 2.0 * np.pi), np.deg2rad(rng.uniform(0.0, 30.0))
+        cy, sy, cp, sp = np.cos(yaw), np.sin(yaw), np.cos(pitch), np.sin(pitch)
+        r_ned_body = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]]) @ \
+            np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
+        depth, _ = matcher.depth([], Pose(0, np.array([0.0, 0.0, -10.0]), r_ned_body), rng=rng)
+        if float((depth > 0).mean()) >= min_valid:
+            out[k] = depth
+            k += 1
+    if k < n:
+        raise RuntimeError(f"only {k} of {n} sky fields had {min_valid:.0%} valid depth")
+    return out
+
+
+def _paste_sky(depth_m: np.ndarray, fields: np.ndarray, rng: np.random.Generator) -> None:
+    """Fill the no-depth pixels of `depth_m` (in place) with one of `fields` (`make_sky_fields`),
+    mirrored and shifted sideways at random: the streaks a semi-global matcher leaves in a sky
+    without texture, around drones of any depth source. Session 22 found the network's heat on
+    a drone in such a sky at 0.1 against 0.6 with the sky's pixels emptied."""
+    f = fields[int(rng.integers(len(fields)))]
+    if f.shape != depth_m.shape:
+        raise ValueError(f"sky field {f.shape} does not match the frame {depth_m.shape}")
+    if rng.random() < 0.5:
+        f = f[:, ::-1]
+    f = np.roll(f, int(rng.integers(f.shape[1])), axis=1)
+    np.copyto(depth_m, f, where=depth_m <= 0)
+
+
 def _stretch(d: np.ndarray, boxes: list, ignore: list, cfg: TrainConfig, rng: np.random.Generator
              ) -> tuple[np.ndarray, list, list]:
     """Stretch the image along x or y by up to `aniso_max` (depth unchanged): objects wider or
@@ -240,9 +314,10 @@ def _appendages(d: np.ndarray, boxes: list, rng: np.random.Generator) -> list:
     return out
 
 
-def augment(s: Sample, cfg: TrainConfig, rng: np.random.Generator) -> tuple[np.ndarray, list, list]:
-    """Random flip, consistent zoom, stretch, world scale and holes. Returns depth (m), boxes
-    and ignore boxes."""
+def augment(s: Sample, cfg: TrainConfig, rng: np.random.Generator, sky_fields: np.ndarray | None = None
+            ) -> tuple[np.ndarray, list, list]:
+    """Random flip, consistent zoom, stretch, world scale and holes (and, with `sky_fields`,
+    SGBM skies: `_paste_sky`). Returns depth (m), boxes and ignore boxes."""
     d = s.depth_u16.astype(np.float32) * np.float32(s.unit_m)
     boxes, ignore = list(s.boxes), list(s.ignore)
     h, w = d.shape
@@ -266,6 +341,10 @@ def augment(s: Sample, cfg: TrainConfig, rng: np.random.Generator) -> tuple[np.n
         d *= np.float32(rng.uniform(cfg.world_scale_min, cfg.world_scale_max))
     if cfg.fatten_p > 0 and rng.random() < cfg.fatten_p:  # no draw at all when off
         d = _fatten(d, rng, cfg.fatten_max_px)
+    if cfg.streak_p > 0 and rng.random() < cfg.streak_p:  # no draw at all when off
+        _sky_streaks(d, boxes + ignore + cut, rng)
+    if cfg.sky_field_p > 0 and sky_fields is not None and rng.random() < cfg.sky_field_p:
+        _paste_sky(d, sky_fields, rng)
     if rng.random() < cfg.holes_p:
         _holes(d, rng)
     small = [b for b in boxes if (b[2] - b[0]) < MIN_BOX_PX or (b[3] - b[1]) < MIN_BOX_PX]
@@ -298,13 +377,14 @@ def crop(d: np.ndarray, boxes: list, ignore: list, cfg: TrainConfig, rng: np.ran
 
 
 def make_batch(samples: list[Sample], idx: np.ndarray, cfg: TrainConfig, pool: int, stride: int,
-               multiple: int, rng: np.random.Generator, full: bool = False) -> dict[str, np.ndarray]:
+               multiple: int, rng: np.random.Generator, full: bool = False,
+               sky_fields: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """Augmented, encoded inputs and CenterNet targets for the samples at `idx` (whole
     frames when `full`, else crops)."""
     grid = enc.GridSpec(pool=enc.input_pool(cfg.encoding, pool), stride=stride)
     xs, heats, regs, masks, weights = [], [], [], [], []
     for i in idx:
-        d, boxes, ignore = augment(samples[int(i)], cfg, rng)
+        d, boxes, ignore = augment(samples[int(i)], cfg, rng, sky_fields)
         if not full:
             d, boxes, ignore = crop(d, boxes, ignore, cfg, rng)
         x = enc.encode(d, cfg.encoding, pool, multiple)
@@ -347,8 +427,10 @@ def draw_probabilities(samples: list[Sample], positive_weight: float, groups: np
 
 def train(samples: list[Sample], cfg: TrainConfig, pool: int, checkpoint: Path | None,
           checkpoint_every: int = 100, max_minutes: float | None = None,
-          progress: bool = True, groups: np.ndarray | None = None):
+          progress: bool = True, groups: np.ndarray | None = None,
+          sky_fields: np.ndarray | None = None):
     """Train a network on `samples`; resumes from `checkpoint` when it exists and matches.
+    `sky_fields` (`make_sky_fields`) are pasted into `cfg.sky_field_p` of the frames.
 
     `groups` (1 for frames of the extra frame-sets) with ``cfg.extra["extra_share"]`` sets
     how often extra frames are drawn (`draw_probabilities`).
@@ -359,7 +441,7 @@ def train(samples: list[Sample], cfg: TrainConfig, pool: int, checkpoint: Path |
     import torch
     from tqdm import tqdm
 
-    from models.net import build, detection_loss
+    from models.net import build, detection_loss, freeze_batch_norms, load_folded_onnx
 
     torch.manual_seed(cfg.seed)
     net = build(cfg.arch, enc.channels(cfg.encoding), cfg.width, enc.fold(cfg.encoding))
@@ -370,8 +452,12 @@ def train(samples: list[Sample], cfg: TrainConfig, pool: int, checkpoint: Path |
     rng = np.random.default_rng(cfg.seed)
     step = 0
     init = cfg.extra.get("init")
+    frozen_bn = bool(init) and str(init).endswith(".onnx")
     if init and not (checkpoint is not None and checkpoint.is_file()):
-        net.load_state_dict(torch.load(init, weights_only=False)["net"])
+        if frozen_bn:
+            load_folded_onnx(net, Path(init))
+        else:
+            net.load_state_dict(torch.load(init, weights_only=False)["net"])
         log.info("initialised from the weights in %s", init)
     if checkpoint is not None and checkpoint.is_file():
         state = torch.load(checkpoint, weights_only=False)
@@ -396,6 +482,8 @@ def train(samples: list[Sample], cfg: TrainConfig, pool: int, checkpoint: Path |
     p_draw = draw_probabilities(samples, cfg.positive_weight, groups, share)
     t_start = time.monotonic()
     net.train()
+    if frozen_bn:
+        freeze_batch_norms(net)
     bar = tqdm(total=cfg.steps, initial=step, disable=not progress, mininterval=5.0,
                file=sys.stderr, desc=f"train {cfg.arch}/{cfg.encoding}")
     finished = True
@@ -404,7 +492,7 @@ def train(samples: list[Sample], cfg: TrainConfig, pool: int, checkpoint: Path |
         # crop are then seen whole, with all their context.
         full = bool(rng.random() < cfg.full_frame_p)
         idx = rng.choice(len(samples), size=max(1, cfg.batch // 4) if full else cfg.batch, p=p_draw)
-        b = make_batch(samples, idx, cfg, pool, net.stride, net.multiple, rng, full)
+        b = make_batch(samples, idx, cfg, pool, net.stride, net.multiple, rng, full, sky_fields)
         for g in opt.param_groups:
             g["lr"] = _lr_at(step, cfg)
         out = net(torch.from_numpy(b["x"]).contiguous(memory_format=torch.channels_last))
@@ -559,11 +647,16 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--zoom-max", type=float, default=1.5, help="largest consistent zoom (nearer drones)")
     p.add_argument("--fatten-p", type=float, default=0.0,
                    help="share of frames with a window matcher's foreground fattening (1-6 px)")
+    p.add_argument("--streak-p", type=float, default=0.0,
+                   help="share of frames whose no-depth pixels get a matcher's sky streaks")
+    p.add_argument("--sky-field-p", type=float, default=0.0,
+                   help="share of frames whose no-depth pixels get an SGBM-matched empty sky")
     p.add_argument("--full-frame-p", type=float, default=0.25, help="share of whole-frame steps")
     p.add_argument("--ignore-invisible", action="store_true",
                    help="drones that left no trace in the depth map (segmentation mask) are ignore boxes")
     p.add_argument("--init", type=Path, default=None,
-                   help="start from the weights of this checkpoint (fresh optimiser and schedule)")
+                   help="start from the weights of this checkpoint, or of an exported DepthNet .onnx "
+                        "(its batch norms folded: they stay frozen); fresh optimiser and schedule")
     p.add_argument("--seed", type=int, default=0, help="training seed (init, sampling, augmentation)")
     p.add_argument("--checkpoint", type=Path, default=None, help="default: checkpoints/<out stem>.ckpt")
     p.add_argument("--checkpoint-every", type=int, default=100)
@@ -606,7 +699,8 @@ def main(argv: list[str] | None = None) -> int:
     cfg = TrainConfig(arch=args.arch, encoding=args.encoding, width=args.width, steps=args.steps,
                       batch=args.batch, lr=args.lr, seed=args.seed, appendage_p=args.appendage_p,
                       zoom_max=args.zoom_max, full_frame_p=args.full_frame_p,
-                      ignore_invisible=args.ignore_invisible, fatten_p=args.fatten_p)
+                      ignore_invisible=args.ignore_invisible, fatten_p=args.fatten_p,
+                      streak_p=args.streak_p, sky_field_p=args.sky_field_p)
     if args.init is not None:
         cfg.extra["init"] = str(args.init)
     if args.extra_data:
@@ -615,8 +709,15 @@ def main(argv: list[str] | None = None) -> int:
     ckpt = args.checkpoint or Path("checkpoints") / f"{args.out.stem}.ckpt"
     ckpt.parent.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
+    sky = None
+    if cfg.sky_field_p > 0:
+        from companion.frameset import read_camera
+
+        sky = make_sky_fields(read_camera(args.data)[0], cfg.sky_fields, cfg.seed)
+        log.info("matched %d SGBM skies for --sky-field-p", len(sky))
     net, finished, steps_done = train(samples, cfg, pool, ckpt, args.checkpoint_every, args.max_minutes,
-                                      progress=not args.no_progress, groups=np.array(groups))
+                                      progress=not args.no_progress, groups=np.array(groups),
+                                      sky_fields=sky)
     train_s = time.monotonic() - t0
     if not finished:
         log.info("time limit reached at step %d; rerun the same command to resume from %s", steps_done, ckpt)

@@ -161,3 +161,102 @@ def test_fattening_off_draws_nothing():
     a = tr.augment(s, tr.TrainConfig(), np.random.default_rng(3))
     b = tr.augment(s, tr.TrainConfig(fatten_p=0.0, fatten_max_px=9), np.random.default_rng(3))
     assert np.array_equal(a[0], b[0]) and a[1:] == b[1:]
+
+
+def test_sky_streaks_fill_only_no_depth_pixels_outside_the_boxes():
+    d = np.zeros((120, 200), np.float32)
+    d[80:, :] = 12.0  # ground
+    d[30:40, 50:80] = 5.0  # a drone in the sky
+    before = d.copy()
+    tr._sky_streaks(d, [(45.0, 25.0, 85.0, 45.0)], np.random.default_rng(1))
+    changed = d != before
+    assert changed.any()
+    assert np.all(before[changed] == 0.0)  # only no-depth pixels got a streak
+    assert not changed[25:45, 45:85].any()  # nothing inside the labelled box
+    z = d[changed]
+    assert z.min() > 6.0 * 0.9 and z.max() < 40.0 * 1.1  # far, as a sky streak's disparity
+    share = changed.mean()
+    assert 0.004 < share < 0.06
+    rows = np.nonzero(changed.any(axis=1))[0]
+    assert rows.size > 0 and np.all(np.diff(np.nonzero(changed[rows[0]])[0]) >= 1)
+
+
+def test_streaks_off_draws_nothing():
+    """streak_p = 0 (the default) draws no random number: augmentation is unchanged."""
+    s = _sample()
+    a = tr.augment(s, tr.TrainConfig(), np.random.default_rng(3))
+    b = tr.augment(s, tr.TrainConfig(streak_p=0.0), np.random.default_rng(3))
+    assert np.array_equal(a[0], b[0]) and a[1:] == b[1:]
+
+
+def test_an_exported_network_loads_back_exactly(tmp_path):
+    """`load_folded_onnx` inverts the export (batch norms folded): the same outputs in eval mode,
+    and frozen batch norms keep them through a forward pass in training mode."""
+    torch = pytest.importorskip("torch")
+    from models.net import DepthNet, Exported, freeze_batch_norms, load_folded_onnx
+
+    torch.manual_seed(0)
+    src = DepthNet(1, 8)
+    with torch.no_grad():  # batch norms that are not the identity, as after training
+        for m in src.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.uniform_(-0.5, 0.5)
+                m.running_var.uniform_(0.5, 2.0)
+                m.weight.uniform_(0.5, 1.5)
+                m.bias.uniform_(-0.2, 0.2)
+    x = torch.rand(1, 1, 64, 96) * 4 - 0.5
+    path = tmp_path / "n.onnx"
+    # the exporter puts a module back in the mode it found it in: export the wrapper in eval mode
+    torch.onnx.export(Exported(src).eval(), x, str(path), input_names=["input"],
+                      output_names=["heat", "reg"], opset_version=17, dynamo=False)
+    dst = DepthNet(1, 8)
+    load_folded_onnx(dst, path)
+    dst.train()
+    freeze_batch_norms(dst)
+    with torch.no_grad():
+        want, got = Exported(src).eval()(x), Exported(dst)(x)
+    for a, b in zip(want, got, strict=True):
+        assert torch.allclose(a, b, atol=1e-5)
+
+
+def test_a_folded_network_of_another_width_is_refused(tmp_path):
+    torch = pytest.importorskip("torch")
+    from models.net import DepthNet, Exported, load_folded_onnx
+
+    path = tmp_path / "n.onnx"
+    torch.onnx.export(Exported(DepthNet(1, 8)).eval(), torch.zeros(1, 1, 32, 32), str(path),
+                      input_names=["input"], output_names=["heat", "reg"], opset_version=17, dynamo=False)
+    with pytest.raises(ValueError, match="does not fit"):
+        load_folded_onnx(DepthNet(1, 16), path)
+
+
+def test_a_pasted_sky_fills_only_no_depth_pixels():
+    d = np.zeros((40, 60), np.float32)
+    d[25:, :] = 8.0  # ground
+    d[10:14, 20:30] = 4.0  # a drone
+    fields = np.zeros((2, 40, 60), np.float32)
+    fields[:, ::3, ::2] = 18.0  # streaks everywhere, over the drone and the ground too
+    before = d.copy()
+    tr._paste_sky(d, fields, np.random.default_rng(0))
+    assert np.array_equal(d[before > 0], before[before > 0])  # depth that was there stays
+    assert set(np.unique(d[before == 0])) <= {0.0, 18.0} and (d == 18.0).any()
+    with pytest.raises(ValueError, match="does not match"):
+        tr._paste_sky(np.zeros((10, 10), np.float32), fields, np.random.default_rng(0))
+
+
+def test_sky_fields_are_matched_skies_with_depth_and_repeat_per_seed():
+    from companion.types import camera_preset
+
+    cam = camera_preset("zed-vga").scaled(224, 126)
+    a = tr.make_sky_fields(cam, 2, seed=3)
+    assert a.shape == (2, 126, 224)
+    assert np.all((a > 0).mean(axis=(1, 2)) >= 0.01)
+    assert np.array_equal(a, tr.make_sky_fields(cam, 2, seed=3))
+
+
+def test_sky_fields_off_draw_nothing():
+    s = _sample()
+    fields = np.full((1, *s.depth_u16.shape), 20.0, np.float32)
+    a = tr.augment(s, tr.TrainConfig(), np.random.default_rng(3))
+    b = tr.augment(s, tr.TrainConfig(sky_field_p=0.0), np.random.default_rng(3), fields)
+    assert np.array_equal(a[0], b[0]) and a[1:] == b[1:]
