@@ -69,7 +69,6 @@ class TrainConfig:
     appendage_p: float = 0.0
     fatten_p: float = 0.0  # share of frames whose nearer surfaces grow by 1..fatten_max_px (`_fatten`)
     fatten_max_px: int = 6
-    streak_p: float = 0.0  # share of frames with synthetic sky streaks (`_sky_streaks`)
     sky_field_p: float = 0.0  # share of frames whose no-depth pixels get a real SGBM sky (`_paste_sky`)
     sky_fields: int = 128  # how many SGBM skies `make_sky_fields` matches for that
     ignore_invisible: bool = False
@@ -165,34 +164,6 @@ def _fatten(depth_m: np.ndarray, rng: np.random.Generator, max_px: int) -> np.nd
     return np.where(np.isfinite(grown), grown, np.float32(0.0)).astype(np.float32)
 
 
-def _sky_streaks(depth_m: np.ndarray, boxes: list, rng: np.random.Generator) -> None:
-    """A semi-global matcher's streaks in a featureless sky, drawn into the no-depth pixels (in
-    place): short horizontal runs 1-4 px tall and 3-40 px long, each at one far depth (6-40 m,
-    uniform in disparity) with 2 % noise, covering 0.5-5 % of the frame. SGBM fills a sky
-    without texture with such runs of arbitrary disparity (session 22 measured drones in frames
-    where more than 1 % of the pixels are such specks found 4x less often). Never drawn inside a
-    labelled box: the drone's own pixels stay as they were matched."""
-    h, w = depth_m.shape
-    free = depth_m <= 0
-    for b in boxes:
-        x0, y0, x1, y1 = (int(round(v)) for v in b)
-        free[max(0, y0):max(0, y1), max(0, x0):max(0, x1)] = False
-    if free.mean() < 0.05:
-        return
-    target = rng.uniform(0.005, 0.05) * h * w
-    drawn = 0.0
-    for _ in range(2000):
-        if drawn >= target:
-            break
-        sh, sw = int(rng.integers(1, 5)), int(round(np.exp(rng.uniform(np.log(3), np.log(40)))))
-        x, y = int(rng.integers(0, max(1, w - sw))), int(rng.integers(0, max(1, h - sh)))
-        region, ok = depth_m[y:y + sh, x:x + sw], free[y:y + sh, x:x + sw]
-        z = 1.0 / rng.uniform(1.0 / 40.0, 1.0 / 6.0)
-        vals = (z * (1.0 + rng.normal(0.0, 0.02, region.shape))).astype(np.float32)
-        np.copyto(region, vals, where=ok)
-        drawn += float(ok.sum())
-
-
 def make_sky_fields(camera, n: int, seed: int, min_valid: float = 0.01) -> np.ndarray:
     """`n` depth maps (float32 metres, 0 = none) of an empty sky matched by randomised SGBM
     matchers (`sitl.stereo_sgbm.SgbmStereo.randomised`, camera pitched up 0-30 deg), keeping only
@@ -226,7 +197,9 @@ def _paste_sky(depth_m: np.ndarray, fields: np.ndarray, rng: np.random.Generator
     """Fill the no-depth pixels of `depth_m` (in place) with one of `fields` (`make_sky_fields`),
     mirrored and shifted sideways at random: the streaks a semi-global matcher leaves in a sky
     without texture, around drones of any depth source. Session 22 found the network's heat on
-    a drone in such a sky at 0.1 against 0.6 with the sky's pixels emptied."""
+    a drone in such a sky at 0.1 against 0.6 with the sky's pixels emptied; a 5000-step
+    fine-tune of v10 with this in half the frames did not lift recall in such frames
+    (models/HISTORY.md, "Session 22"), so no recipe uses it."""
     f = fields[int(rng.integers(len(fields)))]
     if f.shape != depth_m.shape:
         raise ValueError(f"sky field {f.shape} does not match the frame {depth_m.shape}")
@@ -341,8 +314,6 @@ def augment(s: Sample, cfg: TrainConfig, rng: np.random.Generator, sky_fields: n
         d *= np.float32(rng.uniform(cfg.world_scale_min, cfg.world_scale_max))
     if cfg.fatten_p > 0 and rng.random() < cfg.fatten_p:  # no draw at all when off
         d = _fatten(d, rng, cfg.fatten_max_px)
-    if cfg.streak_p > 0 and rng.random() < cfg.streak_p:  # no draw at all when off
-        _sky_streaks(d, boxes + ignore + cut, rng)
     if cfg.sky_field_p > 0 and sky_fields is not None and rng.random() < cfg.sky_field_p:
         _paste_sky(d, sky_fields, rng)
     if rng.random() < cfg.holes_p:
@@ -647,8 +618,6 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--zoom-max", type=float, default=1.5, help="largest consistent zoom (nearer drones)")
     p.add_argument("--fatten-p", type=float, default=0.0,
                    help="share of frames with a window matcher's foreground fattening (1-6 px)")
-    p.add_argument("--streak-p", type=float, default=0.0,
-                   help="share of frames whose no-depth pixels get a matcher's sky streaks")
     p.add_argument("--sky-field-p", type=float, default=0.0,
                    help="share of frames whose no-depth pixels get an SGBM-matched empty sky")
     p.add_argument("--full-frame-p", type=float, default=0.25, help="share of whole-frame steps")
@@ -700,7 +669,7 @@ def main(argv: list[str] | None = None) -> int:
                       batch=args.batch, lr=args.lr, seed=args.seed, appendage_p=args.appendage_p,
                       zoom_max=args.zoom_max, full_frame_p=args.full_frame_p,
                       ignore_invisible=args.ignore_invisible, fatten_p=args.fatten_p,
-                      streak_p=args.streak_p, sky_field_p=args.sky_field_p)
+                      sky_field_p=args.sky_field_p)
     if args.init is not None:
         cfg.extra["init"] = str(args.init)
     if args.extra_data:

@@ -163,32 +163,6 @@ def test_fattening_off_draws_nothing():
     assert np.array_equal(a[0], b[0]) and a[1:] == b[1:]
 
 
-def test_sky_streaks_fill_only_no_depth_pixels_outside_the_boxes():
-    d = np.zeros((120, 200), np.float32)
-    d[80:, :] = 12.0  # ground
-    d[30:40, 50:80] = 5.0  # a drone in the sky
-    before = d.copy()
-    tr._sky_streaks(d, [(45.0, 25.0, 85.0, 45.0)], np.random.default_rng(1))
-    changed = d != before
-    assert changed.any()
-    assert np.all(before[changed] == 0.0)  # only no-depth pixels got a streak
-    assert not changed[25:45, 45:85].any()  # nothing inside the labelled box
-    z = d[changed]
-    assert z.min() > 6.0 * 0.9 and z.max() < 40.0 * 1.1  # far, as a sky streak's disparity
-    share = changed.mean()
-    assert 0.004 < share < 0.06
-    rows = np.nonzero(changed.any(axis=1))[0]
-    assert rows.size > 0 and np.all(np.diff(np.nonzero(changed[rows[0]])[0]) >= 1)
-
-
-def test_streaks_off_draws_nothing():
-    """streak_p = 0 (the default) draws no random number: augmentation is unchanged."""
-    s = _sample()
-    a = tr.augment(s, tr.TrainConfig(), np.random.default_rng(3))
-    b = tr.augment(s, tr.TrainConfig(streak_p=0.0), np.random.default_rng(3))
-    assert np.array_equal(a[0], b[0]) and a[1:] == b[1:]
-
-
 def test_an_exported_network_loads_back_exactly(tmp_path):
     """`load_folded_onnx` inverts the export (batch norms folded): the same outputs in eval mode,
     and frozen batch norms keep them through a forward pass in training mode."""
