@@ -15,6 +15,10 @@ settings drawn once per source from its rng (`randomised`), as one camera keeps 
 through a flight. Matching costs about 130 ms (SGBM) or 80 ms (BM) a ZED VGA frame on one
 core, too slow for a live 15 Hz camera (live, the frames then come at the rate matching allows;
 lockstep runs wait for it).
+
+With `judge_visibility`, each capture also records whether each intruder was depth-visible in
+the frame the detector got (`companion.visibility`, the rule the model card's "depth-visible"
+uses), so a campaign can tell a sensor that never saw the intruder from a detector that missed it.
 """
 
 from __future__ import annotations
@@ -27,8 +31,9 @@ import numpy as np
 
 from companion.autopilot_modes import modes_for
 from companion.types import CameraModel, DepthFrame, Pose, VehicleState, camera_preset
+from companion.visibility import MIN_PIXELS, drone_visibility
 from sitl.drones import DroneInstance
-from sitl.render import DepthRenderer
+from sitl.render import DepthRenderer, RenderedFrame
 from sitl.scenario import Scenario
 from sitl.stereo import StereoNoiseModel
 from sitl.stereo_sgbm import randomised_matcher
@@ -84,13 +89,16 @@ class SimCameraSource:
     `pose_at(t_ns)` gives the host pose at capture (interpolated by the link); frames for
     which no pose is known yet are skipped with a logged reason. `depth_source`: one of
     `sitl.stereo_sgbm.DEPTH_SOURCES` (module docstring); `noise` applies to "model" only.
-    Not thread-safe: one capturing thread per source.
+    `judge_visibility`: after each capture, `last_intruder_visible[k]` says whether intruder k
+    was depth-visible in that frame (None: fewer than `MIN_PIXELS` of it in the image, or
+    farther than `visibility_range_m`). Not thread-safe: one capturing thread per source.
     """
 
     def __init__(self, *, scenario: Scenario, pose_at: Callable[[int], Pose | None],
                  clock: ScenarioClock, rng: np.random.Generator,
                  camera: CameraModel | None = None, noise: StereoNoiseModel | None = None,
-                 depth_source: str = "model") -> None:
+                 depth_source: str = "model", judge_visibility: bool = False,
+                 visibility_range_m: float = 20.0) -> None:
         self.scenario = scenario
         self.camera = camera or camera_preset(scenario.camera)
         self._renderer = DepthRenderer(self.camera)
@@ -102,6 +110,9 @@ class SimCameraSource:
         self._rng = rng
         self._seq = 0
         self.skipped_no_pose = 0
+        self.judge_visibility = bool(judge_visibility)
+        self.visibility_range_m = float(visibility_range_m)
+        self.last_intruder_visible: list[bool | None] = []
 
     def intruders_at(self, t_ns: int) -> list[DroneInstance]:
         t_s = self._clock.scenario_time_s(t_ns)
@@ -121,10 +132,27 @@ class SimCameraSource:
             return None
         drones = self.intruders_at(t_ns)
         if self._matcher is not None:
-            depth_m, _ = self._matcher.depth(self.scenario.scene, pose, drones, rng=self._rng)
+            depth_m, rendered = self._matcher.depth(self.scenario.scene, pose, drones, rng=self._rng)
         else:
             rendered = self._renderer.render(self.scenario.scene, pose, drones=drones)
             depth_m = self._noise.apply(rendered, self.camera, self._rng)
+        if self.judge_visibility:
+            self.last_intruder_visible = self._visibility(depth_m, rendered)
         self._seq += 1
         return DepthFrame(t_ns=int(t_ns), depth_m=depth_m, camera=self.camera, pose=pose,
                           seq=self._seq)
+
+    def _visibility(self, depth_m: np.ndarray, rendered: RenderedFrame) -> list[bool | None]:
+        """Depth-visible flag of each intruder in `depth_m` (the frame the detector gets), judged
+        with the rendered truth's mask; None when too little of it is in the image or it is
+        beyond `visibility_range_m`."""
+        out: list[bool | None] = []
+        for k, truth in enumerate(rendered.drones):
+            z_m = float(truth.center_cam_m[2])
+            if truth.bbox is None or truth.visible_px < MIN_PIXELS or not 0 < z_m <= self.visibility_range_m:
+                out.append(None)
+                continue
+            vis = drone_visibility(depth_m, rendered.seg, k + 1, z_m, truth.bbox, self.camera.fx,
+                                   self.camera.baseline_m)
+            out.append(vis.visible)
+        return out

@@ -171,6 +171,17 @@ def aggregate(results: list[dict], safety_radius_m: float = 2.0) -> dict:
     return out
 
 
+SEEN_SHARE = 0.5  # an intruder depth-visible in at least this share of its frames in view was "seen"
+
+
+def sensor_saw_intruders(r: dict) -> bool | None:
+    """Whether the sensor showed every intruder of run `r` in at least `SEEN_SHARE` of the frames it
+    was in view within 20 m (the record's `intruder_depth_visible`); None for records without it
+    (external SITL runs, older files) or when no intruder came into view."""
+    shares = [v for v in r.get("intruder_depth_visible") or () if v is not None]
+    return None if not shares else min(shares) >= SEEN_SHARE
+
+
 def _mode_stats(rs: list[dict], nominal_finish: dict, safety_radius_m: float) -> dict:
     inside = [r for r in rs if r.get("in_envelope")]
     seps = [float(r["min_separation_m"]) for r in rs]
@@ -181,6 +192,12 @@ def _mode_stats(rs: list[dict], nominal_finish: dict, safety_radius_m: float) ->
         "errors": sum(1 for r in rs if "error" in r),
         "collisions": sum(1 for r in rs if r.get("collided")),
         "collisions_in_envelope": sum(1 for r in inside if r.get("collided")),
+        # of those, the ones whose intruders the depth showed (the detector or the loop failed, not
+        # the sensor); runs with no visibility record count in neither
+        "collisions_in_envelope_seen_by_sensor": sum(
+            1 for r in inside if r.get("collided") and sensor_saw_intruders(r) is True),
+        "collisions_in_envelope_not_seen_by_sensor": sum(
+            1 for r in inside if r.get("collided") and sensor_saw_intruders(r) is False),
         "near_misses_in_envelope": sum(1 for r in inside if r["min_separation_m"] < safety_radius_m),
         "runs_outside_envelope": len(rs) - len(inside),
         "collisions_outside_envelope": sum(1 for r in rs if not r.get("in_envelope") and r.get("collided")),

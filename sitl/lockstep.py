@@ -102,7 +102,8 @@ def _build(world: LockstepWorld, scenario: Scenario, opts: LockstepOptions, seed
            clock: ScenarioClock) -> tuple[Companion, SimCameraSource]:
     link = world.link
     source = SimCameraSource(scenario=scenario, pose_at=link.pose_at, clock=clock,
-                             rng=np.random.default_rng(seed), depth_source=opts.depth_source)
+                             rng=np.random.default_rng(seed), depth_source=opts.depth_source,
+                             judge_visibility=True)
     comp = Companion(
         link=link, capture=source.capture,
         detector=make_detector(opts.detector, model_path=opts.model_path, confidence=opts.confidence,
@@ -125,7 +126,7 @@ def run_encounter(scenario: Scenario, *, seed: int, opts: LockstepOptions | None
     wall0 = time.perf_counter()
     world = LockstepWorld(scenario, opts)
     clock = ScenarioClock()
-    comp, _ = _build(world, scenario, opts, seed, clock)
+    comp, source = _build(world, scenario, opts, seed, clock)
     link = world.link
     if not link.wait_heartbeat(timeout_s=5.0):
         raise RuntimeError("lockstep: no heartbeat from the simulated autopilot")
@@ -149,6 +150,8 @@ def run_encounter(scenario: Scenario, *, seed: int, opts: LockstepOptions | None
     took_over = False
     t_limit = None
     first_seen: dict[int, dict] = {}  # intruder index -> geometry when a confirmed track first matched it
+    in_view = [0] * len(scenario.intruders)  # frames with the intruder in the image, within 20 m
+    depth_visible = [0] * len(scenario.intruders)  # ... and depth-visible in them
     while True:
         t = world.t_ns
         vehicle = link.vehicle
@@ -164,6 +167,8 @@ def run_encounter(scenario: Scenario, *, seed: int, opts: LockstepOptions | None
         if opts.perception and t >= next_cam:
             next_cam += cam_dt
             frame = comp.capture(t)
+            if frame is not None and clock.t0_ns is not None:
+                _count_visible(source.last_intruder_visible, in_view, depth_visible)
             if frame is not None:
                 p = comp.perceive(frame)
                 if p is not None:
@@ -204,12 +209,25 @@ def run_encounter(scenario: Scenario, *, seed: int, opts: LockstepOptions | None
         "frames": comp.counters.frames, "detections": comp.counters.detections,
         "max_confirmed_tracks": comp.counters.max_confirmed_tracks,
         "first_confirmed": [first_seen.get(k) for k in range(len(scenario.intruders))],
+        # per intruder: frames it was in the image within 20 m, and the share of them in which it
+        # was depth-visible (None: never in view); 0 means the sensor never showed it
+        "intruder_frames_in_view": in_view,
+        "intruder_depth_visible": [round(v / n, 3) if n else None
+                                   for v, n in zip(depth_visible, in_view, strict=True)],
         "sim_s": round((world.t_ns - (clock.t0_ns or 0)) / NS, 2),
         "wall_s": round(time.perf_counter() - wall0, 2),
     }
     if record_trajectory:
         result["trajectory"] = {"host": traj_host, "intruders": traj_intr}
     return result
+
+
+def _count_visible(flags: list[bool | None], in_view: list[int], depth_visible: list[int]) -> None:
+    """Add one frame's `SimCameraSource.last_intruder_visible` to the per-intruder counts."""
+    for k, v in enumerate(flags[:len(in_view)]):
+        if v is not None:
+            in_view[k] += 1
+            depth_visible[k] += bool(v)
 
 
 def _quiet(link: MavlinkLink, msg_ids: tuple[int, ...], flavour: str) -> None:

@@ -27,12 +27,12 @@ def _scenario() -> Scenario:
                     duration_s=10.0)
 
 
-def _source(depth_source: str, seed: int = SEED) -> SimCameraSource:
-    pose = Pose(0, np.array([0.0, 0.0, -ALT_M]), R_from_euler(0.0, 0.0, 0.0))  # nose north
+def _source(depth_source: str, seed: int = SEED, yaw_deg: float = 0.0, **kw) -> SimCameraSource:
+    pose = Pose(0, np.array([0.0, 0.0, -ALT_M]), R_from_euler(0.0, 0.0, np.deg2rad(yaw_deg)))  # 0: nose north
     clock = ScenarioClock()
     clock.start_at(0)
     return SimCameraSource(scenario=_scenario(), pose_at=lambda t: pose, clock=clock,
-                           rng=np.random.default_rng(seed), depth_source=depth_source)
+                           rng=np.random.default_rng(seed), depth_source=depth_source, **kw)
 
 
 def _drone_pixels_m(frame) -> np.ndarray:
@@ -101,3 +101,37 @@ def test_depth_reaches_sim_run_and_campaign_and_the_flight_log():
                         depth_source="sgbm")
     assert info["depth_source"] == "sgbm"
     build_replay_companion(info)  # an extra key the replay does not need is no error
+
+
+@pytest.mark.parametrize("depth_source", DEPTH_SOURCES)
+def test_the_source_says_whether_the_intruder_was_depth_visible(depth_source):
+    src = _source(depth_source, judge_visibility=True)
+    assert src.last_intruder_visible == []  # nothing captured yet
+    src.capture(1)
+    assert src.last_intruder_visible == [True]
+    behind = _source(depth_source, yaw_deg=180.0, judge_visibility=True)
+    behind.capture(1)
+    assert behind.last_intruder_visible == [None]  # not in the image: not judged
+    near = _source(depth_source, judge_visibility=True, visibility_range_m=3.0)
+    near.capture(1)
+    assert near.last_intruder_visible == [None]  # beyond the range judged
+
+
+class _BlindCamera:
+    """A depth source that returns no depth at all (in place of the noise model)."""
+
+    def apply(self, rendered, camera, rng):
+        return np.zeros(rendered.depth_m.shape, np.float32)
+
+
+def test_a_sensor_that_lost_the_intruder_is_told_apart():
+    src = _source("model", judge_visibility=True, noise=_BlindCamera())
+    src.capture(1)
+    assert src.last_intruder_visible == [False]
+
+
+def test_judging_visibility_changes_no_frame():
+    a = _source("model").capture(1)
+    b = _source("model", judge_visibility=True).capture(1)
+    np.testing.assert_array_equal(a.depth_m, b.depth_m)
+    assert _source("model").last_intruder_visible == []  # off by default

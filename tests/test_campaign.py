@@ -67,6 +67,21 @@ def test_aggregate_counts_in_and_out_of_envelope_and_delay():
     assert s["per_mode"]["none"]["collisions_in_envelope"] == 2
 
 
+def test_collisions_are_split_by_whether_the_sensor_showed_the_intruder():
+    seen, blind, half = (_record("velocity", k, 0.3) for k in (1, 2, 3))
+    seen["intruder_depth_visible"] = [0.8]
+    blind["intruder_depth_visible"] = [0.05]
+    half["intruder_depth_visible"] = [0.9, 0.2]  # one of two intruders mostly unseen
+    unknown = _record("velocity", 4, 0.3)  # an external SITL run: no visibility record
+    never = _record("velocity", 5, 0.3)
+    never["intruder_depth_visible"] = [None]  # never in view
+    v = campaign.aggregate([seen, blind, half, unknown, never])["per_mode"]["velocity"]
+    assert v["collisions_in_envelope"] == 5
+    assert v["collisions_in_envelope_seen_by_sensor"] == 1
+    assert v["collisions_in_envelope_not_seen_by_sensor"] == 2
+    assert campaign.sensor_saw_intruders(unknown) is None and campaign.sensor_saw_intruders(never) is None
+
+
 def test_slow_head_on_is_inside_and_fast_crossing_is_outside():
     slow = campaign.envelope_check(EncounterSpec("head-on", 3, 1.0, (1.0,)))
     assert slow["in_envelope"]
@@ -100,6 +115,8 @@ def test_two_run_campaign_without_perception(tmp_path, capsys):
     # without avoidance the generated encounters are real threats
     assert all(r["min_separation_m"] < 1.0 for r in records)
     assert all(r["first_confirmed"] == [None] for r in records)  # perception was off
+    assert all(r["intruder_depth_visible"] == [None] and r["intruder_frames_in_view"] == [0]
+               for r in records)  # no frames captured, so none judged
     # the same summary again from the records alone
     assert campaign.main(["--summarize", str(out), "--json"]) == 0
     again = json.loads(capsys.readouterr().out.strip().splitlines()[-1])

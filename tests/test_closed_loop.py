@@ -49,3 +49,5 @@ def test_lockstep_velocity_mode_avoids_and_hands_back(flavour):
     assert r["took_over"] and r["handed_back"]
     assert r["mission_finished"]
     assert r["final_mode"] == ("AUTO.LOITER" if flavour == "px4" else "AUTO")
+    # the intruder flew through the image and the noise model's depth showed it in most frames
+    assert r["intruder_frames_in_view"][0] > 20 and r["intruder_depth_visible"][0] > 0.5
