@@ -19,12 +19,16 @@ import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
 from models import encoding as enc
 from models import train_extra_missing
+
+if TYPE_CHECKING:
+    from companion.types import CameraModel
 
 log = logging.getLogger("models.train")
 
@@ -164,7 +168,7 @@ def _fatten(depth_m: np.ndarray, rng: np.random.Generator, max_px: int) -> np.nd
     return np.where(np.isfinite(grown), grown, np.float32(0.0)).astype(np.float32)
 
 
-def make_sky_fields(camera, n: int, seed: int, min_valid: float = 0.01) -> np.ndarray:
+def make_sky_fields(camera: CameraModel, n: int, seed: int, min_valid: float = 0.01) -> np.ndarray:
     """`n` depth maps (float32 metres, 0 = none) of an empty sky matched by randomised SGBM
     matchers (`sitl.stereo_sgbm.SgbmStereo.randomised`, camera pitched up 0-30 deg), keeping only
     those with at least `min_valid` of their pixels given a depth: what a semi-global matcher
