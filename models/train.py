@@ -201,9 +201,9 @@ def _paste_sky(depth_m: np.ndarray, fields: np.ndarray, rng: np.random.Generator
     """Fill the no-depth pixels of `depth_m` (in place) with one of `fields` (`make_sky_fields`),
     mirrored and shifted sideways at random: the streaks a semi-global matcher leaves in a sky
     without texture, around drones of any depth source. Session 22 found the network's heat on
-    a drone in such a sky at 0.1 against 0.6 with the sky's pixels emptied; a 5000-step
-    fine-tune of v10 with this in half the frames did not lift recall in such frames
-    (models/HISTORY.md, "Session 22"), so no recipe uses it."""
+    a drone in such a sky at 0.1 against 0.6 with the sky's pixels emptied; neither a 5000-step
+    fine-tune of v10 nor a full 30000-step training with this in half the frames lifted recall
+    in such frames beyond noise (models/HISTORY.md, "Session 22"), so no recipe uses it."""
     f = fields[int(rng.integers(len(fields)))]
     if f.shape != depth_m.shape:
         raise ValueError(f"sky field {f.shape} does not match the frame {depth_m.shape}")
