@@ -67,15 +67,14 @@ def drone_visibility(depth_m: np.ndarray, seg: np.ndarray, k: int, z_m: float,
     if n_mask == 0 or not np.isfinite(z_m) or z_m <= 0:
         return Visibility(n_mask, 0, 0.0)
     fb = float(fx_px) * float(baseline_m)
-    if disp is None:
-        disp = disparity_px(depth_m, fx_px, baseline_m)
     d_c = fb / z_m
     band = max(BAND_MIN_PX, fb * EXTENT_M / z_m**2)
     r = max(3, int(0.5 * max(bbox[2] - bbox[0], bbox[3] - bbox[1])))
     # everything below lies within r px of the mask: work on that window, not the whole frame
     ys, xs = np.nonzero(mask)
     win = (slice(max(0, ys.min() - r), ys.max() + r + 1), slice(max(0, xs.min() - r), xs.max() + r + 1))
-    m, d = mask[win], disp[win]
+    m = mask[win]
+    d = disp[win] if disp is not None else disparity_px(depth_m[win], fx_px, baseline_m)
     valid = d > 0
     on_drone = int((m & valid & (np.abs(d - d_c) <= band)).sum())
     grown = cv2.dilate(m.astype(np.uint8), np.ones((2 * r + 1, 2 * r + 1), np.uint8)).astype(bool)
