@@ -174,6 +174,7 @@ def make_sky_fields(camera: CameraModel, n: int, seed: int, min_valid: float = 0
     those with at least `min_valid` of their pixels given a depth: what a semi-global matcher
     makes of a sky with little texture (streaks and patches of arbitrary disparity). About a
     third of the draws qualify; 0.1 s each at ZED VGA. Deterministic per seed."""
+    from companion.frames import R_from_euler
     from companion.types import Pose
     from sitl.stereo_sgbm import SgbmStereo
 
@@ -185,10 +186,8 @@ def make_sky_fields(camera: CameraModel, n: int, seed: int, min_valid: float = 0
             break
         matcher = SgbmStereo.randomised(camera, rng)
         yaw, pitch = rng.uniform(0.0, 2.0 * np.pi), np.deg2rad(rng.uniform(0.0, 30.0))
-        cy, sy, cp, sp = np.cos(yaw), np.sin(yaw), np.cos(pitch), np.sin(pitch)
-        r_ned_body = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]]) @ \
-            np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
-        depth, _ = matcher.depth([], Pose(0, np.array([0.0, 0.0, -10.0]), r_ned_body), rng=rng)
+        pose = Pose(0, np.array([0.0, 0.0, -10.0]), R_from_euler(0.0, pitch, yaw))
+        depth, _ = matcher.depth([], pose, rng=rng)
         if float((depth > 0).mean()) >= min_valid:
             out[k] = depth
             k += 1
