@@ -56,12 +56,13 @@ def main(argv: list[str] | None = None) -> int:
         if not sep:
             p.error(f"--pred wants NAME=FILE, got {item!r}")
         preds[name] = read_predictions(path)
-    labels = bin_labels(sorted(args.edges))
+    edges = sorted(args.edges)
+    labels = bin_labels(edges)
     drones = [0] * len(labels)
     found = {name: [0] * len(labels) for name in preds}
     frames = [0] * len(labels)
     for f in iter_frames(args.frames):
-        k = int(np.searchsorted(sorted(args.edges), speckle_share(f.depth_m, args.speck_px), side="right"))
+        k = int(np.searchsorted(edges, speckle_share(f.depth_m, args.speck_px), side="right"))
         frames[k] += 1
         for name, boxes in preds.items():
             if f.name not in boxes:
@@ -71,8 +72,7 @@ def main(argv: list[str] | None = None) -> int:
             hit = {j for c, j, ign in zip(r.pred_conf, r.pred_match, r.pred_ignored, strict=True)
                    if c >= args.threshold and j is not None and not ign}
             found[name][k] += len(hit)
-            if name == next(iter(preds)):
-                drones[k] += len(r.gt_z_m)
+        drones[k] += len(r.gt_z_m)  # the labels, the same whichever file scored them
     out = {"frames_dir": str(args.frames), "threshold": args.threshold, "speck_px": args.speck_px,
            "bins": {lab: {"frames": frames[i], "drones": drones[i],
                           "recall": {n: (round(found[n][i] / drones[i], 4) if drones[i] else None)
