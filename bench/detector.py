@@ -11,7 +11,9 @@ CPU from the frame timed after it (`--yolo-spinning` reproduces that).
   same detector without the verifier, `also_ms["verifier:PATH"]` the same with another
   verifier (`--also-verifier PATH ...`, e.g. a candidate's); with an int8 network (the CPU
   default), `also_ms.float_network` is the same detector with the float network it was made
-  from, and `float_over_int8_median` their ratio;
+  from, and `float_over_int8_median` their ratio; `--verifier` sets the verifier of `--model`
+  and `--also` ("auto": a verifier only with the network it was trained on; a path: e.g. the
+  shipped verifier with a candidate network), reported in `verifier` and `also_verifier`;
 - paper: Tiny YOLOv2 (VOC layout: 16-512 channel 3x3 convolutions with 2x2 max-pools, a
   stride-1 max-pool, two 1024-channel 3x3 convolutions, a 1x1 to 5 anchors x 6 outputs for
   one class) at 672 x 672 with random weights (batch norm folded), fed the paper's 8-bit
@@ -120,6 +122,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--size", type=int, default=672, help="Tiny YOLOv2 input side")
     p.add_argument("--also", type=Path, nargs="*", default=[], help="more ONNX detectors to time alike")
+    p.add_argument("--verifier", default="auto",
+                   help="verifier of --model and --also: auto (the shipped one with the shipped "
+                        "network, none with another), none, or a path (e.g. the shipped verifier "
+                        "with a candidate network)")
     p.add_argument("--yolo-spinning", action="store_true",
                    help="let Tiny YOLOv2's idle threads spin (onnxruntime's default; this benchmark "
                         "before session 13): they then take CPU from the frame timed after it")
@@ -131,12 +137,13 @@ def main(argv: list[str] | None = None) -> int:
 
     cam = camera_preset("zed-vga")
     depths = _frames(args.frames, args.n)
-    det = OnnxDetector(args.model, intra_op_threads=args.threads)
+    verifier = None if args.verifier == "none" else args.verifier
+    det = OnnxDetector(args.model, intra_op_threads=args.threads, verifier=verifier)
     args.model = det.model_path
     so = session_options(args.threads, allow_spinning=args.yolo_spinning)  # the shipped detector's
     yolo = ort.InferenceSession(tiny_yolo_v2_onnx(args.size, np.random.default_rng(0)), so,
                                 providers=["CPUExecutionProvider"])
-    others = {str(m): OnnxDetector(m, intra_op_threads=args.threads) for m in args.also}
+    others = {str(m): OnnxDetector(m, intra_op_threads=args.threads, verifier=verifier) for m in args.also}
     if det.verifier is not None:  # the same detector without its second stage, for the verifier's cost
         others["without_verifier"] = OnnxDetector(args.model, intra_op_threads=args.threads, verifier=None)
     if "quantized_from_sha256" in det.metadata and FLOAT_MODEL.is_file():  # what int8 buys
@@ -175,6 +182,7 @@ def main(argv: list[str] | None = None) -> int:
     }
     if others:
         result["also_ms"] = {k: _stats(1000 * np.asarray(v)) for k, v in t_others.items()}
+        result["also_verifier"] = {k: str(o.verifier.path) if o.verifier else None for k, o in others.items()}
     if "float_network" in t_others:
         ratio = np.median(t_others["float_network"]) / np.median(t_ours)
         result["float_over_int8_median"] = round(float(ratio), 2)

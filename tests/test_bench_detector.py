@@ -28,3 +28,23 @@ def test_it_times_the_shipped_detector_the_paper_net_and_another_verifier(tmp_pa
     assert mod.main(["--frames", str(tmp_path / "fs"), "--n", "2", "--threads", "1", "--size", "96",
                      "--yolo-spinning"]) == 0
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["yolo_spinning"] is True
+
+
+def test_verifier_flag_sets_the_verifier_of_the_model_and_the_others(tmp_path, capsys):
+    """A candidate network is timed with the shipped verifier only when asked (`--verifier`):
+    "auto" pairs a verifier with its own network alone."""
+    pytest.importorskip("onnx")
+    from companion.detector_onnx import FLOAT_MODEL
+    from sitl.dataset import make_frameset
+
+    make_frameset(tmp_path / "fs", frames=2, seed=5, progress=False)
+    mod = load_bench("detector")
+    base = ["--frames", str(tmp_path / "fs"), "--n", "2", "--threads", "1", "--size", "96",
+            "--also", str(FLOAT_MODEL)]
+    assert mod.main([*base, "--verifier", "none"]) == 0
+    r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert r["verifier"] is None and r["also_verifier"][str(FLOAT_MODEL)] is None
+    assert mod.main([*base, "--verifier", str(DEFAULT_VERIFIER)]) == 0
+    r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert r["verifier"] == str(DEFAULT_VERIFIER)
+    assert r["also_verifier"][str(FLOAT_MODEL)] == str(DEFAULT_VERIFIER)
