@@ -60,14 +60,16 @@ def precision_by_bin(conf: np.ndarray, tp: np.ndarray, edges: list[float]) -> li
 def recall_at_precision(conf: np.ndarray, tp: np.ndarray, n_drones: int,
                         levels: tuple[float, ...] = PRECISION_LEVELS) -> dict[str, dict | None]:
     """Per precision level: the largest recall of a confidence threshold whose boxes reach it
-    (None when no threshold does)."""
+    (None when no threshold does). A threshold keeps every box at or above it, so boxes of equal
+    confidence are kept or dropped together."""
     order = np.argsort(-conf, kind="stable")
     hits = np.cumsum(tp[order])
     precision = hits / np.arange(1, len(order) + 1)
     recall = hits / n_drones if n_drones else np.zeros(len(order))
+    ends = np.r_[conf[order][1:] != conf[order][:-1], True]  # last box of each confidence
     out: dict[str, dict | None] = {}
     for p in levels:
-        ok = np.flatnonzero(precision >= p)
+        ok = np.flatnonzero((precision >= p) & ends)
         if ok.size == 0:
             out[str(p)] = None
             continue
@@ -81,10 +83,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--frames", type=Path, required=True, help="FRAMESET folder")
     p.add_argument("--pred", type=Path, required=True, help="its predictions file")
     p.add_argument("--edges", type=float, nargs="+", default=list(DEFAULT_EDGES),
-                   help="lower edges of the confidence bins, increasing")
+                   help="lower edges of the confidence bins (sorted; boxes below the first are left out)")
     args = p.parse_args(argv)
     edges = sorted(args.edges)
-    conf, tp, n = scored_boxes(score_file(args.frames, args.pred))
+    try:
+        conf, tp, n = scored_boxes(score_file(args.frames, args.pred))
+    except (OSError, ValueError, KeyError) as e:
+        print(f"reliability: {e}", file=sys.stderr)
+        return 2
     print(json.dumps({"frames": str(args.frames), "predictions": str(args.pred), "drones": n,
                       "boxes": int(conf.size), "bins": precision_by_bin(conf, tp, edges),
                       "recall_at_precision": recall_at_precision(conf, tp, n)}))
@@ -92,4 +98,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    sys.exit(main())

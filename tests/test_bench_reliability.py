@@ -32,6 +32,20 @@ def test_recall_at_precision_takes_the_best_threshold():
     assert _bench().recall_at_precision(np.array([0.5]), np.array([False]), 1, (0.5,)) == {"0.5": None}
 
 
+def test_boxes_of_equal_confidence_are_kept_together():
+    """A threshold cannot keep the true half of two boxes scored alike."""
+    r = _bench().recall_at_precision(np.array([0.8, 0.8]), np.array([True, False]), 1, (0.9, 0.5))
+    assert r == {"0.9": None, "0.5": {"recall": 1.0, "threshold": 0.8}}
+
+
+def test_a_missing_predictions_file_is_a_clear_error(tmp_path, capsys):
+    from sitl.dataset import make_frameset
+
+    make_frameset(tmp_path / "fs", frames=1, seed=5, progress=False)
+    assert _bench().main(["--frames", str(tmp_path / "fs"), "--pred", str(tmp_path / "none.json")]) == 2
+    assert "none.json" in capsys.readouterr().err
+
+
 def test_it_scores_a_frameset(tmp_path, capsys):
     from sitl.dataset import make_frameset
 
