@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.eval_detector import CONF_REPORT, FrameResult, average_precision, score_labelled
+from companion.eval_detector import CONF_REPORT, FrameResult, average_precision, score_labelled, scored_boxes
 from companion.frameset import iter_frames, read_predictions
 
 
@@ -58,13 +58,10 @@ def _box(p: dict, predictions: Path, name: str) -> tuple[tuple[int, int, int, in
 def _recall_precision(results: list[FrameResult], threshold: float) -> tuple[float, float]:
     """Recall and precision of the boxes at or above `threshold` (ignored boxes left out; no
     box at all counts as precision 1)."""
-    n_gt = sum(len(r.gt_z_m) for r in results)
-    tp = fp = 0
-    for r in results:
-        for c, j, ign in zip(r.pred_conf, r.pred_match, r.pred_ignored, strict=True):
-            if c >= threshold and not ign:
-                tp += j is not None
-                fp += j is None
+    conf, is_tp, n_gt = scored_boxes(results)
+    kept = conf >= threshold
+    tp = int(np.count_nonzero(is_tp & kept))
+    fp = int(np.count_nonzero(kept)) - tp
     return (tp / n_gt if n_gt else 0.0), (tp / (tp + fp) if tp + fp else 1.0)
 
 

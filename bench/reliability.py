@@ -30,21 +30,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from compare_detectors import score_file  # noqa: E402
 
-from companion.eval_detector import FrameResult  # noqa: E402
+from companion.eval_detector import scored_boxes  # noqa: E402
 
 DEFAULT_EDGES = (0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
 PRECISION_LEVELS = (0.99, 0.95, 0.9, 0.8)
-
-
-def scored_boxes(results: list[FrameResult]) -> tuple[np.ndarray, np.ndarray, int]:
-    """(confidence, is-true-positive) of every box not ignored, and the drones in all."""
-    conf, tp = [], []
-    for r in results:
-        for c, j, ign in zip(r.pred_conf, r.pred_match, r.pred_ignored, strict=True):
-            if not ign:
-                conf.append(c)
-                tp.append(j is not None)
-    return np.asarray(conf, float), np.asarray(tp, bool), sum(len(r.gt_z_m) for r in results)
 
 
 def precision_by_bin(conf: np.ndarray, tp: np.ndarray, edges: list[float]) -> list[dict]:

@@ -132,20 +132,26 @@ def score_labelled(f: LabelledFrame, preds: list[tuple[tuple[int, int, int, int]
     return score_frame(f.name, f.depth_m, gt, preds, ignore, bool(f.extra.get("distractors")), gt_visible)
 
 
-def average_precision(results: list[FrameResult]) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
-    """AP at IoU 0.5 and the curve (recall, precision, confidence), all-points interpolation."""
-    n_gt = sum(len(r.gt_z_m) for r in results)
+def scored_boxes(results: list[FrameResult]) -> tuple[np.ndarray, np.ndarray, int]:
+    """(confidence, is-true-positive) of every box not in an "ignore" region, in frame order,
+    and the number of drones in all the frames."""
     conf, tp = [], []
     for r in results:
         for c, j, ign in zip(r.pred_conf, r.pred_match, r.pred_ignored, strict=True):
             if not ign:
                 conf.append(c)
                 tp.append(j is not None)
-    if n_gt == 0 or not conf:
+    return np.asarray(conf, dtype=np.float64), np.asarray(tp, dtype=bool), sum(len(r.gt_z_m) for r in results)
+
+
+def average_precision(results: list[FrameResult]) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+    """AP at IoU 0.5 and the curve (recall, precision, confidence), all-points interpolation."""
+    conf, tp, n_gt = scored_boxes(results)
+    if n_gt == 0 or not conf.size:
         return 0.0, np.zeros(0), np.zeros(0), np.zeros(0)
-    order = np.argsort(-np.asarray(conf), kind="stable")
-    c = np.asarray(conf)[order]
-    t = np.asarray(tp, dtype=np.float64)[order]
+    order = np.argsort(-conf, kind="stable")
+    c = conf[order]
+    t = tp.astype(np.float64)[order]
     ctp, cfp = np.cumsum(t), np.cumsum(1.0 - t)
     recall, precision = ctp / n_gt, ctp / np.maximum(ctp + cfp, 1e-12)
     mrec = np.concatenate([[0.0], recall, [recall[-1]]])
