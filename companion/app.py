@@ -13,14 +13,15 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from avoidance.planner import AvoidanceConfig, Avoider
 from avoidance.sectors import obstacle_points_3d, obstacle_sectors
-from companion.detector import Detector, validate_frame
+from companion.cues import CueConfig, track_cues
+from companion.detector import CuedDetector, Detector, validate_frame
 from companion.gcs_notify import Collision, Notice, ThreatNotifier
 from companion.handover import Handover, SendVelocity, SetMode, StatusText
 from companion.intent import MissionIntent
@@ -62,6 +63,10 @@ class CompanionConfig:
     out_hz: float = 20.0
     avoidance: AvoidanceConfig = field(default_factory=AvoidanceConfig)
     max_sector_range_m: float = 20.0
+    # each live track cues the detector in the next frame (companion.cues; a detector that is a
+    # companion.detector.CuedDetector): False for the detector alone, frame by frame
+    cued_detection: bool = True
+    cues: CueConfig = field(default_factory=CueConfig)
 
     def __post_init__(self) -> None:
         if self.output not in ("velocity", "obstacle-distance", "none"):
@@ -141,22 +146,37 @@ class Companion:
         if n in (1, 10, 100, 1000):
             log.warning("frame skipped (%d times so far): %s", n, reason)
 
-    def perceive(self, frame: DepthFrame) -> Perceived | None:
-        """Detect + localize one frame; None (logged) for a frame that must be skipped."""
+    def cues_for(self, frame: DepthFrame, pose, tracks: Sequence[Track] | None = None) -> list:
+        """Where the live tracks put their drones in `frame` (`companion.cues.track_cues`), for a
+        detector that takes cues; `tracks` None: the newest track set the tracker has put."""
+        if not (self.config.cued_detection and isinstance(self.detector, CuedDetector)):
+            return []
+        if tracks is None:
+            latest = self.tracksets.peek()
+            tracks = latest.tracks if latest is not None else ()
+        return track_cues(tracks, frame.t_ns, frame.camera, pose, self.config.cues)
+
+    def perceive(self, frame: DepthFrame, cue_tracks: Sequence[Track] | None = None,
+                 cues: Sequence[tuple[int, int, int, int]] | None = None) -> Perceived | None:
+        """Detect + localize one frame; None (logged) for a frame that must be skipped. The
+        detector is cued by `cue_tracks` (None: the newest track set, as the threads run), or
+        given `cues` as they are (a replay's recorded ones)."""
         reason = validate_frame(frame)
         if reason is not None:
             if self.recorder is not None:  # a replay must skip it again
                 self.recorder.write_frame(frame)
             self._skip(reason)
             return None
-        detections = self.detector.detect(frame)
         # the host pose at capture time, interpolated from the telemetry stream (a camera that
         # did not stamp one gets it from the link), never the latest pose
         pose = frame.pose if frame.pose is not None else self.link.pose_at(frame.t_ns)
+        cues = list(self.cues_for(frame, pose, cue_tracks) if cues is None else cues)
+        cued = bool(cues) and isinstance(self.detector, CuedDetector)
+        detections = self.detector.detect_cued(frame, cues) if cued else self.detector.detect(frame)
         targets = self.localizer.localize(frame, detections, pose)
         if self.recorder is not None:  # with the pose it was localized with, for replay
             self.recorder.write_frame(frame if frame.pose is pose else replace(frame, pose=pose))
-            self.recorder.write_detections(frame.t_ns, frame.seq, detections)
+            self.recorder.write_detections(frame.t_ns, frame.seq, detections, cues)
             self.recorder.write_targets(frame.t_ns, frame.seq, targets)
         self.counters.frames += 1
         self.counters.detections += len(detections)

@@ -7,6 +7,7 @@ clock, so the same object runs live, in SITL and in replay.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -23,6 +24,18 @@ class Detector(Protocol):
     """
 
     def detect(self, frame: DepthFrame) -> list[Detection]: ...
+
+
+@runtime_checkable
+class CuedDetector(Detector, Protocol):
+    """A detector that can also be told where boxes are expected (`cues`: (x0, y0, x1, y1)
+    regions in the frame's pixels, e.g. where the tracker predicts its tracks,
+    `companion.cues`) and look harder there: a drone seen in the last frames is likely there
+    again, so a weaker box centred in a cue may be reported. Outside the cues, and with no
+    cues at all, `detect_cued` returns exactly what `detect` does."""
+
+    def detect_cued(self, frame: DepthFrame, cues: Sequence[tuple[int, int, int, int]]
+                    ) -> list[Detection]: ...
 
 
 def validate_frame(frame: DepthFrame) -> str | None:

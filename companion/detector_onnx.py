@@ -93,6 +93,16 @@ def nms_boxes(boxes: list[tuple[tuple[int, int, int, int], float]], iou_threshol
 # 0.05 (session 7): faster than 0.02 at selection AP50 mean 0.441 against 0.450 with v6; 0.1
 # lost more (0.427). models/HISTORY.md, "Session 7".
 CANDIDATE_FLOOR = 0.05
+# Lowest calibrated network confidence of a candidate inside a cue (a region where a tracked drone
+# is predicted, companion.cues): a drone a streaky real-stereo sky hides from the network can still
+# have a peak of ~0.004 there, which the verifier then passes (models/HISTORY.md, "Session 22";
+# the value was measured with bench/cued_recall.py, README "Cued detection").
+CUE_FLOOR = 0.002
+# A cue that holds no reported box gets its best box from this share of the detector's confidence
+# threshold up (0.1 at the loop's 0.2). On held-out-airframe SGBM frames with a cue at every drone (bench/
+# cued_recall.py, sigma 0.5 m), recall at the loop's 0.2 went 32-33 % -> 42-43 %, for 0.05-0.06
+# false positives per cue placed where no drone is; 0.75 (0.15) gained 5-7 points for 0.01-0.02.
+CUE_CONFIDENCE_RATIO = 0.5
 # Lowest network confidence of the candidates a verifier is trained and its combination
 # fitted on: below the run-time floor, so the verifier also learns from weak candidates.
 MINING_FLOOR = 0.02
@@ -164,9 +174,12 @@ class OnnxDetector:
     less confident of two boxes is dropped. With a `verifier` (companion.verifier; "auto": the
     shipped one for the shipped model, none for another; None: the network alone) every box
     the network scores at or above `candidate_floor` is re-scored and re-boxed from its depth
-    crop before the threshold and NMS. `providers` are onnxruntime execution providers in
-    order of preference (e.g. ``("TensorrtExecutionProvider", "CUDAExecutionProvider",
-    "CPUExecutionProvider")`` on a Jetson); unavailable ones are skipped. `model_path` None:
+    crop before the threshold and NMS. `detect_cued` also takes regions where a box is expected
+    (`companion.cues`): there candidates down to `cue_floor` reach the verifier and a box is
+    reported from `cue_confidence` (default CUE_CONFIDENCE_RATIO of `confidence`). `providers`
+    are onnxruntime execution providers in order of preference (e.g.
+    ``("TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider")`` on a
+    Jetson); unavailable ones are skipped. `model_path` None:
     the shipped network for those providers (`default_model`).
     """
 
@@ -175,7 +188,8 @@ class OnnxDetector:
                  providers: Sequence[str] = DEFAULT_PROVIDERS, max_boxes: int = 50,
                  calibrated: bool = True, scales: Sequence[int] = (1, 2), refine_boxes: bool = True,
                  verifier: str | Path | None = "auto", candidate_floor: float = CANDIDATE_FLOOR,
-                 dedupe_iou: float = DEDUPE_IOU):
+                 dedupe_iou: float = DEDUPE_IOU, cue_floor: float = CUE_FLOOR,
+                 cue_confidence: float | None = None):
         self.model_path = Path(model_path) if model_path is not None else default_model(providers)
         self.confidence = float(confidence)
         self.nms_iou = float(nms_iou)
@@ -204,6 +218,10 @@ class OnnxDetector:
         self._cal = self._calibration(meta) if calibrated else None
         self.candidate_floor = float(candidate_floor)
         self.dedupe_iou = float(dedupe_iou)
+        self.cue_floor = float(cue_floor)
+        # the threshold of a box centred in a cue (`detect_cued`); None: CUE_CONFIDENCE_RATIO of `confidence`
+        self.cue_confidence = float(self.confidence * CUE_CONFIDENCE_RATIO if cue_confidence is None
+                                    else cue_confidence)
         if verifier == "auto":  # the shipped verifier was trained on the shipped network's boxes
             shipped = self.model_path.resolve() in {m.resolve() for m in SHIPPED_MODELS}
             verifier = DEFAULT_VERIFIER if shipped else None
@@ -284,55 +302,72 @@ class OnnxDetector:
         grid = enc.GridSpec(pool=enc.input_pool(self.encoding, pool), stride=self.stride)
         return heat[0, 0], reg[0], grid
 
-    def candidates(self, frame: DepthFrame, floor: float) -> list[tuple[tuple[int, int, int, int], float]]:
+    def candidates(self, frame: DepthFrame, floor: float,
+                   cues: Sequence[tuple[int, int, int, int]] = (), cue_floor: float = CUE_FLOOR
+                   ) -> list[tuple[tuple[int, int, int, int], float]]:
         """The network's boxes (all scales, refined, calibrated) at or above `floor`, before the
-        verifier and NMS; [] (logged) for a bad frame."""
+        verifier and NMS; [] (logged) for a bad frame. Inside `cues` (pixel regions where a box
+        is expected) the heat is searched again down to `cue_floor`: the best peak there becomes
+        a candidate even when it is too weak for `floor` (`cue_cells`)."""
         why = validate_frame(frame)
         if why is not None:
             log.warning("onnx detector skipped frame %d: %s", frame.seq, why)
             return []
         wh = (frame.camera.width, frame.camera.height)
-        raw_floor = self._raw_floor(floor, wh)
-        boxes = []
+        cue_floor = min(floor, cue_floor)
+        raw_floor, raw_cue_floor = self._raw_floor(floor, wh), self._raw_floor(cue_floor, wh)
+        boxes: list[tuple[tuple[int, int, int, int], float]] = []
+        floors: list[float] = []  # each box's own floor: `cue_floor` for one found inside a cue
         # the inverse-depth encodings share one full-resolution inverse depth over the scales
         inv = enc.inverse_depth(frame.depth_m) if self.encoding in ("inv1", "invs2d") else None
         for scale in self.scales:
             heat, reg, grid = self.raw(frame, scale, inv)
-            boxes += enc.decode_heatmap(heat, reg, grid, raw_floor, wh, self.max_boxes)
+            found = enc.decode_heatmap(heat, reg, grid, raw_floor, wh, self.max_boxes)
+            cued = (enc.decode_heatmap(np.where(cue_cells(heat.shape, grid, cues), heat, 0.0), reg,
+                                       grid, raw_cue_floor, wh, self.max_boxes) if cues else [])
+            in_cue, in_found = set(cued), set(found)
+            boxes += found + [bc for bc in cued if bc not in in_found]
+            floors += [cue_floor if bc in in_cue else floor for bc in found]
+            floors += [cue_floor] * (len(boxes) - len(floors))
         if len(self.scales) > 1 and self.dedupe_iou < 1.0:
             # the scales see one drone twice: refine (and verify) one of two near-identical boxes
-            boxes = nms_boxes(boxes, self.dedupe_iou)
+            keep = nms_keep([b for b, _ in boxes], [c for _, c in boxes], self.dedupe_iou)
+            boxes, floors = [boxes[i] for i in keep], [floors[i] for i in keep]
         if self.refine_boxes:
-            boxes = self._may_reach(boxes, floor, wh)
+            keep = self._may_reach(boxes, np.asarray(floors), wh)
+            boxes, floors = [boxes[i] for i in keep], [floors[i] for i in keep]
             boxes = [(refine_box(frame.depth_m, b, frame.camera), c) for b, c in boxes]
         if self._cal is not None and boxes:
             # calibrated on the final (refined) box: its size is one of the calibration's inputs
             conf = self.calibrate(np.array([c for _, c in boxes]), box_size_px([b for b, _ in boxes]))
-            boxes = [(b, float(q)) for (b, _), q in zip(boxes, conf, strict=True) if q >= floor]
+            boxes = [(b, float(q)) for (b, _), q, f in zip(boxes, conf, floors, strict=True) if q >= f]
         return boxes
 
-    def _may_reach(self, boxes: list[tuple[tuple[int, int, int, int], float]], floor: float,
-                   image_wh: tuple[int, int]) -> list[tuple[tuple[int, int, int, int], float]]:
-        """The boxes that can still reach `floor` once refined and calibrated: each is scored at
-        the refined size most favourable to it (the largest `refine_box` can give when the
-        calibration rewards size, the box itself otherwise), so dropping the others before
-        refining them changes no output; it saves most of the refinement's time."""
+    def _may_reach(self, boxes: list[tuple[tuple[int, int, int, int], float]], floors: np.ndarray,
+                   image_wh: tuple[int, int]) -> list[int]:
+        """Indices of the boxes that can still reach their floor once refined and calibrated:
+        each is scored at the refined size most favourable to it (the largest `refine_box` can
+        give when the calibration rewards size, the box itself otherwise), so dropping the others
+        before refining them changes no output; it saves most of the refinement's time."""
         if self._cal is None or not boxes:
-            return boxes
+            return list(range(len(boxes)))
         c_size = self._cal[2]
         best = [refined_box_bound(b, *image_wh) if c_size > 0 else b for b, _ in boxes]
         conf = self.calibrate(np.array([c for _, c in boxes]), box_size_px(best))
-        return [bc for bc, q in zip(boxes, conf, strict=True) if q >= floor]
+        return [int(i) for i in np.flatnonzero(conf >= floors)]
 
-    def detect_all(self, frame: DepthFrame, floor: float) -> list[Detection]:
+    def detect_all(self, frame: DepthFrame, floor: float,
+                   cues: Sequence[tuple[int, int, int, int]] = ()) -> list[Detection]:
         """Every box at or above `floor` after the verifier and NMS (for threshold sweeps).
 
         With a verifier, only candidates at or above `candidate_floor` are shown to it, whatever
-        `floor` is, so a sweep scores at every threshold what `detect` reports at it."""
+        `floor` is, so a sweep scores at every threshold what `detect` reports at it; inside
+        `cues`, candidates down to `cue_floor` are shown to it too (without a verifier, cues
+        change nothing here)."""
         if self.verifier is None:
             boxes = self.candidates(frame, floor)
         else:
-            boxes = self.candidates(frame, self.candidate_floor)
+            boxes = self.candidates(frame, self.candidate_floor, cues, self.cue_floor)
             if boxes:
                 conf, fitted = self.verifier.rescore(frame.depth_m, [b for b, _ in boxes],
                                                      np.array([c for _, c in boxes]), frame.camera)
@@ -341,3 +376,52 @@ class OnnxDetector:
 
     def detect(self, frame: DepthFrame) -> list[Detection]:
         return self.detect_all(frame, self.confidence)
+
+    def detect_cued(self, frame: DepthFrame, cues: Sequence[tuple[int, int, int, int]]
+                    ) -> list[Detection]:
+        """`detect`, plus what a cue adds (`companion.detector.CuedDetector`): inside `cues` the
+        network's peaks down to `cue_floor` are shown to the verifier, and a cue that holds no
+        reported box gets its most confident box from `cue_confidence` up (`cued_report`).
+        Outside the cues the output is `detect`'s (the lower floor only adds less confident
+        boxes, which suppress no more confident one in NMS)."""
+        if not cues:
+            return self.detect(frame)
+        low = min(self.confidence, self.cue_confidence)
+        return cued_report(self.detect_all(frame, low, cues), cues, self.confidence, self.cue_confidence)
+
+
+def centred_in(bbox: tuple[int, int, int, int], regions: Sequence[tuple[int, int, int, int]]) -> bool:
+    """Whether the centre of `bbox` lies inside one of `regions` (x1, y1 exclusive)."""
+    cx, cy = (bbox[0] + bbox[2]) / 2.0, (bbox[1] + bbox[3]) / 2.0
+    return any(r[0] <= cx < r[2] and r[1] <= cy < r[3] for r in regions)
+
+
+def cued_report(dets: Sequence[Detection], cues: Sequence[tuple[int, int, int, int]], confidence: float,
+                cue_confidence: float) -> list[Detection]:
+    """The boxes reported at `confidence`, plus, for each cue none of them is centred in, the
+    most confident box centred in it at `cue_confidence` or above: a cue re-finds the drone the
+    detector missed, one box a cue, and never adds a second box to a drone already reported
+    (two boxes on one drone would start a second track). Most confident first."""
+    out = [d for d in dets if d.confidence >= confidence]
+    for cue in cues:
+        if any(centred_in(d.bbox, [cue]) for d in out):
+            continue
+        weaker = [d for d in dets
+                  if cue_confidence <= d.confidence < confidence and centred_in(d.bbox, [cue])]
+        if weaker:
+            out.append(max(weaker, key=lambda d: d.confidence))
+    return sorted(out, key=lambda d: -d.confidence)
+
+
+def cue_cells(shape: tuple[int, int], grid: enc.GridSpec, cues: Sequence[tuple[int, int, int, int]]
+              ) -> np.ndarray:
+    """Boolean grid (`shape` cells) true in every cell whose pixels overlap one of `cues`
+    ((x0, y0, x1, y1) full-resolution pixels, x1 and y1 exclusive)."""
+    inside = np.zeros(shape, bool)
+    s = grid.pool * grid.stride
+    for x0, y0, x1, y1 in cues:
+        c0, r0 = max(0, int(x0) // s), max(0, int(y0) // s)
+        c1, r1 = min(shape[1], -(-int(x1) // s)), min(shape[0], -(-int(y1) // s))
+        if c1 > c0 and r1 > r0:
+            inside[r0:r1, c0:c1] = True
+    return inside

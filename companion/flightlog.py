@@ -108,7 +108,7 @@ TOPICS: dict[str, tuple[str, dict]] = {
         "title": "foxglove.SceneUpdate", "type": "object",
         "properties": {"deletions": _ARRAY, "entities": _ARRAY}}),
     "/detections": ("companion.Detections", _own("companion.Detections", frame_seq={"type": "integer"},
-                                                 detections=_ARRAY)),
+                                                 detections=_ARRAY, cues=_ARRAY)),
     "/targets": ("companion.Targets", _own("companion.Targets", frame_seq={"type": "integer"},
                                            targets=_ARRAY)),
     "/tracks": ("companion.Tracks", _own("companion.Tracks", tracks=_ARRAY)),
@@ -164,6 +164,13 @@ def _camera(d: dict) -> CameraModel:
 
 def _detection_json(d: Detection) -> dict:
     return {"bbox": [int(v) for v in d.bbox], "confidence": float(d.confidence), "label": d.label}
+
+
+def _cues(raw) -> tuple[tuple[int, int, int, int], ...] | None:
+    """A /detections record's "cues" (lists of four pixel coordinates), or None when absent."""
+    if raw is None:
+        return None
+    return tuple((int(b[0]), int(b[1]), int(b[2]), int(b[3])) for b in raw)
 
 
 def _detection(d: dict) -> Detection:
@@ -274,6 +281,7 @@ class DetectionsRecord:
     t_ns: int
     frame_seq: int
     detections: tuple[Detection, ...]
+    cues: tuple[tuple[int, int, int, int], ...] | None = None  # None: not recorded (older logs)
 
 
 @dataclass(frozen=True)
@@ -509,11 +517,16 @@ class FlightLogWriter:
             self._pending_frames += 1
         self._queue.put(("frame", frame))
 
-    def write_detections(self, t_ns: int, frame_seq: int, detections: Iterable[Detection]) -> None:
+    def write_detections(self, t_ns: int, frame_seq: int, detections: Iterable[Detection],
+                         cues: Iterable[tuple[int, int, int, int]] | None = None) -> None:
+        """A frame's detections, and the cues the detector was given (`companion.cues`; None:
+        a companion that does not cue), so that a replay cues its detector the same way."""
         detections = tuple(detections)
+        cues = None if cues is None else [[int(c) for c in box] for box in cues]
         self._put("/detections", t_ns, lambda: {
             "t_ns": int(t_ns), "frame_seq": int(frame_seq),
-            "detections": [_detection_json(d) for d in detections]})
+            "detections": [_detection_json(d) for d in detections],
+            **({} if cues is None else {"cues": cues})})
 
     def write_targets(self, t_ns: int, frame_seq: int, targets: Iterable[Target]) -> None:
         targets = tuple(targets)
@@ -732,7 +745,8 @@ def _scene(t_ns: int, tracks: list[Track]) -> dict:
 # --- reader -------------------------------------------------------------------------------
 _DECODERS: dict[str, Any] = {
     "/detections": lambda d: DetectionsRecord(int(d["t_ns"]), int(d["frame_seq"]),
-                                              tuple(_detection(x) for x in d["detections"])),
+                                              tuple(_detection(x) for x in d["detections"]),
+                                              _cues(d.get("cues"))),
     "/targets": lambda d: TargetsRecord(int(d["t_ns"]), int(d["frame_seq"]),
                                         tuple(_target(x) for x in d["targets"])),
     "/tracks": lambda d: TracksRecord(int(d["t_ns"]), tuple(_track(x) for x in d["tracks"])),

@@ -10,6 +10,9 @@ consumed live, and the replay follows them:
   tracker never saw, because a newer one replaced it in its slot, is perceived but not
   tracked); a tracker update whose frame the log lacks (dropped by a busy writer) is fed
   the recorded targets instead, and counted;
+- each frame's detector is given the cues the flight's detector had (`companion.cues`,
+  recorded with its detections), so a changed detector is replayed on the same cues; a log
+  without them (older ones, flown before cues) replays without cues;
 - each decision is made at its recorded time, for the recorded vehicle state, on the
   replayed track set of the frame the live decision used;
 - each output step runs the hand-over state machine on the command it acted on live.
@@ -36,7 +39,7 @@ import numpy as np
 
 from avoidance.planner import AvoidanceConfig, Avoider
 from companion.app import Companion, CompanionConfig, Perceived, TrackSet
-from companion.detector import Detector
+from companion.detector import CuedDetector, Detector, validate_frame
 from companion.flightlog import (
     ActRecord,
     DecisionRecord,
@@ -190,6 +193,7 @@ class _Replayer:
         self.tol = {"rtol": rtol, "atol": atol, "ignored": ignored}
         self.vehicles: OrderedDict[int, VehicleState] = OrderedDict()
         self.pending: OrderedDict[int, Perceived | None] = OrderedDict()  # t_capture -> perceived
+        self.waiting: OrderedDict[int, DepthFrame] = OrderedDict()  # frames awaiting /detections
         self.replayed_dets: OrderedDict[int, list] = OrderedDict()
         self.recorded_targets: OrderedDict[int, TargetsRecord] = OrderedDict()
         self.tracksets: OrderedDict[int, TrackSet] = OrderedDict()
@@ -200,7 +204,7 @@ class _Replayer:
         self.by_topic: dict[str, int] = {}
         self.counts = {"tracker_updates": 0, "tracker_fed_recorded_targets": 0, "decisions": 0,
                        "output_steps": 0, "setpoints": 0, "mode_requests": 0, "statustexts": 0,
-                       "missing_inputs": 0}
+                       "missing_inputs": 0, "frames_without_detections_record": 0}
         self.track_ids: set[int] = set()
         self.confirmed_ids: set[int] = set()
 
@@ -224,12 +228,30 @@ class _Replayer:
         _bounded_put(self.vehicles, rec.vehicle_id, rec.vehicle, limit=1000)
 
     def _frame(self, frame: DepthFrame) -> None:
-        p = self.comp.perceive(frame)
+        if validate_frame(frame) is None:
+            # perceived once its /detections record says which cues the flight's detector had
+            _bounded_put(self.waiting, frame.t_ns, frame)
+        else:
+            self._perceive(frame, None)
+
+    def _perceive(self, frame: DepthFrame, cues) -> None:
+        # the recorded cues as they were; none where the log has none (older logs, a lost record)
+        p = self.comp.perceive(frame, cues=[] if cues is None else list(cues))
         _bounded_put(self.pending, frame.t_ns, p)
         if p is not None and self.diff:
             _bounded_put(self.replayed_dets, frame.t_ns, self.comp.detector.last)
 
+    def flush_waiting(self, before_ns: int | None = None) -> None:
+        """Perceive the frames still waiting for their /detections record (all, or those
+        captured before `before_ns`): the record is lost, and with it their cues."""
+        for t_ns in [t for t in self.waiting if before_ns is None or t < before_ns]:
+            self.counts["frames_without_detections_record"] += 1
+            self._perceive(self.waiting.pop(t_ns), None)
+
     def _detections(self, rec: DetectionsRecord) -> None:
+        frame = self.waiting.pop(rec.t_ns, None)
+        if frame is not None:
+            self._perceive(frame, rec.cues)
         if not self.diff:
             return
         replayed = self.replayed_dets.pop(rec.t_ns, None)
@@ -238,6 +260,7 @@ class _Replayer:
         self._compare("/detections", rec.t_ns, [_detection_json(d) for d in rec.detections], replayed)
 
     def _tracks(self, rec: TracksRecord) -> None:
+        self.flush_waiting(before_ns=rec.t_ns + 1)
         if rec.t_ns in self.pending:
             p = self.pending.pop(rec.t_ns)
             if p is None:  # perceived live, skipped now: the recorded targets keep the tracker going
@@ -348,7 +371,13 @@ class _DetectionTap:
         self.last: list = []
 
     def detect(self, frame: DepthFrame) -> list:
-        dets = self.inner.detect(frame)
+        return self._tap(self.inner.detect(frame))
+
+    def detect_cued(self, frame: DepthFrame, cues) -> list:
+        cued = isinstance(self.inner, CuedDetector)
+        return self._tap(self.inner.detect_cued(frame, cues) if cued else self.inner.detect(frame))
+
+    def _tap(self, dets: list) -> list:
         self.last = [_detection_json(d) for d in dets]
         return dets
 
@@ -377,6 +406,7 @@ def replay(log_dir: str, *, detector: Detector | None = None, detector_name: str
         for msg in reader.messages():
             n_messages += 1
             r.feed(msg.topic, msg.t_ns, msg.value)
+        r.flush_waiting()
     finally:
         if comp.recorder is not None:
             comp.recorder.close(timeout_s=600.0)

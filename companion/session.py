@@ -81,6 +81,9 @@ def add_detector_arguments(ap) -> None:
                     help="onnxruntime execution providers, in order of preference (default: CPU; "
                          "e.g. TensorrtExecutionProvider,CUDAExecutionProvider,CPUExecutionProvider "
                          "on a Jetson, which also picks the float network over the int8 one)")
+    ap.add_argument("--no-cues", dest="cued_detection", action="store_false",
+                    help="do not let the live tracks cue the detector in the next frame "
+                         "(companion.cues): the detector alone, frame by frame")
 
 
 def add_depth_argument(ap) -> None:
@@ -99,6 +102,7 @@ class SessionOptions:
     model_path: str | None = None
     confidence: float | None = None  # ONNX detector threshold; None = TRACKING_CONFIDENCE
     providers: tuple[str, ...] = DEFAULT_PROVIDERS
+    cued_detection: bool = True  # live tracks cue the detector (CompanionConfig.cued_detection)
     seed: int = 1
     camera_hz: float = 15.0
     depth_source: str = "model"  # the simulated camera's depth (sitl.stereo_sgbm.DEPTH_SOURCES)
@@ -152,7 +156,7 @@ def build_companion(link, scenario: Scenario, opts: SessionOptions, clock: Scena
         handover=Handover(autopilot=lambda: (link.vehicle.autopilot if link.vehicle else "px4")),
         intent=MissionIntent(list(scenario.mission_ned_m), cruise_speed_m_s=scenario.cruise_speed_m_s),
         config=CompanionConfig(output=opts.output, camera_hz=opts.camera_hz,
-                               avoidance=opts.avoidance),
+                               avoidance=opts.avoidance, cued_detection=opts.cued_detection),
         on_tick=on_tick, recorder=make_recorder(link, scenario, opts), camera=source.camera)
     return comp
 

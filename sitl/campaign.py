@@ -106,7 +106,8 @@ def run_spec(job: dict) -> dict:
                            providers=tuple(job.get("providers", DEFAULT_PROVIDERS)),
                            camera_hz=job.get("camera_hz", 10.0),
                            depth_source=job.get("depth_source", "model"),
-                           perception=job["mode"] != "none")
+                           perception=job["mode"] != "none",
+                           cued_detection=job.get("cued_detection", True))
     try:
         result = run_encounter(scenario, seed=job["seed"], opts=opts,
                                record_trajectory=job.get("record_trajectory", False))
@@ -143,6 +144,7 @@ def make_jobs(args: argparse.Namespace) -> list[dict]:
             jobs.append({"geometry": g, "seed": seed, "mode": m, "flavour": args.flavour,
                          "detector": args.detector, "model_path": args.model,
                          "confidence": args.confidence, "providers": list(args.providers),
+                         "cued_detection": args.cued_detection,
                          "camera_hz": args.camera_hz, "depth_source": args.depth,
                          "detection_range_m": args.detection_range, "latency_s": args.latency,
                          "record_trajectory": bool(args.plots) and i - args.start < 6})
@@ -185,6 +187,8 @@ def sensor_saw_intruders(r: dict) -> bool | None:
 def _mode_stats(rs: list[dict], nominal_finish: dict, safety_radius_m: float) -> dict:
     inside = [r for r in rs if r.get("in_envelope")]
     seps = [float(r["min_separation_m"]) for r in rs]
+    held = [float(h) for r in rs for h in r.get("intruder_track_held") or () if h is not None]
+    false_share = [float(r["false_track_share"]) for r in rs if r.get("false_track_share") is not None]
     delays = [r["mission_finished_t_s"] - nominal_finish[r["seed"]] for r in rs
               if r.get("mission_finished_t_s") is not None and nominal_finish.get(r["seed"]) is not None]
     stats = {
@@ -210,6 +214,12 @@ def _mode_stats(rs: list[dict], nominal_finish: dict, safety_radius_m: float) ->
         # track, or one intruder tracked twice)
         "runs_with_more_tracks_than_intruders": sum(
             1 for r in rs if r.get("max_confirmed_tracks", 0) > len(r.get("intruder_speeds_m_s", ()))),
+        # runs with a confirmed track that held no intruder (sitl.lockstep.TrackHolding: a false track,
+        # not a second track on one intruder); records without it (external SITL, older files) count not
+        "runs_with_a_false_track": sum(1 for r in rs if r.get("max_false_tracks", 0) > 0),
+        "false_track_share": {"median": _pct(false_share, 50), "p90": _pct(false_share, 90)},
+        # per intruder, the share of its frames in view in which a confirmed track held it
+        "intruder_track_held": {"median": _pct(held, 50), "p10": _pct(held, 10)},
         "mission_delay_s": {"median": _pct(delays, 50), "p95": _pct(delays, 95)},
         "path_deviation_m": {"median": _pct([r.get("path_deviation_m", np.nan) for r in rs], 50),
                              "max": _pct([r.get("path_deviation_m", np.nan) for r in rs], 100)},

@@ -52,6 +52,7 @@ class LockstepOptions:
     physics_dt_s: float = 0.01
     perception_latency_s: float = 0.12
     perception: bool = True  # False: no camera/perception at all (the no-avoidance baseline)
+    cued_detection: bool = True  # live tracks cue the detector (CompanionConfig.cued_detection)
     cp_dist_m: float | None = None  # default: 3 m in obstacle-distance mode, off otherwise
     avoidance: AvoidanceConfig = field(default_factory=AvoidanceConfig)
     max_extra_s: float = 40.0  # after the scenario's duration, wait this long at most for the
@@ -112,7 +113,7 @@ def _build(world: LockstepWorld, scenario: Scenario, opts: LockstepOptions, seed
         handover=Handover(autopilot=opts.flavour),
         intent=MissionIntent(list(scenario.mission_ned_m), cruise_speed_m_s=scenario.cruise_speed_m_s),
         config=CompanionConfig(output=opts.output, camera_hz=opts.camera_hz,
-                               avoidance=opts.avoidance),
+                               avoidance=opts.avoidance, cued_detection=opts.cued_detection),
         clock_ns=lambda: world.t_ns)
     comp.camera = source.camera
     return comp, source
@@ -140,7 +141,7 @@ def run_encounter(scenario: Scenario, *, seed: int, opts: LockstepOptions | None
     out_dt = int(NS / opts.out_hz)
     lat_ns = int(opts.perception_latency_s * NS)
     next_cam = next_avoid = next_out = world.t_ns
-    pending: deque[tuple[int, object]] = deque()  # (ready_t_ns, Perceived)
+    pending: deque[tuple[int, object, list[bool] | None]] = deque()  # (ready_t_ns, Perceived, in view)
     trackset: TrackSet | None = None
     decision = None
     max_deviation = 0.0
@@ -152,6 +153,7 @@ def run_encounter(scenario: Scenario, *, seed: int, opts: LockstepOptions | None
     first_seen: dict[int, dict] = {}  # intruder index -> geometry when a confirmed track first matched it
     in_view = [0] * len(scenario.intruders)  # frames with the intruder in the image, within 20 m
     depth_visible = [0] * len(scenario.intruders)  # ... and depth-visible in them
+    held = TrackHolding(len(scenario.intruders))  # ... and tracked, once that frame was
     while True:
         t = world.t_ns
         vehicle = link.vehicle
@@ -167,15 +169,21 @@ def run_encounter(scenario: Scenario, *, seed: int, opts: LockstepOptions | None
         if opts.perception and t >= next_cam:
             next_cam += cam_dt
             frame = comp.capture(t)
-            if frame is not None and clock.t0_ns is not None:
+            started = frame is not None and clock.t0_ns is not None
+            if started:
                 _count_visible(source.last_intruder_visible, in_view, depth_visible)
             if frame is not None:
-                p = comp.perceive(frame)
+                # cued by the newest track set the tracker has produced, as the threads would be
+                p = comp.perceive(frame, trackset.tracks if trackset is not None else ())
                 if p is not None:
-                    pending.append((t + lat_ns, p))
+                    seen = [v is not None for v in source.last_intruder_visible] if started else None
+                    pending.append((t + lat_ns, p, seen))
         while pending and pending[0][0] <= t:
-            _, p = pending.popleft()
+            _, p, seen = pending.popleft()
             tracks = comp.tracker.update(p.t_capture_ns, p.targets)
+            # the host now, a perception latency after the capture: close enough for a range gate
+            held.add(tracks, world.autopilot.intruder_positions(p.t_capture_ns),
+                     world.autopilot.vehicle.p_ned_m, seen)
             trackset = TrackSet(p.t_capture_ns, tuple(tracks))
             comp.counters.max_confirmed_tracks = max(comp.counters.max_confirmed_tracks,
                                                      sum(tr.confirmed for tr in tracks))
@@ -214,12 +222,56 @@ def run_encounter(scenario: Scenario, *, seed: int, opts: LockstepOptions | None
         "intruder_frames_in_view": in_view,
         "intruder_depth_visible": [round(v / n, 3) if n else None
                                    for v, n in zip(depth_visible, in_view, strict=True)],
+        **held.summary(),
         "sim_s": round((world.t_ns - (clock.t0_ns or 0)) / NS, 2),
         "wall_s": round(time.perf_counter() - wall0, 2),
     }
     if record_trajectory:
         result["trajectory"] = {"host": traj_host, "intruders": traj_intr}
     return result
+
+
+class TrackHolding:
+    """How well the tracks hold the intruders, judged against the truth at each tracker update.
+    A confirmed track holds an intruder when it lies within `match_m`, or `match_frac` of the
+    intruder's range from the host, of it (stereo depth error grows with the square of range:
+    matched depth is metres off at 15 m). Reported: per intruder, the share of its tracked frames
+    in view (in the image, within 20 m) in which a track held it; the most confirmed tracks at once
+    that held no intruder (false tracks, as against a second track on one intruder); and the
+    share of tracker updates that had one."""
+
+    def __init__(self, n_intruders: int, match_m: float = 3.0, match_frac: float = 0.2) -> None:
+        self.match_m, self.match_frac = match_m, match_frac
+        self.frames = [0] * n_intruders
+        self.held = [0] * n_intruders
+        self.max_false_tracks = 0
+        self.updates = self.updates_with_false = 0
+
+    def add(self, tracks, intruders_ned: np.ndarray, host_ned: np.ndarray,
+            in_view: list[bool] | None) -> None:
+        """One tracker update: its tracks, the intruders at its frame's capture, the host, and which
+        intruders were in view in that frame (None: before the mission started, not counted)."""
+        if in_view is None:
+            return
+        gate = [max(self.match_m, self.match_frac * float(np.linalg.norm(q - host_ned)))
+                for q in intruders_ned]
+        near = [[float(np.linalg.norm(tr.p_ned_m - q)) <= g for q, g in zip(intruders_ned, gate, strict=True)]
+                for tr in tracks if tr.confirmed]
+        n_false = sum(not any(n) for n in near)
+        self.max_false_tracks = max(self.max_false_tracks, n_false)
+        self.updates += 1
+        self.updates_with_false += n_false > 0
+        for k, v in enumerate(in_view[:len(self.frames)]):
+            if v:
+                self.frames[k] += 1
+                self.held[k] += any(n[k] for n in near)
+
+    def summary(self) -> dict:
+        return {"intruder_track_held": [round(h / n, 3) if n else None
+                                        for h, n in zip(self.held, self.frames, strict=True)],
+                "max_false_tracks": self.max_false_tracks,
+                "false_track_share": (round(self.updates_with_false / self.updates, 4)
+                                      if self.updates else None)}
 
 
 def _count_visible(flags: list[bool | None], in_view: list[int], depth_visible: list[int]) -> None:

@@ -127,3 +127,50 @@ def test_field_of_view_follows_the_camera_and_its_mount():
     c.camera = yawed  # looking right
     left, right = c._fov_deg()
     assert abs(left - 46.2) < 0.1 and abs(right - 133.8) < 0.1
+
+
+class CueRecorder(ClassicalDetector):
+    """A classical detector that also takes cues and remembers what it was given."""
+
+    def __init__(self):
+        super().__init__()
+        self.calls = []
+
+    def detect_cued(self, frame, cues):
+        self.calls.append(list(cues))
+        return self.detect(frame)
+
+
+def _cued_companion(detector, cued=True, recorder=None):
+    return Companion(link=FakeLink(), capture=lambda t: None, detector=detector, localizer=Localizer(),
+                     tracker=Tracker(), avoider=Avoider(), handover=Handover(autopilot="px4"),
+                     intent=MissionIntent([(60, 0, -6)]), recorder=recorder,
+                     config=CompanionConfig(output="velocity", cued_detection=cued))
+
+
+def test_live_tracks_cue_the_detector_in_the_next_frame():
+    depth = np.full((376, 672), 30.0, np.float32)
+    depth[180:200, 320:350] = 5.0
+    ahead = Track(1, 1, np.array([10.0, 0.0, 0.0, 0.0, 0.0, 0.0]), np.eye(6) * 0.05, hits=1)
+    det = CueRecorder()
+    c = _cued_companion(det)
+    c.perceive(_frame(depth), cue_tracks=[ahead])
+    ((cue,),) = det.calls  # one track, one cue, around the image centre (the track is dead ahead)
+    assert cue[0] < CAM.cx < cue[2] and cue[1] < CAM.cy < cue[3]
+    c.perceive(_frame(depth), cue_tracks=[])  # no track, no cue: the plain detector
+    assert len(det.calls) == 1
+    c.tracksets.put(TrackSet(1, (ahead,)))  # as the threads run: the newest track set cues
+    c.perceive(_frame(depth))
+    assert len(det.calls) == 2
+    c.perceive(_frame(depth), cues=[(0, 0, 10, 10)])  # given cues (a replay's) are used as they are
+    assert det.calls[-1] == [(0, 0, 10, 10)]
+
+
+def test_cues_can_be_turned_off_and_a_plain_detector_is_never_cued():
+    depth = np.full((376, 672), 30.0, np.float32)
+    ahead = Track(1, 1, np.array([10.0, 0.0, 0.0, 0.0, 0.0, 0.0]), np.eye(6) * 0.05, hits=1)
+    det = CueRecorder()
+    _cued_companion(det, cued=False).perceive(_frame(depth), cue_tracks=[ahead])
+    assert det.calls == []
+    plain = _cued_companion(ClassicalDetector())
+    assert plain.cues_for(_frame(depth), _frame(depth).pose, [ahead]) == []

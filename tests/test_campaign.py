@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
+import numpy as np
 import pytest
 
 from sitl import campaign
@@ -80,6 +81,34 @@ def test_collisions_are_split_by_whether_the_sensor_showed_the_intruder():
     assert v["collisions_in_envelope_seen_by_sensor"] == 1
     assert v["collisions_in_envelope_not_seen_by_sensor"] == 2
     assert campaign.sensor_saw_intruders(unknown) is None and campaign.sensor_saw_intruders(never) is None
+
+
+def test_false_tracks_and_track_holding_are_summarised():
+    a, b, c = (_record("velocity", k, 3.0) for k in (1, 2, 3))
+    a.update(max_false_tracks=1, intruder_track_held=[0.5, None])
+    b.update(max_false_tracks=0, intruder_track_held=[1.0])
+    v = campaign.aggregate([a, b, c])["per_mode"]["velocity"]  # c: a record without them
+    assert v["runs_with_a_false_track"] == 1
+    assert v["intruder_track_held"]["median"] == pytest.approx(0.75)
+
+
+def test_track_holding_tells_a_false_track_from_a_held_intruder():
+    from companion.types import Track
+    from sitl.lockstep import TrackHolding
+
+    def tr(p, confirmed=True):
+        return Track(1, 0, np.array([*p, 0.0, 0.0, 0.0]), np.eye(6), confirmed=confirmed)
+
+    h = TrackHolding(2)  # held within 3 m, or 20 % of the intruder's range
+    host = np.array([0.0, 0.0, -5.0])
+    intruders = np.array([[10.0, 0.0, -5.0], [0.0, 20.0, -5.0]])
+    h.add([tr((10.5, 0.0, -5.0))], intruders, host, None)  # before the mission: not counted
+    assert h.summary() == {"intruder_track_held": [None, None], "max_false_tracks": 0,
+                           "false_track_share": None}
+    h.add([tr((10.5, 0.0, -5.0)), tr((10.0, 1.0, -5.0))], intruders, host, [True, True])  # twice on one
+    h.add([tr((30.0, 0.0, -5.0)), tr((0.0, 23.5, -5.0)), tr((0.0, 20.0, -5.0), confirmed=False)],
+          intruders, host, [True, True])  # 3.5 m off at 20 m: held; 20 m off: false
+    assert h.summary() == {"intruder_track_held": [0.5, 0.5], "max_false_tracks": 1, "false_track_share": 0.5}
 
 
 def test_slow_head_on_is_inside_and_fast_crossing_is_outside():

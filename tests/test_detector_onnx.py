@@ -154,7 +154,75 @@ def test_size_aware_calibration_is_increasing_in_score_and_its_raw_floor_is_safe
 def test_skipping_boxes_that_cannot_reach_the_floor_changes_no_output(detector, model, seed):
     frame, _ = _render(camera_preset("zed-vga"), model=model, p_ned=(6.0 + 2 * seed, 0.5, -5.0), seed=seed)
     every = OnnxDetector(DEFAULT_MODEL, intra_op_threads=1)
-    every._may_reach = lambda boxes, floor, wh: boxes  # refine every candidate, as before the filter
+    every._may_reach = lambda boxes, floors, wh: list(range(len(boxes)))  # refine every candidate
     for floor in (0.05, 0.3, 0.7):
         assert detector.candidates(frame, floor) == every.candidates(frame, floor)
         assert detector.detect_all(frame, floor) == every.detect_all(frame, floor)
+
+
+# --- cues: regions where a track expects its drone (companion.cues) ---------------------------
+def _grown(box, k=20):
+    return (max(0, box[0] - k), max(0, box[1] - k), box[2] + k, box[3] + k)
+
+
+def test_a_cued_detector_without_cues_is_the_detector(detector):
+    from companion.detector import CuedDetector
+
+    assert isinstance(detector, CuedDetector)
+    frame, _ = _render(camera_preset("zed-vga"), model="hex", p_ned=(12.0, 0.5, -5.5))
+    assert detector.detect_cued(frame, []) == detector.detect(frame)
+
+
+def test_a_cue_away_from_the_drone_changes_nothing_outside_it(detector):
+    from companion.detector_onnx import centred_in
+
+    frame, _ = _render(camera_preset("zed-vga"), model="quad")
+    cue = (0, 0, 120, 80)  # top left: sky
+    plain = detector.detect(frame)
+    cued = detector.detect_cued(frame, [cue])
+    assert [d for d in cued if not centred_in(d.bbox, [cue])] == plain
+    assert all(d.confidence >= detector.cue_confidence for d in cued)
+
+
+def test_a_cue_on_the_drone_lets_a_weaker_box_through_and_keeps_every_plain_one():
+    strict = OnnxDetector(DEFAULT_MODEL, intra_op_threads=1, confidence=0.999, cue_confidence=0.05)
+    frame, truth = _render(camera_preset("zed-vga"), model="hex", p_ned=(12.0, 0.5, -5.5))
+    assert not any(iou(d.bbox, truth) >= 0.5 for d in strict.detect(frame))
+    cued = strict.detect_cued(frame, [_grown(truth)])
+    assert any(iou(d.bbox, truth) >= 0.5 for d in cued)
+    assert set(strict.detect(frame)) <= set(cued)
+
+
+def test_cued_candidates_are_a_superset_searched_deeper_only_inside_the_cue(detector):
+    frame, truth = _render(camera_preset("zed-vga"), model="hex", p_ned=(12.0, 0.5, -5.5))
+    floor = detector.candidate_floor
+    plain = detector.candidates(frame, floor)
+    cue = _grown(truth)
+    cued = detector.candidates(frame, floor, [cue], cue_floor=1e-4)
+    assert set(plain) <= set(cued)
+    extra = set(cued) - set(plain)
+    assert all(c >= 1e-4 for _, c in extra)
+
+
+def test_cue_cells_cover_the_cells_a_region_touches():
+    from companion.detector_onnx import cue_cells
+    from models.encoding import GridSpec
+
+    grid = GridSpec(pool=2, stride=4)  # 8 px a cell
+    inside = cue_cells((10, 20), grid, [(9, 0, 17, 8), (500, 500, 600, 600)])
+    assert inside.sum() == 2 and inside[0, 1] and inside[0, 2]
+    assert not cue_cells((10, 20), grid, []).any()
+
+
+def test_a_cue_adds_its_best_weak_box_only_when_it_holds_no_reported_one():
+    from companion.detector_onnx import cued_report
+
+    cue_a, cue_b = (0, 0, 100, 100), (200, 0, 300, 100)
+    dets = [Detection((210, 10, 230, 30), 0.6),  # reported, in cue b: b adds nothing
+            Detection((10, 10, 30, 30), 0.15), Detection((12, 12, 32, 32), 0.12),  # cue a's weak ones
+            Detection((220, 20, 240, 40), 0.15),  # weak, in cue b
+            Detection((400, 10, 420, 30), 0.15),  # weak, in no cue
+            Detection((50, 50, 60, 60), 0.05)]  # below the cue's threshold
+    out = cued_report(dets, [cue_a, cue_b], 0.2, 0.1)
+    assert out == [dets[0], dets[1]]
+    assert cued_report(dets, [], 0.2, 0.1) == [dets[0]]

@@ -370,3 +370,14 @@ def test_framer_skips_a_corrupted_packet(tmp_path):
     framer = MavlinkFramer()
     assert framer.feed(packets[0] + bytes(bad) + packets[2]) == [packets[0], packets[2]]
     assert framer.dropped_bytes == len(bad)
+
+
+def test_detections_keep_the_cues_the_detector_was_given(tmp_path):
+    det = Detection((10, 20, 30, 40), 0.5)
+    with FlightLogWriter(tmp_path / "log", session={}) as w:
+        w.write_detections(1, 1, [det], cues=[(0, 1, 50, 60), (5, 5, 9, 9)])
+        w.write_detections(2, 2, [det], cues=[])
+        w.write_detections(3, 3, [det])  # a companion that does not cue (and older logs)
+    recs = [m.value for m in FlightLogReader(tmp_path / "log").messages(["/detections"])]
+    assert [r.cues for r in recs] == [((0, 1, 50, 60), (5, 5, 9, 9)), (), None]
+    assert all(r.detections == (det,) for r in recs)

@@ -22,7 +22,7 @@ from companion.intent import MissionIntent
 from companion.localizer import Localizer
 from companion.mission_client import arm_and_takeoff, start_mission, upload_mission
 from companion.replay import build_replay_companion, compare, main, replay, session_info
-from companion.session import make_detector
+from companion.session import loop_confidence, make_detector
 from companion.tracker import Tracker
 from companion.types import Detection, Target, VehicleState
 from sitl.lockstep import LockstepOptions, LockstepWorld
@@ -48,23 +48,25 @@ def _to_millimetres(frame):
     return replace(frame, depth_m=decode_depth_png(encode_depth_png(frame.depth_m)))
 
 
-def record_lockstep(log_dir, *, seconds: float, seed: int = 0) -> Companion:
+def record_lockstep(log_dir, *, seconds: float, seed: int = 0, detector: str = "classical") -> Companion:
     """Fly `seconds` of the encounter after mission start, as sitl.lockstep does (camera
-    15 Hz, 0.12 s perception latency, avoidance and output 20 Hz), recording a flight log."""
+    15 Hz, 0.12 s perception latency, avoidance and output 20 Hz, the newest track set cueing
+    the detector), recording a flight log."""
     scenario = _close_head_on()
-    opts = LockstepOptions(detector="classical")
+    opts = LockstepOptions(detector=detector)
     world = LockstepWorld(scenario, opts)
     link = world.link
     clock = ScenarioClock()
     source = SimCameraSource(scenario=scenario, pose_at=link.pose_at, clock=clock,
                              rng=np.random.default_rng(seed))
-    info = session_info(detector="classical", model_path=None, output="velocity", camera_hz=15.0,
+    info = session_info(detector=detector, model_path=None, output="velocity", camera_hz=15.0,
                         avoidance=opts.avoidance, mission_ned_m=list(scenario.mission_ned_m),
-                        cruise_speed_m_s=scenario.cruise_speed_m_s)
+                        cruise_speed_m_s=scenario.cruise_speed_m_s,
+                        confidence=loop_confidence(detector, None))
     recorder = FlightLogWriter(log_dir, session=info, rotate_s=1.0, drop_frames=False)
     link.add_raw_tap(recorder.raw_tap)
     comp = Companion(link=link, capture=lambda t: _to_millimetres(source.capture(t)),
-                     detector=make_detector("classical"), localizer=Localizer(), tracker=Tracker(),
+                     detector=make_detector(detector), localizer=Localizer(), tracker=Tracker(),
                      avoider=Avoider(opts.avoidance), handover=Handover(autopilot="px4"),
                      intent=MissionIntent(list(scenario.mission_ned_m),
                                           cruise_speed_m_s=scenario.cruise_speed_m_s),
@@ -87,7 +89,8 @@ def record_lockstep(log_dir, *, seconds: float, seed: int = 0) -> Companion:
         if t >= next_cam:
             next_cam += cam_dt
             frame = comp.capture(t)
-            p = comp.perceive(frame) if frame is not None else None
+            cue_tracks = trackset.tracks if trackset is not None else ()
+            p = comp.perceive(frame, cue_tracks) if frame is not None else None
             if p is not None:
                 pending.append((t + latency, p))
         while pending and pending[0][0] <= t:
@@ -120,6 +123,18 @@ def test_replay_reproduces_the_recorded_flight_exactly(flight):
     assert s["threat_decisions"] == live.counters.threat_decisions > 0
     assert s["setpoints"] == live.counters.setpoints_sent > 0
     assert s["missing_inputs"] == 0 and s["log_damage"] == 0
+
+
+def test_a_cued_onnx_flight_replays_exactly_on_its_recorded_cues(tmp_path):
+    log_dir = tmp_path / "log"
+    live = record_lockstep(log_dir, seconds=2.0, detector="onnx")
+    cues = [m.value.cues for m in FlightLogReader(log_dir) if m.topic == "/detections"]
+    assert cues and all(c is not None for c in cues)
+    assert sum(bool(c) for c in cues) > len(cues) // 2  # the intruder's track cued most frames
+    result = replay(str(log_dir), diff=True, rtol=0.0, atol=0.0)
+    assert result.n_differences == 0, [str(d) for d in result.differences[:5]]
+    assert result.summary["detections"] == live.counters.detections > 0
+    assert result.summary["frames_without_detections_record"] == 0
 
 
 def test_a_replay_written_as_a_log_replays_bit_exactly_again(flight, tmp_path):
