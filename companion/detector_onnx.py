@@ -326,7 +326,9 @@ class OnnxDetector:
             cued = (enc.decode_heatmap(np.where(cue_cells(heat.shape, grid, cues), heat, 0.0), reg,
                                        grid, raw_cue_floor, wh, self.max_boxes) if cues else [])
             in_cue, in_found = set(cued), set(found)
-            boxes += found + [bc for bc in cued if bc not in in_found]
+            # a masked peak at or above `floor` that the whole heat did not have sits beside one
+            # that it did (the mask's edge cut it off): that one is already a candidate
+            boxes += found + [bc for bc in cued if bc not in in_found and bc[1] < raw_floor]
             floors += [cue_floor if bc in in_cue else floor for bc in found]
             floors += [cue_floor] * (len(boxes) - len(floors))
         if len(self.scales) > 1 and self.dedupe_iou < 1.0:

@@ -75,6 +75,7 @@ def main(argv: list[str]) -> int:
         clock, monitor = ScenarioClock(), SeparationMonitor()
         opts = SessionOptions(output=args.mode, detector=args.detector, model_path=args.model,
                               confidence=args.confidence, providers=args.providers,
+                              cued_detection=args.cued_detection,
                               seed=args.seed, depth_source=args.depth, log_dir=args.log)
         comp = build_companion(link, scenario, opts, clock, monitor)
         comp.start()

@@ -125,7 +125,8 @@ def make_recorder(link, scenario: Scenario, opts: SessionOptions):
                         camera_hz=opts.camera_hz, avoidance=opts.avoidance,
                         mission_ned_m=list(scenario.mission_ned_m),
                         cruise_speed_m_s=scenario.cruise_speed_m_s, scenario=scenario.name,
-                        seed=opts.seed, depth_source=opts.depth_source)
+                        seed=opts.seed, depth_source=opts.depth_source,
+                        cued_detection=opts.cued_detection)
     # the link's clock is time.monotonic_ns unless injected: the tlog wants Unix time
     live = getattr(link, "clock_ns", None) is time.monotonic_ns
     offset = time.time_ns() - time.monotonic_ns() if live else 0

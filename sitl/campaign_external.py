@@ -52,7 +52,8 @@ def run_one_external(url: str, job: dict) -> dict:
         opts = SessionOptions(output=job["mode"], detector=job["detector"], model_path=job.get("model_path"),
                               confidence=job.get("confidence"), seed=job["seed"],
                               providers=tuple(job.get("providers", DEFAULT_PROVIDERS)),
-                              depth_source=job.get("depth_source", "model"))
+                              depth_source=job.get("depth_source", "model"),
+                              cued_detection=job.get("cued_detection", True))
         comp = build_companion(link, scenario, opts, clock, monitor)
         comp.start()
         upload_mission(link, list(scenario.mission_ned_m), speed_m_s=scenario.cruise_speed_m_s)

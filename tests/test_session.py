@@ -37,6 +37,18 @@ def test_providers_reach_the_detector_and_pick_its_network():
     assert make_detector("onnx").model_path == default_model()
 
 
+def test_no_cues_reaches_the_companion_config():
+    import argparse
+
+    from companion.session import SessionOptions, add_detector_arguments
+
+    ap = argparse.ArgumentParser()
+    add_detector_arguments(ap)
+    assert ap.parse_args([]).cued_detection is True
+    assert ap.parse_args(["--no-cues"]).cued_detection is False
+    assert SessionOptions().cued_detection is True
+
+
 def test_a_flight_log_records_the_threshold_the_detector_ran_at(tmp_path):
     """A default threshold is written out, so a replay after the default changes runs the same."""
     from companion.session import SessionOptions, make_recorder

@@ -178,7 +178,7 @@ def test_a_sweep_scores_what_detect_reports_at_each_threshold():
     frame = DepthFrame(t_ns=0, depth_m=_scene(), camera=CAM)
     floors: list[float] = []
     network_boxes = det.candidates
-    det.candidates = lambda f, floor: floors.append(floor) or network_boxes(f, floor)
+    det.candidates = lambda f, floor, *cue: floors.append(floor) or network_boxes(f, floor, *cue)
     swept = det.detect_all(frame, 0.01)
     assert floors == [det.candidate_floor]
     for t in (det.candidate_floor, 0.3, 0.7):
