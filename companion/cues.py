@@ -4,10 +4,11 @@ A drone a detector found once is likely still there one frame later, near where 
 predicts it. Real stereo matching can hide it from the network for frames on end (a streaky
 SGBM sky holds the network's heat at the drone down to ~0.004, models/HISTORY.md "Session 22")
 while its depth crop still convinces the verifier. So each live track (tentative or confirmed)
-is predicted to the frame's capture time, projected into the image, and given a pixel region
-(a *cue*) sized by its position uncertainty and the largest drone we expect; the detector
-(`companion.detector.CuedDetector`) then also shows the verifier the network's best peaks
-inside it. The cue widens the search only: a box still needs the detector's own threshold.
+within `CueConfig.max_range_m` is predicted to the frame's capture time, projected into the
+image, and given a pixel region (a *cue*) sized by its position uncertainty and the largest drone
+we expect; the detector (`companion.detector.CuedDetector`) then looks harder inside it (the ONNX
+detector: weaker network peaks reach the verifier, and a cue holding no reported box gets its
+best box from half the threshold up; `companion.detector_onnx.OnnxDetector.detect_cued`).
 
 Assumptions: tracks are constant-velocity states in local NED (`companion.types.Track`); the
 pose is the host's at the frame's capture time; the camera is a pinhole (`CameraModel`), with

@@ -230,7 +230,11 @@ class _Replayer:
     def _frame(self, frame: DepthFrame) -> None:
         if validate_frame(frame) is None:
             # perceived once its /detections record says which cues the flight's detector had
-            _bounded_put(self.waiting, frame.t_ns, frame)
+            self.waiting[frame.t_ns] = frame
+            while len(self.waiting) > MAX_WAITING_FRAMES:  # their records are lost: perceive, not drop
+                _, oldest = self.waiting.popitem(last=False)
+                self.counts["frames_without_detections_record"] += 1
+                self._perceive(oldest, None)
         else:
             self._perceive(frame, None)
 
@@ -353,6 +357,9 @@ class _Replayer:
             self.by_topic[topic] = self.by_topic.get(topic, 0) + 1
             if len(self.differences) < MAX_REPORTED_DIFFS:
                 self.differences.append(Difference(topic, t_ns, path, a, b))
+
+
+MAX_WAITING_FRAMES = 32  # frames held for their /detections record (it follows its frame in the log)
 
 
 def _bounded_put(d: OrderedDict, key: Any, value: Any, limit: int = 500) -> None:

@@ -153,7 +153,7 @@ def run_encounter(scenario: Scenario, *, seed: int, opts: LockstepOptions | None
     first_seen: dict[int, dict] = {}  # intruder index -> geometry when a confirmed track first matched it
     in_view = [0] * len(scenario.intruders)  # frames with the intruder in the image, within 20 m
     depth_visible = [0] * len(scenario.intruders)  # ... and depth-visible in them
-    held = TrackHolding(len(scenario.intruders))  # ... and tracked, once that frame was
+    held = TrackHolding(len(scenario.intruders))  # how well confirmed tracks held the intruders
     while True:
         t = world.t_ns
         vehicle = link.vehicle
