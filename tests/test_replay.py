@@ -275,6 +275,22 @@ def test_a_tracker_update_whose_frame_was_dropped_gets_the_recorded_targets(tmp_
     assert result.summary["tracker_fed_recorded_targets"] == 8 and result.summary["confirmed_tracks"] == 1
 
 
+def test_frames_whose_detections_record_is_lost_are_still_perceived(tmp_path):
+    from companion.types import DepthFrame, Pose, camera_preset
+
+    cam = camera_preset("zed-vga")
+    depth = np.full((cam.height, cam.width), 30.0, np.float32)
+    depth[180:200, 320:350] = 5.0
+    with FlightLogWriter(tmp_path / "log", session=_synthetic_session(), drop_frames=False) as w:
+        for i in range(40):  # frames alone: their /detections records never reached the log
+            t = i * 67_000_000
+            w.write_frame(DepthFrame(t, depth, cam, Pose(t, np.zeros(3), np.eye(3)), seq=i))
+    result = replay(str(tmp_path / "log"))
+    assert result.summary["frames"] == 40
+    assert result.summary["frames_without_detections_record"] == 40
+    assert result.summary["detections"] > 0
+
+
 def test_a_session_log_holds_what_replay_rebuilds_the_companion_from(tmp_path):
     from avoidance.planner import AvoidanceConfig
     from companion.session import SessionOptions, make_recorder
