@@ -96,10 +96,11 @@ def _figures(results: dict[float, list], thresholds: list[float]) -> dict:
 
 
 def run(frames: Path, detector: OnnxDetector, n: int, sigma_m: float, n_false: int,
-        thresholds: list[float], seed: int, cfg: CueConfig = DEFAULT_CUES) -> dict:
+        thresholds: list[float], seed: int, ratio: float = CUE_CONFIDENCE_RATIO,
+        cfg: CueConfig = DEFAULT_CUES) -> dict:
+    """The figures of the module docstring; `ratio` as `OnnxDetector`'s CUE_CONFIDENCE_RATIO."""
     camera, _ = read_camera(frames)
     rng = np.random.default_rng(seed)
-    ratio = detector.cue_confidence / detector.confidence
     ways = ("none", "true", "false")
     res = {w: {th: [] for th in thresholds} for w in ways}
     ms: dict[str, list[float]] = {w: [] for w in ways}
@@ -159,9 +160,9 @@ def main(argv: list[str] | None = None) -> int:
     if not (args.frames / "camera.json").is_file():
         print(f"error: {args.frames} is not a frame-set (no camera.json)", file=sys.stderr)
         return 2
-    det = OnnxDetector(args.model, intra_op_threads=args.threads, cue_floor=args.cue_floor,
-                       confidence=1.0, cue_confidence=args.cue_ratio)  # only their ratio is used
-    out = run(args.frames, det, args.n, args.sigma_m, args.false_cues, sorted(args.thresholds), args.seed)
+    det = OnnxDetector(args.model, intra_op_threads=args.threads, cue_floor=args.cue_floor)
+    out = run(args.frames, det, args.n, args.sigma_m, args.false_cues, sorted(args.thresholds), args.seed,
+              args.cue_ratio)
     print(json.dumps(out))
     return 0
 

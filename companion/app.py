@@ -28,7 +28,7 @@ from companion.intent import MissionIntent
 from companion.localizer import Localizer
 from companion.pipeline import LatencyStats, LatestSlot, NewsOrTick, RateLimiter, StageThread
 from companion.tracker import Tracker
-from companion.types import CameraModel, DepthFrame, Target, Track, VehicleState, VelocityCommand
+from companion.types import CameraModel, DepthFrame, Pose, Target, Track, VehicleState, VelocityCommand
 
 log = logging.getLogger(__name__)
 
@@ -146,7 +146,8 @@ class Companion:
         if n in (1, 10, 100, 1000):
             log.warning("frame skipped (%d times so far): %s", n, reason)
 
-    def cues_for(self, frame: DepthFrame, pose, tracks: Sequence[Track] | None = None) -> list:
+    def cues_for(self, frame: DepthFrame, pose: Pose | None, tracks: Sequence[Track] | None = None
+                 ) -> list[tuple[int, int, int, int]]:
         """Where the live tracks put their drones in `frame` (`companion.cues.track_cues`), for a
         detector that takes cues; `tracks` None: the newest track set the tracker has put."""
         if not (self.config.cued_detection and isinstance(self.detector, CuedDetector)):

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from companion.frames import ned_to_cam
+from companion.motion import POS, cv_transition
 from companion.types import CameraModel, Pose, Track
 
 Box = tuple[int, int, int, int]
@@ -76,8 +77,7 @@ def predicted_position(track: Track, t_ns: int) -> tuple[np.ndarray, float]:
     """The track's NED position at `t_ns` (constant velocity) and its standard deviation in
     metres (the largest axis of the predicted 3x3 position covariance, without process noise:
     a cue is short-range, at most `CueConfig.max_predict_s` ahead)."""
-    dt = max(0.0, (t_ns - track.t_ns) * 1e-9)
-    F = np.hstack([np.eye(3), dt * np.eye(3)])
+    F = cv_transition(max(0.0, (t_ns - track.t_ns) * 1e-9))[POS]
     p = F @ track.x_ned
     P = F @ track.P_ned @ F.T
     return p, float(np.sqrt(max(0.0, float(np.linalg.eigvalsh(P).max()))))

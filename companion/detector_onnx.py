@@ -95,13 +95,14 @@ def nms_boxes(boxes: list[tuple[tuple[int, int, int, int], float]], iou_threshol
 CANDIDATE_FLOOR = 0.05
 # Lowest calibrated network confidence of a candidate inside a cue (a region where a tracked drone
 # is predicted, companion.cues): a drone a streaky real-stereo sky hides from the network can still
-# have a peak of ~0.004 there, which the verifier then passes (models/HISTORY.md, "Session 22";
-# the value was measured with bench/cued_recall.py, README "Cued detection").
+# have a peak of ~0.004 there, which the verifier then passes (models/HISTORY.md, "Session 22").
+# Chosen from that trace, not swept; alone it adds about 1 point of recall at 0.2 (session 24).
 CUE_FLOOR = 0.002
 # A cue that holds no reported box gets its best box from this share of the detector's confidence
-# threshold up (0.1 at the loop's 0.2). On held-out-airframe SGBM frames with a cue at every drone (bench/
-# cued_recall.py, sigma 0.5 m), recall at the loop's 0.2 went 32-33 % -> 42-43 %, for 0.05-0.06
-# false positives per cue placed where no drone is; 0.75 (0.15) gained 5-7 points for 0.01-0.02.
+# threshold up (0.1 at the loop's 0.2). On held-out-airframe SGBM frames with a cue at every drone
+# (`bench/cued_recall.py`, sigma 0.5 m), recall at the loop's 0.2 went 32.2 -> 39.3 % (eval-sgbm)
+# and 27.8 -> 35.5 % (sel23-sgbm) for 0.050 / 0.087 false positives per cue placed where no drone
+# is (README, "Cued detection"); an earlier probe at 0.75 (0.15) gained about a third as much.
 CUE_CONFIDENCE_RATIO = 0.5
 # Lowest network confidence of the candidates a verifier is trained and its combination
 # fitted on: below the run-time floor, so the verifier also learns from weak candidates.
@@ -328,9 +329,9 @@ class OnnxDetector:
             in_cue, in_found = set(cued), set(found)
             # a masked peak at or above `floor` that the whole heat did not have sits beside one
             # that it did (the mask's edge cut it off): that one is already a candidate
-            boxes += found + [bc for bc in cued if bc not in in_found and bc[1] < raw_floor]
-            floors += [cue_floor if bc in in_cue else floor for bc in found]
-            floors += [cue_floor] * (len(boxes) - len(floors))
+            weak = [bc for bc in cued if bc not in in_found and bc[1] < raw_floor]
+            boxes += found + weak
+            floors += [cue_floor if bc in in_cue else floor for bc in found] + [cue_floor] * len(weak)
         if len(self.scales) > 1 and self.dedupe_iou < 1.0:
             # the scales see one drone twice: refine (and verify) one of two near-identical boxes
             keep = nms_keep([b for b, _ in boxes], [c for _, c in boxes], self.dedupe_iou)
