@@ -179,7 +179,8 @@ def _parser() -> argparse.ArgumentParser:
                    "quad-varied: the training quad with varied proportions, labelled quad; "
                    "wide-airframes: procedural tricopters, Y6, X8, H-frames, helicopters and "
                    "flying wings, none of them a held-out airframe, labelled by family (256 variants); "
-                   "wide-airframes-more: 768 other variants of the same families)")
+                   "wide-airframes-more: 768 other variants of the same families; "
+                   "wide-airframes-val: 256 further variants, in no training set)")
     m.add_argument("--camera", default="zed-vga", choices=CAMERA_PRESETS)
     m.add_argument("--depth", default="model", choices=DEPTH_SOURCES,
                    help="depth source: parametric stereo noise (model), or OpenCV SGBM or block "

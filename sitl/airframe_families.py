@@ -20,13 +20,17 @@ from functools import cache
 
 import numpy as np
 
-WIDE_VARIANTS = 1024    # `wide~0` .. `wide~1023`
-# dataset model names: each drone one of the variants in [lo, hi) (two disjoint ranges, so
-# sets drawn from the second hold airframes the first never showed)
+WIDE_VARIANTS = 1280    # `wide~0` .. `wide~1279`
+# dataset model names: each drone one of the variants in [lo, hi) (disjoint ranges, so sets
+# drawn from a later one hold airframes the earlier ones never showed)
 WIDE_AIRFRAMES = "wide-airframes"         # wide~0 .. wide~255 (session 12)
 WIDE_AIRFRAMES_MORE = "wide-airframes-more"  # wide~256 .. wide~1023 (session 13)
+# wide~1024 .. wide~1279 (session 25): in no training set; for fitting and checking what is
+# fitted on frames of shapes the trained stages never saw, without touching the held-out airframes
+WIDE_AIRFRAMES_VAL = "wide-airframes-val"
 WIDE_RANGES: dict[str, tuple[int, int]] = {WIDE_AIRFRAMES: (0, 256),
-                                           WIDE_AIRFRAMES_MORE: (256, WIDE_VARIANTS)}
+                                           WIDE_AIRFRAMES_MORE: (256, 1024),
+                                           WIDE_AIRFRAMES_VAL: (1024, WIDE_VARIANTS)}
 WIDE_FAMILIES: tuple[str, ...] = ("tri", "y6", "x8", "h-frame", "heli", "coax", "wing")
 _UP = np.array([0.0, 0.0, -1.0])
 
