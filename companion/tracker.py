@@ -9,12 +9,10 @@ Assumptions, stated once:
   is not used for prediction); targets whose `p_ned_m` or `cov_ned_m2` is None, non-finite
   or not positive definite are skipped with a log line;
 - time never goes backwards; an update older than the last one is skipped and logged;
-- initiation: every measurement that falls in no live track's gate, and whose detection
-  confidence is at least ``init_confidence``, starts a tentative track at the measured
-  position (its covariance R) with zero velocity and a wide velocity prior
-  (``init_speed_sigma_m_s`` per axis); weaker ones only update the tracks they are gated
-  with (ByteTrack's two thresholds: a weak box may keep a track, not begin one); tentative
-  tracks take part in JPDA like the others;
+- initiation: every measurement that falls in no live track's gate starts a tentative
+  track at the measured position (its covariance R) with zero velocity and a wide
+  velocity prior (``init_speed_sigma_m_s`` per axis); tentative tracks take part in JPDA
+  like the others;
 - a scan is a *hit* for a track when its probability of having been detected,
   ``1 - beta_0``, is at least ``hit_probability``; the birth scan counts as a hit;
 - confirmation is M-of-N: a tentative track is confirmed once it has `confirm_m` hits in
@@ -77,7 +75,6 @@ class TrackerConfig:
     hit_probability: float = 0.5
     max_joint_events: int = 20_000
     merge_mahalanobis: float = 1.0  # ... two tracks closer than this (6-D state) are one; 0: never merge
-    init_confidence: float = 0.0  # a measurement in no gate starts a track only from this confidence up
 
     def __post_init__(self) -> None:
         if not 1 <= self.confirm_m <= self.confirm_n:
@@ -86,8 +83,6 @@ class TrackerConfig:
             raise ValueError("q must be >= 0; speed prior and max position sigma must be > 0")
         if self.merge_mahalanobis < 0:
             raise ValueError("merge_mahalanobis must be >= 0")
-        if not 0.0 <= self.init_confidence <= 1.0:
-            raise ValueError(f"init_confidence must be in [0, 1], got {self.init_confidence}")
         if self.delete_after_misses < 1 or self.max_joint_events < 1:
             raise ValueError("delete_after_misses and max_joint_events must be >= 1")
         gate_threshold(self.p_gate)  # validates p_gate
@@ -100,13 +95,7 @@ class TrackerConfig:
 def measurements_from_targets(targets: Sequence[Target]) -> tuple[np.ndarray, np.ndarray]:
     """Stack usable NED positions ``z (m,3)`` and covariances ``R (m,3,3)``; skip (and log)
     targets without a NED position or with a bad covariance."""
-    z, R, _ = measurements_and_confidences(targets)
-    return z, R
-
-
-def measurements_and_confidences(targets: Sequence[Target]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """`measurements_from_targets`, plus each kept target's detection confidence ``(m,)``."""
-    zs, Rs, cs = [], [], []
+    zs, Rs = [], []
     for k, tgt in enumerate(targets):
         if not isinstance(tgt, Target):
             log.warning("input %d is a %s, not a Target; skipped", k, type(tgt).__name__)
@@ -122,18 +111,17 @@ def measurements_and_confidences(targets: Sequence[Target]) -> tuple[np.ndarray,
             continue
         zs.append(p)
         Rs.append(R)
-        cs.append(float(tgt.detection.confidence))
     if not zs:
-        return np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros(0)
-    z, R, c = np.array(zs, dtype=np.float64), np.array(Rs, dtype=np.float64), np.array(cs)
+        return np.zeros((0, 3)), np.zeros((0, 3, 3))
+    z, R = np.array(zs, dtype=np.float64), np.array(Rs, dtype=np.float64)
     R = 0.5 * (R + np.swapaxes(R, 1, 2))
     good = np.isfinite(z).all(axis=1) & np.isfinite(R).all(axis=(1, 2))
     good[good] = _positive_definite3(R[good])
     if not good.all():
         log.warning("%d target(s) with a non-finite position or a covariance that is not positive "
                     "definite; skipped", int((~good).sum()))
-        z, R, c = z[good], R[good], c[good]
-    return z, R, c
+        z, R = z[good], R[good]
+    return z, R
 
 
 def _shape(a: object) -> tuple[int, ...]:
@@ -170,15 +158,14 @@ class Tracker:
         if self._t_ns is not None and t_ns < self._t_ns:
             log.warning("update at t=%d ns is older than the last (%d ns); skipped", t_ns, self._t_ns)
             return self.tracks()
-        z, R, conf = measurements_and_confidences(targets)
+        z, R = measurements_from_targets(targets)
         if self._t_ns is not None:
             self._predict((t_ns - self._t_ns) * 1e-9)
         self._t_ns = t_ns
         unclaimed = self._associate_and_update(z, R)
         self._merge_duplicates()
         self._delete()
-        start = unclaimed & (conf >= self.config.init_confidence)
-        self._initiate(z[start], R[start])
+        self._initiate(z[unclaimed], R[unclaimed])
         return self.tracks()
 
     def tracks(self) -> list[Track]:

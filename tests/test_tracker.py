@@ -248,23 +248,3 @@ def test_merge_pre_test_keeps_exactly_the_brute_force_result(seed, n, spread):
                 continue
             drop[c if (hits[a], -a) >= (hits[c], -c) else a] = True
     np.testing.assert_array_equal(tr._x, x[~drop])
-
-
-def test_a_weak_measurement_keeps_a_track_but_does_not_begin_one():
-    weak, strong = Detection((0, 0, 1, 1), 0.25), Detection((0, 0, 1, 1), 0.6)
-    cov = np.eye(3) * 0.01
-
-    def at(t, p, det):
-        return Target(t, np.zeros(3), np.eye(3), det, np.asarray(p, float), cov)
-
-    tr = Tracker(TrackerConfig(init_confidence=0.4, confirm_m=3, confirm_n=5))
-    assert tr.update(0, [at(0, [10, 0, -3], weak)]) == []  # in no gate and weak: no track
-    (t1,) = tr.update(DT_NS, [at(DT_NS, [10, 0, -3], strong), at(DT_NS, [30, 5, -3], weak)])
-    assert not t1.confirmed  # the strong box began one; the weak one far from it began none
-    for k in (2, 3):  # weak boxes on the track are hits: it confirms on them
-        (t1,) = tr.update(k * DT_NS, [at(k * DT_NS, [10, 0, -3], weak)])
-    assert t1.confirmed and t1.hits == 3
-    with pytest.raises(ValueError, match="init_confidence"):
-        TrackerConfig(init_confidence=1.5)
-    # off by default: any box may begin a track
-    assert len(Tracker().update(0, [at(0, [10, 0, -3], weak)])) == 1
