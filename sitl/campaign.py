@@ -184,6 +184,35 @@ def sensor_saw_intruders(r: dict) -> bool | None:
     return None if not shares else min(shares) >= SEEN_SHARE
 
 
+def _pooled(rs: list[dict], key: str) -> dict[str, list[int]]:
+    """Per bin, the sums over the runs of record `key`'s [count, total] pairs."""
+    out: dict[str, list[int]] = {}
+    for r in rs:
+        for b, (k, n) in (r.get(key) or {}).items():
+            acc = out.setdefault(b, [0, 0])
+            acc[0] += int(k)
+            acc[1] += int(n)
+    return out
+
+
+def tracked_recall_and_precision(rs: list[dict]) -> dict:
+    """The loop's counterparts of a detector's recall by range and precision, pooled over the runs'
+    tracker updates (`sitl.lockstep.TrackHolding`): per range bin of the intruder's distance, the
+    share of its frames in view in which a confirmed track held it; and the share of confirmed
+    tracks, summed over updates, that held an intruder, overall and by the track's own distance
+    from the host (">=20": beyond the bins). None where no run has the counts (external SITL runs,
+    older records) or a bin has no frame."""
+    held = _pooled(rs, "track_held_by_range_m")
+    false_by_range = _pooled(rs, "confirmed_tracks_by_range_m")
+    confirmed = sum(int(r.get("confirmed_track_updates", 0)) for r in rs)
+    false = sum(int(r.get("false_confirmed_track_updates", 0)) for r in rs)
+    return {"tracked_recall_by_range_m": {b: (round(h / n, 4) if n else None) for b, (h, n) in held.items()},
+            "tracked_frames_by_range_m": {b: n for b, (_, n) in held.items()},
+            "tracked_precision": round(1.0 - false / confirmed, 4) if confirmed else None,
+            "tracked_precision_by_range_m": {b: (round(1.0 - f / n, 4) if n else None)
+                                             for b, (f, n) in false_by_range.items()}}
+
+
 def _mode_stats(rs: list[dict], nominal_finish: dict, safety_radius_m: float) -> dict:
     inside = [r for r in rs if r.get("in_envelope")]
     seps = [float(r["min_separation_m"]) for r in rs]
@@ -220,6 +249,7 @@ def _mode_stats(rs: list[dict], nominal_finish: dict, safety_radius_m: float) ->
         "false_track_share": {"median": _pct(false_share, 50), "p90": _pct(false_share, 90)},
         # per intruder, the share of its frames in view in which a confirmed track held it
         "intruder_track_held": {"median": _pct(held, 50), "p10": _pct(held, 10)},
+        **tracked_recall_and_precision(rs),
         "mission_delay_s": {"median": _pct(delays, 50), "p95": _pct(delays, 95)},
         "path_deviation_m": {"median": _pct([r.get("path_deviation_m", np.nan) for r in rs], 50),
                              "max": _pct([r.get("path_deviation_m", np.nan) for r in rs], 100)},

@@ -231,21 +231,44 @@ def run_encounter(scenario: Scenario, *, seed: int, opts: LockstepOptions | None
     return result
 
 
+RANGE_BINS_M = (0.0, 5.0, 10.0, 15.0, 20.0)  # FRAMESET.md's range bins, here by the intruder's distance
+
+
+def range_bin_label(k: int) -> str:
+    """"0-5" for bin 0 of `RANGE_BINS_M`, and so on."""
+    return f"{RANGE_BINS_M[k]:g}-{RANGE_BINS_M[k + 1]:g}"
+
+
+def _range_bin(r_m: float) -> int | None:
+    """Index of the `RANGE_BINS_M` bin holding `r_m`; None outside [0, 20) m."""
+    b = int(np.searchsorted(RANGE_BINS_M, r_m, side="right")) - 1
+    return b if 0 <= b < len(RANGE_BINS_M) - 1 else None
+
+
 class TrackHolding:
     """How well the tracks hold the intruders, judged against the truth at each tracker update.
     A confirmed track holds an intruder when it lies within `match_m`, or `match_frac` of the
     intruder's range from the host, of it (stereo depth error grows with the square of range:
     matched depth is metres off at 15 m). Reported: per intruder, the share of its tracked frames
-    in view (in the image, within 20 m) in which a track held it; the most confirmed tracks at once
-    that held no intruder (false tracks, as against a second track on one intruder); and the
-    share of tracker updates that had one."""
+    in view (in the image, within 20 m) in which a track held it; the same pooled over intruders
+    by the intruder's distance from the host in `RANGE_BINS_M` (the loop's counterpart of a
+    detector's recall by range); the most confirmed tracks at once that held no intruder (false
+    tracks, as against a second track on one intruder); the share of tracker updates that had
+    one; and the confirmed tracks summed over updates, with those that held no intruder (the
+    loop's counterpart of a detector's precision), also by the track's own distance from the host
+    (the bins, and one for 20 m and beyond)."""
 
     def __init__(self, n_intruders: int, match_m: float = 3.0, match_frac: float = 0.2) -> None:
         self.match_m, self.match_frac = match_m, match_frac
         self.frames = [0] * n_intruders
         self.held = [0] * n_intruders
+        self.bin_frames = [0] * (len(RANGE_BINS_M) - 1)
+        self.bin_held = [0] * (len(RANGE_BINS_M) - 1)
         self.max_false_tracks = 0
         self.updates = self.updates_with_false = 0
+        self.confirmed_updates = self.false_confirmed_updates = 0
+        self.bin_confirmed = [0] * len(RANGE_BINS_M)  # the last: 20 m and beyond
+        self.bin_false = [0] * len(RANGE_BINS_M)
 
     def add(self, tracks, intruders_ned: np.ndarray, host_ned: np.ndarray,
             in_view: list[bool] | None) -> None:
@@ -253,25 +276,47 @@ class TrackHolding:
         intruders were in view in that frame (None: before the mission started, not counted)."""
         if in_view is None:
             return
-        gate = [max(self.match_m, self.match_frac * float(np.linalg.norm(q - host_ned)))
-                for q in intruders_ned]
+        ranges = [float(np.linalg.norm(q - host_ned)) for q in intruders_ned]
+        gate = [max(self.match_m, self.match_frac * r) for r in ranges]
+        confirmed = [tr for tr in tracks if tr.confirmed]
         near = [[float(np.linalg.norm(tr.p_ned_m - q)) <= g for q, g in zip(intruders_ned, gate, strict=True)]
-                for tr in tracks if tr.confirmed]
+                for tr in confirmed]
         n_false = sum(not any(n) for n in near)
+        for tr, n in zip(confirmed, near, strict=True):
+            b = _range_bin(float(np.linalg.norm(tr.p_ned_m - host_ned)))
+            b = len(RANGE_BINS_M) - 1 if b is None else b
+            self.bin_confirmed[b] += 1
+            self.bin_false[b] += not any(n)
         self.max_false_tracks = max(self.max_false_tracks, n_false)
         self.updates += 1
         self.updates_with_false += n_false > 0
+        self.confirmed_updates += len(near)
+        self.false_confirmed_updates += n_false
         for k, v in enumerate(in_view[:len(self.frames)]):
             if v:
+                hit = any(n[k] for n in near)
                 self.frames[k] += 1
-                self.held[k] += any(n[k] for n in near)
+                self.held[k] += hit
+                b = _range_bin(ranges[k])
+                if b is not None:
+                    self.bin_frames[b] += 1
+                    self.bin_held[b] += hit
 
     def summary(self) -> dict:
         return {"intruder_track_held": [round(h / n, 3) if n else None
                                         for h, n in zip(self.held, self.frames, strict=True)],
+                # [frames held, frames in view] per range bin, to be pooled over runs
+                "track_held_by_range_m": {range_bin_label(k): [h, n] for k, (h, n)
+                                          in enumerate(zip(self.bin_held, self.bin_frames, strict=True))},
                 "max_false_tracks": self.max_false_tracks,
                 "false_track_share": (round(self.updates_with_false / self.updates, 4)
-                                      if self.updates else None)}
+                                      if self.updates else None),
+                "confirmed_track_updates": self.confirmed_updates,
+                "false_confirmed_track_updates": self.false_confirmed_updates,
+                # [false, confirmed] track updates by the track's distance from the host
+                "confirmed_tracks_by_range_m": {
+                    (range_bin_label(k) if k < len(RANGE_BINS_M) - 1 else f">={RANGE_BINS_M[-1]:g}"): [f, n]
+                    for k, (f, n) in enumerate(zip(self.bin_false, self.bin_confirmed, strict=True))}}
 
 
 def _count_visible(flags: list[bool | None], in_view: list[int], depth_visible: list[int]) -> None:

@@ -101,14 +101,36 @@ def test_track_holding_tells_a_false_track_from_a_held_intruder():
 
     h = TrackHolding(2)  # held within 3 m, or 20 % of the intruder's range
     host = np.array([0.0, 0.0, -5.0])
-    intruders = np.array([[10.0, 0.0, -5.0], [0.0, 20.0, -5.0]])
+    intruders = np.array([[10.0, 0.0, -5.0], [0.0, 19.0, -5.0]])
     h.add([tr((10.5, 0.0, -5.0))], intruders, host, None)  # before the mission: not counted
-    assert h.summary() == {"intruder_track_held": [None, None], "max_false_tracks": 0,
-                           "false_track_share": None}
+    empty = {"0-5": [0, 0], "5-10": [0, 0], "10-15": [0, 0], "15-20": [0, 0]}
+    assert h.summary() == {"intruder_track_held": [None, None], "track_held_by_range_m": empty,
+                           "max_false_tracks": 0, "false_track_share": None,
+                           "confirmed_track_updates": 0, "false_confirmed_track_updates": 0,
+                           "confirmed_tracks_by_range_m": {**empty, ">=20": [0, 0]}}
     h.add([tr((10.5, 0.0, -5.0)), tr((10.0, 1.0, -5.0))], intruders, host, [True, True])  # twice on one
-    h.add([tr((30.0, 0.0, -5.0)), tr((0.0, 23.5, -5.0)), tr((0.0, 20.0, -5.0), confirmed=False)],
-          intruders, host, [True, True])  # 3.5 m off at 20 m: held; 20 m off: false
-    assert h.summary() == {"intruder_track_held": [0.5, 0.5], "max_false_tracks": 1, "false_track_share": 0.5}
+    h.add([tr((30.0, 0.0, -5.0)), tr((0.0, 22.5, -5.0)), tr((0.0, 19.0, -5.0), confirmed=False)],
+          intruders, host, [True, True])  # 3.5 m off at 19 m: held; 20 m off: false
+    assert h.summary() == {"intruder_track_held": [0.5, 0.5],
+                           "track_held_by_range_m": {**empty, "10-15": [1, 2], "15-20": [1, 2]},
+                           "max_false_tracks": 1, "false_track_share": 0.5,
+                           "confirmed_track_updates": 4, "false_confirmed_track_updates": 1,
+                           # by the track's own distance: 10.5, 10.05; 30.0 (the false one), 22.5
+                           "confirmed_tracks_by_range_m": {**empty, "10-15": [0, 2], ">=20": [1, 2]}}
+
+
+def test_tracked_recall_and_precision_pool_the_runs_frames():
+    a, b, c = (_record("velocity", k, 3.0) for k in (1, 2, 3))
+    a.update(track_held_by_range_m={"0-5": [3, 4], "5-10": [0, 0]}, confirmed_track_updates=10,
+             false_confirmed_track_updates=1, confirmed_tracks_by_range_m={"0-5": [0, 8], ">=20": [1, 2]})
+    b.update(track_held_by_range_m={"0-5": [1, 4], "5-10": [0, 0]}, confirmed_track_updates=10,
+             false_confirmed_track_updates=3, confirmed_tracks_by_range_m={"0-5": [0, 4], ">=20": [3, 6]})
+    v = campaign.aggregate([a, b, c])["per_mode"]["velocity"]  # c: a record without them
+    assert v["tracked_recall_by_range_m"] == {"0-5": 0.5, "5-10": None}
+    assert v["tracked_frames_by_range_m"] == {"0-5": 8, "5-10": 0}
+    assert v["tracked_precision"] == pytest.approx(0.8)
+    assert v["tracked_precision_by_range_m"] == {"0-5": 1.0, ">=20": 0.5}
+    assert campaign.aggregate([c])["tracked_precision"] is None
 
 
 def test_slow_head_on_is_inside_and_fast_crossing_is_outside():
