@@ -22,6 +22,7 @@ from avoidance.planner import AvoidanceConfig, Avoider
 from companion.app import Companion, CompanionConfig, TrackSet
 from companion.camera_sim import ScenarioClock, SimCameraSource
 from companion.detector_onnx import DEFAULT_PROVIDERS
+from companion.frameset import RANGE_BINS_M, range_bin
 from companion.handover import Handover
 from companion.intent import MissionIntent
 from companion.localizer import Localizer
@@ -231,18 +232,13 @@ def run_encounter(scenario: Scenario, *, seed: int, opts: LockstepOptions | None
     return result
 
 
-RANGE_BINS_M = (0.0, 5.0, 10.0, 15.0, 20.0)  # FRAMESET.md's range bins, here by the intruder's distance
-
-
 def range_bin_label(k: int) -> str:
-    """"0-5" for bin 0 of `RANGE_BINS_M`, and so on."""
-    return f"{RANGE_BINS_M[k]:g}-{RANGE_BINS_M[k + 1]:g}"
+    """"0-5" for bin 0 of FRAMESET.md's range bins (`companion.frameset.RANGE_BINS_M`), and so on."""
+    lo, hi = RANGE_BINS_M[k]
+    return f"{lo:g}-{hi:g}"
 
 
-def _range_bin(r_m: float) -> int | None:
-    """Index of the `RANGE_BINS_M` bin holding `r_m`; None outside [0, 20) m."""
-    b = int(np.searchsorted(RANGE_BINS_M, r_m, side="right")) - 1
-    return b if 0 <= b < len(RANGE_BINS_M) - 1 else None
+FAR_LABEL = f">={RANGE_BINS_M[-1][1]:g}"  # beyond the last bin
 
 
 class TrackHolding:
@@ -251,7 +247,7 @@ class TrackHolding:
     intruder's range from the host, of it (stereo depth error grows with the square of range:
     matched depth is metres off at 15 m). Reported: per intruder, the share of its tracked frames
     in view (in the image, within 20 m) in which a track held it; the same pooled over intruders
-    by the intruder's distance from the host in `RANGE_BINS_M` (the loop's counterpart of a
+    by the intruder's distance from the host in FRAMESET.md's range bins (the loop's counterpart of a
     detector's recall by range); the most confirmed tracks at once that held no intruder (false
     tracks, as against a second track on one intruder); the share of tracker updates that had
     one; and the confirmed tracks summed over updates, with those that held no intruder (the
@@ -262,13 +258,13 @@ class TrackHolding:
         self.match_m, self.match_frac = match_m, match_frac
         self.frames = [0] * n_intruders
         self.held = [0] * n_intruders
-        self.bin_frames = [0] * (len(RANGE_BINS_M) - 1)
-        self.bin_held = [0] * (len(RANGE_BINS_M) - 1)
+        self.bin_frames = [0] * len(RANGE_BINS_M)
+        self.bin_held = [0] * len(RANGE_BINS_M)
         self.max_false_tracks = 0
         self.updates = self.updates_with_false = 0
         self.confirmed_updates = self.false_confirmed_updates = 0
-        self.bin_confirmed = [0] * len(RANGE_BINS_M)  # the last: 20 m and beyond
-        self.bin_false = [0] * len(RANGE_BINS_M)
+        self.bin_confirmed = [0] * (len(RANGE_BINS_M) + 1)  # the last: beyond the bins
+        self.bin_false = [0] * (len(RANGE_BINS_M) + 1)
 
     def add(self, tracks, intruders_ned: np.ndarray, host_ned: np.ndarray,
             in_view: list[bool] | None) -> None:
@@ -283,8 +279,8 @@ class TrackHolding:
                 for tr in confirmed]
         n_false = sum(not any(n) for n in near)
         for tr, n in zip(confirmed, near, strict=True):
-            b = _range_bin(float(np.linalg.norm(tr.p_ned_m - host_ned)))
-            b = len(RANGE_BINS_M) - 1 if b is None else b
+            b = range_bin(float(np.linalg.norm(tr.p_ned_m - host_ned)))
+            b = len(RANGE_BINS_M) if b is None else b
             self.bin_confirmed[b] += 1
             self.bin_false[b] += not any(n)
         self.max_false_tracks = max(self.max_false_tracks, n_false)
@@ -297,7 +293,7 @@ class TrackHolding:
                 hit = any(n[k] for n in near)
                 self.frames[k] += 1
                 self.held[k] += hit
-                b = _range_bin(ranges[k])
+                b = range_bin(ranges[k])
                 if b is not None:
                     self.bin_frames[b] += 1
                     self.bin_held[b] += hit
@@ -315,7 +311,7 @@ class TrackHolding:
                 "false_confirmed_track_updates": self.false_confirmed_updates,
                 # [false, confirmed] track updates by the track's distance from the host
                 "confirmed_tracks_by_range_m": {
-                    (range_bin_label(k) if k < len(RANGE_BINS_M) - 1 else f">={RANGE_BINS_M[-1]:g}"): [f, n]
+                    (range_bin_label(k) if k < len(RANGE_BINS_M) else FAR_LABEL): [f, n]
                     for k, (f, n) in enumerate(zip(self.bin_false, self.bin_confirmed, strict=True))}}
 
 
