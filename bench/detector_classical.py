@@ -29,7 +29,7 @@ from localizer import random_drone, random_scene  # noqa: E402  (bench/localizer
 from companion.detector_classical import ClassicalDetector  # noqa: E402
 from companion.eval_detector import match  # noqa: E402
 from companion.frames import R_from_euler, cam_to_ned  # noqa: E402
-from companion.frameset import RANGE_BINS_M, range_bin  # noqa: E402
+from companion.frameset import RANGE_BINS_M, range_bin, range_bin_label  # noqa: E402
 from companion.types import DepthFrame, Pose, camera_preset  # noqa: E402
 from sitl.drones import distractor_primitives  # noqa: E402
 from sitl.render import DepthRenderer  # noqa: E402
@@ -127,8 +127,8 @@ def main(argv: list[str] | None = None) -> int:
               "seed": args.seed, "positive_frames": len(pos),
               "recall": round(tp / max(1, n_gt), 4), "precision": round(tp / max(1, tp + fp), 4),
               "fp_per_positive_frame": round(fp / max(1, len(pos)), 3),
-              "recall_by_range_m": {f"{lo:g}-{hi:g}": round(found_bin[i] / max(1, gt_bin[i]), 4)
-                                    for i, (lo, hi) in enumerate(RANGE_BINS_M)},
+              "recall_by_range_m": {range_bin_label(i): round(found_bin[i] / max(1, gt_bin[i]), 4)
+                                    for i in range(len(RANGE_BINS_M))},
               "distractors": per_kind, "latency_wall_ms": _ms(wall), "latency_cpu_ms": _ms(cpu),
               "load_avg_1min": round(os.getloadavg()[0], 2), "cpus": os.cpu_count()}
     print(json.dumps(report))

@@ -14,7 +14,7 @@ frame with distractors and the median detector time, and writes every box down t
 
 Prints one JSON object as the last line.
 Usage: python bench/mirror_heat.py --frames DIR [DIR ...] [--merge max mean] [--out DIR]
-       [--threads 1] [--n N]
+       [--threads 1]
 """
 
 from __future__ import annotations

@@ -43,6 +43,7 @@ from companion.frameset import (
     LabelledFrame,
     iter_frames,
     range_bin,
+    range_bin_label,
     read_camera,
     write_predictions,
 )
@@ -213,9 +214,9 @@ def summarize(results: list[FrameResult], threshold: float = CONF_REPORT) -> dic
             c["neg_fp"] += frame_fp
             c["negd"] += r.distractors
             c["negd_fp"] += frame_fp if r.distractors else 0
-    bins = {f"{lo:g}-{hi:g}": {"drones": bin_gt[i], "recall": _ratio(bin_found[i], bin_gt[i]),
-                               "precision": _ratio(bin_tp[i], bin_tp[i] + bin_fp[i])}
-            for i, (lo, hi) in enumerate(RANGE_BINS_M)}
+    bins = {range_bin_label(i): {"drones": bin_gt[i], "recall": _ratio(bin_found[i], bin_gt[i]),
+                                 "precision": _ratio(bin_tp[i], bin_tp[i] + bin_fp[i])}
+            for i in range(len(RANGE_BINS_M))}
     n_gt = sum(len(r.gt_z_m) for r in results)
     ap, _, _, _ = average_precision(results)
     out = {
@@ -234,8 +235,9 @@ def summarize(results: list[FrameResult], threshold: float = CONF_REPORT) -> dic
         out["depth_visible"] = {
             "judged": vis["judged"], "visible_share": _ratio(vis["visible"], vis["judged"]),
             "drones": vis["visible"], "recall": _ratio(vis["found"], vis["visible"]),
-            "by_range_m": {f"{lo:g}-{hi:g}": {"drones": vis_gt[i], "recall": _ratio(vis_found[i], vis_gt[i])}
-                           for i, (lo, hi) in enumerate(RANGE_BINS_M)}}
+            "by_range_m": {range_bin_label(i): {"drones": vis_gt[i],
+                                                "recall": _ratio(vis_found[i], vis_gt[i])}
+                           for i in range(len(RANGE_BINS_M))}}
     return out
 
 

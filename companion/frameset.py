@@ -142,3 +142,9 @@ def range_bin(z_m: float) -> int | None:
         if lo <= z_m < hi:
             return i
     return None
+
+
+def range_bin_label(k: int) -> str:
+    """"0-5" for bin 0 of `RANGE_BINS_M`, and so on: the key reports give a bin."""
+    lo, hi = RANGE_BINS_M[k]
+    return f"{lo:g}-{hi:g}"

@@ -22,7 +22,7 @@ from avoidance.planner import AvoidanceConfig, Avoider
 from companion.app import Companion, CompanionConfig, TrackSet
 from companion.camera_sim import ScenarioClock, SimCameraSource
 from companion.detector_onnx import DEFAULT_PROVIDERS
-from companion.frameset import RANGE_BINS_M, range_bin
+from companion.frameset import RANGE_BINS_M, range_bin, range_bin_label
 from companion.handover import Handover
 from companion.intent import MissionIntent
 from companion.localizer import Localizer
@@ -232,12 +232,6 @@ def run_encounter(scenario: Scenario, *, seed: int, opts: LockstepOptions | None
     return result
 
 
-def range_bin_label(k: int) -> str:
-    """"0-5" for bin 0 of FRAMESET.md's range bins (`companion.frameset.RANGE_BINS_M`), and so on."""
-    lo, hi = RANGE_BINS_M[k]
-    return f"{lo:g}-{hi:g}"
-
-
 FAR_LABEL = f">={RANGE_BINS_M[-1][1]:g}"  # beyond the last bin
 
 
@@ -262,7 +256,6 @@ class TrackHolding:
         self.bin_held = [0] * len(RANGE_BINS_M)
         self.max_false_tracks = 0
         self.updates = self.updates_with_false = 0
-        self.confirmed_updates = self.false_confirmed_updates = 0
         self.bin_confirmed = [0] * (len(RANGE_BINS_M) + 1)  # the last: beyond the bins
         self.bin_false = [0] * (len(RANGE_BINS_M) + 1)
 
@@ -286,8 +279,6 @@ class TrackHolding:
         self.max_false_tracks = max(self.max_false_tracks, n_false)
         self.updates += 1
         self.updates_with_false += n_false > 0
-        self.confirmed_updates += len(near)
-        self.false_confirmed_updates += n_false
         for k, v in enumerate(in_view[:len(self.frames)]):
             if v:
                 hit = any(n[k] for n in near)
@@ -307,8 +298,8 @@ class TrackHolding:
                 "max_false_tracks": self.max_false_tracks,
                 "false_track_share": (round(self.updates_with_false / self.updates, 4)
                                       if self.updates else None),
-                "confirmed_track_updates": self.confirmed_updates,
-                "false_confirmed_track_updates": self.false_confirmed_updates,
+                "confirmed_track_updates": sum(self.bin_confirmed),
+                "false_confirmed_track_updates": sum(self.bin_false),
                 # [false, confirmed] track updates by the track's distance from the host
                 "confirmed_tracks_by_range_m": {
                     (range_bin_label(k) if k < len(RANGE_BINS_M) else FAR_LABEL): [f, n]
