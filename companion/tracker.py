@@ -115,7 +115,7 @@ def measurements_from_targets(targets: Sequence[Target]) -> tuple[np.ndarray, np
 
 def _measurements(targets: Sequence[Target]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """`measurements_from_targets` plus each kept target's range from the camera, |p_cam_m|
-    (m; inf where p_cam_m is not a finite 3-vector)."""
+    (m; 0, i.e. near, where p_cam_m is not a finite 3-vector, so such a track coasts longest)."""
     zs, Rs, ranges = [], [], []
     for k, tgt in enumerate(targets):
         if not isinstance(tgt, Target):
@@ -147,9 +147,12 @@ def _measurements(targets: Sequence[Target]) -> tuple[np.ndarray, np.ndarray, np
 
 
 def _range_m(p_cam_m: object) -> float:
-    p = np.asarray(p_cam_m, dtype=np.float64)
-    r = float(np.linalg.norm(p)) if p.shape == (3,) else np.inf
-    return r if np.isfinite(r) else np.inf
+    try:
+        p = np.asarray(p_cam_m, dtype=np.float64)
+    except (TypeError, ValueError):
+        return 0.0
+    r = float(np.linalg.norm(p)) if p.shape == (3,) else 0.0
+    return r if np.isfinite(r) else 0.0
 
 
 def _shape(a: object) -> tuple[int, ...]:
@@ -317,10 +320,9 @@ class Tracker:
         self._book = np.concatenate([self._book, book])
 
 
-_MAX_CM = np.iinfo(np.int64).max // 2
+_MAX_CM = 10**12  # 10^7 km: beyond any range a camera measures
 
 
 def _to_cm(range_m: np.ndarray) -> np.ndarray:
-    """Ranges in m as int64 cm for the book (inf and huge values clip to a large sentinel)."""
-    return np.minimum(np.nan_to_num(np.asarray(range_m, dtype=np.float64) * 100.0, posinf=_MAX_CM),
-                      _MAX_CM).astype(np.int64)
+    """Ranges in m as int64 cm for the book (finite, >= 0; larger values clip to _MAX_CM)."""
+    return np.clip(np.asarray(range_m, dtype=np.float64) * 100.0, 0.0, _MAX_CM).astype(np.int64)

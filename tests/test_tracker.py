@@ -148,6 +148,17 @@ def test_time_going_backwards_is_skipped(caplog):
     assert len(tracks) == 1 and tracks[0].t_ns == DT_NS and "older" in caplog.text
 
 
+@pytest.mark.parametrize("p_cam", [None, "far", np.array([np.nan, 0.0, 30.0]), np.zeros(2)])
+def test_a_target_without_a_usable_camera_position_counts_as_near(p_cam):
+    cfg = TrackerConfig(delete_after_misses=6, far_delete_after_misses=2, max_position_sigma_m=100.0)
+    tr = Tracker(cfg)
+    for k in range(5):
+        t = k * DT_NS
+        tr.update(t, [Target(t, p_cam, np.eye(3), DET, np.array([30.0, 0, -3]), np.eye(3) * 0.01)])
+    for k in range(5, 10):
+        assert len(tr.update(k * DT_NS, [])) == 1  # coasts the near track's 6 misses, not 2
+
+
 def test_config_rejects_nonsense_far_rule():
     with pytest.raises(ValueError):
         TrackerConfig(far_delete_after_misses=0)
