@@ -21,8 +21,9 @@ Assumptions, stated once:
   it that cluster uses per-track PDA and an info line is logged, see `companion.jpda`);
 - a confirmed track coasts through misses (the JPDA update then leans on the prediction:
   the missed-detection hypothesis dominates) and is deleted after
-  `delete_after_misses` consecutive misses (`far_delete_after_misses` when the range of the
-  last measurement it took, |p_cam_m| of its most probable one, is `far_range_m` or more)
+  `delete_after_misses` consecutive misses (`far_delete_after_misses`, if fewer, when the
+  range of the last measurement it took, |p_cam_m| of its most probable one, is `far_range_m`
+  or more)
   or when its position standard deviation
   (sqrt of the largest eigenvalue of the 3x3 position covariance) exceeds
   `max_position_sigma_m`;
@@ -79,7 +80,8 @@ class TrackerConfig:
     max_joint_events: int = 20_000
     merge_mahalanobis: float = 1.0  # ... two tracks closer than this (6-D state) are one; 0: never merge
     # a confirmed track last measured this far away or farther is deleted after
-    # `far_delete_after_misses` consecutive misses instead (equal to delete_after_misses: off).
+    # `far_delete_after_misses` consecutive misses instead (never more than delete_after_misses;
+    # equal to it: off).
     # Real stereo's phantom tracks are far clutter and coast for want of measurements; 5 instead
     # of 15 cut the false share of confirmed-track updates on SGBM by 0.035 and 0.020 (tracked
     # precision 80 -> 87 %, 81 -> 85 %), level on intruder holding, first confirmation and
@@ -285,8 +287,8 @@ class Tracker:
         confirmed = b[:, _CONFIRMED].astype(bool)
         hopeless = ~confirmed & (hits + (cfg.confirm_n - age) < cfg.confirm_m)
         far = b[:, _RANGE_CM] >= _to_cm(np.array([cfg.far_range_m]))[0]
-        lost = confirmed & (b[:, _MISSES] >= np.where(far, cfg.far_delete_after_misses,
-                                                      cfg.delete_after_misses))
+        far_misses = min(cfg.far_delete_after_misses, cfg.delete_after_misses)  # never longer
+        lost = confirmed & (b[:, _MISSES] >= np.where(far, far_misses, cfg.delete_after_misses))
         # largest eigenvalue <= trace, so only tracks whose trace is large need eigvalsh
         vague = np.trace(self._P[:, :3, :3], axis1=1, axis2=2) > cfg.max_position_sigma_m ** 2
         if vague.any():

@@ -70,10 +70,13 @@ def test_confirmed_track_coasts_then_is_deleted_after_k_misses():
     assert tr.update(14 * DT_NS, []) == []
 
 
-@pytest.mark.parametrize("range_m, lives_misses", [(25.0, 3), (19.9, 8)])
-def test_a_track_last_measured_far_away_is_deleted_after_fewer_misses(range_m, lives_misses):
-    cfg = TrackerConfig(delete_after_misses=9, far_range_m=20.0, far_delete_after_misses=4,
-                        max_position_sigma_m=100.0)
+@pytest.mark.parametrize("range_m, near_misses, far_misses, lives_misses",
+                         [(25.0, 9, 4, 3), (19.9, 9, 4, 8), (25.0, 3, 4, 2)])
+def test_a_track_last_measured_far_away_is_deleted_after_fewer_misses(range_m, near_misses, far_misses,
+                                                                      lives_misses):
+    """Far: after `far_delete_after_misses`, but never later than a near track would be."""
+    cfg = TrackerConfig(delete_after_misses=near_misses, far_range_m=20.0,
+                        far_delete_after_misses=far_misses, max_position_sigma_m=100.0)
     tr = Tracker(cfg)
     run_line(tr, 10, [10, 0, -3], [1, 0, 0], np.random.default_rng(3), range_m=range_m)
     for k in range(10, 10 + lives_misses):
