@@ -21,9 +21,9 @@ Assumptions, stated once:
   it that cluster uses per-track PDA and an info line is logged, see `companion.jpda`);
 - a confirmed track coasts through misses (the JPDA update then leans on the prediction:
   the missed-detection hypothesis dominates) and is deleted after
-  `delete_after_misses` consecutive misses (`far_delete_after_misses`, if fewer, when the
-  range of the last measurement it took, |p_cam_m| of its most probable one, is `far_range_m`
-  or more)
+  `delete_after_misses` consecutive misses (optionally `far_delete_after_misses`, if fewer,
+  when the range of the last measurement it took, |p_cam_m| of its most probable one, is
+  `far_range_m` or more; off by default)
   or when its position standard deviation
   (sqrt of the largest eigenvalue of the 3x3 position covariance) exceeds
   `max_position_sigma_m`;
@@ -81,13 +81,13 @@ class TrackerConfig:
     merge_mahalanobis: float = 1.0  # ... two tracks closer than this (6-D state) are one; 0: never merge
     # a confirmed track last measured this far away or farther is deleted after
     # `far_delete_after_misses` consecutive misses instead (never more than delete_after_misses;
-    # equal to it: off).
-    # Real stereo's phantom tracks are far clutter and coast for want of measurements; 5 instead
-    # of 15 cut the false share of confirmed-track updates on SGBM by 0.035 and 0.020 (tracked
-    # precision 80 -> 87 %, 81 -> 85 %), level on intruder holding, first confirmation and
-    # collisions (session 26, models/HISTORY.md)
+    # None: off). Off by default: 5 cut real stereo's far phantom tracks (tracked precision on
+    # SGBM 80 -> 87 %, 81 -> 85 %, 81 -> 89 % on three seeds) but held the intruder less on all
+    # five campaigns measured (-0.004 to -0.024) and lengthened the SGBM path by 0.2 m, with
+    # collisions and separations level (session 26, models/HISTORY.md). It suits a track list
+    # shown to a person (replay, ground station) more than the avoidance.
     far_range_m: float = 20.0
-    far_delete_after_misses: int = 5
+    far_delete_after_misses: int | None = None
 
     def __post_init__(self) -> None:
         if not 1 <= self.confirm_m <= self.confirm_n:
@@ -96,7 +96,8 @@ class TrackerConfig:
             raise ValueError("q must be >= 0; speed prior and max position sigma must be > 0")
         if self.merge_mahalanobis < 0:
             raise ValueError("merge_mahalanobis must be >= 0")
-        if min(self.delete_after_misses, self.far_delete_after_misses, self.max_joint_events) < 1:
+        far = self.far_delete_after_misses
+        if min(self.delete_after_misses, self.max_joint_events, 1 if far is None else far) < 1:
             raise ValueError("delete_after_misses, far_delete_after_misses and max_joint_events "
                              "must be >= 1")
         if not self.far_range_m > 0.0:
@@ -286,9 +287,11 @@ class Tracker:
         b[:, _CONFIRMED] |= (hits >= cfg.confirm_m) & (age <= cfg.confirm_n)
         confirmed = b[:, _CONFIRMED].astype(bool)
         hopeless = ~confirmed & (hits + (cfg.confirm_n - age) < cfg.confirm_m)
-        far = b[:, _RANGE_CM] >= _to_cm(np.array([cfg.far_range_m]))[0]
-        far_misses = min(cfg.far_delete_after_misses, cfg.delete_after_misses)  # never longer
-        lost = confirmed & (b[:, _MISSES] >= np.where(far, far_misses, cfg.delete_after_misses))
+        misses_allowed = np.full(len(b), cfg.delete_after_misses)
+        if cfg.far_delete_after_misses is not None:
+            far = b[:, _RANGE_CM] >= _to_cm(np.array([cfg.far_range_m]))[0]
+            misses_allowed[far] = min(cfg.far_delete_after_misses, cfg.delete_after_misses)
+        lost = confirmed & (b[:, _MISSES] >= misses_allowed)
         # largest eigenvalue <= trace, so only tracks whose trace is large need eigvalsh
         vague = np.trace(self._P[:, :3, :3], axis1=1, axis2=2) > cfg.max_position_sigma_m ** 2
         if vague.any():

@@ -162,6 +162,15 @@ def test_a_target_without_a_usable_camera_position_counts_as_near(p_cam):
         assert len(tr.update(k * DT_NS, [])) == 1  # coasts the near track's 6 misses, not 2
 
 
+def test_far_rule_is_off_by_default():
+    assert TrackerConfig().far_delete_after_misses is None
+    tr = Tracker(TrackerConfig(delete_after_misses=6, max_position_sigma_m=100.0))
+    run_line(tr, 10, [10, 0, -3], [1, 0, 0], np.random.default_rng(5), range_m=40.0)
+    for k in range(10, 15):
+        assert len(tr.update(k * DT_NS, [])) == 1
+    assert tr.update(16 * DT_NS, []) == []
+
+
 def test_config_rejects_nonsense_far_rule():
     with pytest.raises(ValueError):
         TrackerConfig(far_delete_after_misses=0)
