@@ -21,10 +21,7 @@ Assumptions, stated once:
   it that cluster uses per-track PDA and an info line is logged, see `companion.jpda`);
 - a confirmed track coasts through misses (the JPDA update then leans on the prediction:
   the missed-detection hypothesis dominates) and is deleted after
-  `delete_after_misses` consecutive misses (optionally `far_delete_after_misses`, if fewer,
-  when the range of the last measurement it took, |p_cam_m| of its most probable one, is
-  `far_range_m` or more; off by default)
-  or when its position standard deviation
+  `delete_after_misses` consecutive misses or when its position standard deviation
   (sqrt of the largest eigenvalue of the 3x3 position covariance) exceeds
   `max_position_sigma_m`;
 - two tracks whose states are the same within their uncertainty (Mahalanobis distance of
@@ -49,10 +46,9 @@ from companion.types import Target, Track
 
 log = logging.getLogger(__name__)
 
-# columns of Tracker._book: id, total hits, consecutive misses, scans since birth, confirmed,
-# range of the last measurement taken (cm)
-_ID, _HITS, _MISSES, _AGE, _CONFIRMED, _RANGE_CM = range(6)
-_N_BOOK = 6
+# columns of Tracker._book: id, total hits, consecutive misses, scans since birth, confirmed
+_ID, _HITS, _MISSES, _AGE, _CONFIRMED = range(5)
+_N_BOOK = 5
 
 
 @dataclass(frozen=True)
@@ -79,15 +75,6 @@ class TrackerConfig:
     hit_probability: float = 0.5
     max_joint_events: int = 20_000
     merge_mahalanobis: float = 1.0  # ... two tracks closer than this (6-D state) are one; 0: never merge
-    # a confirmed track last measured this far away or farther is deleted after
-    # `far_delete_after_misses` consecutive misses instead (never more than delete_after_misses;
-    # None: off). Off by default: 5 cut real stereo's far phantom tracks (tracked precision on
-    # SGBM 80 -> 87 %, 81 -> 85 %, 81 -> 89 % on three seeds) but held the intruder less on all
-    # five campaigns measured (-0.004 to -0.024) and lengthened the SGBM path by 0.2 m, with
-    # collisions and separations level (session 26, models/HISTORY.md). It suits a track list
-    # shown to a person (replay, ground station) more than the avoidance.
-    far_range_m: float = 20.0
-    far_delete_after_misses: int | None = None
 
     def __post_init__(self) -> None:
         if not 1 <= self.confirm_m <= self.confirm_n:
@@ -96,12 +83,8 @@ class TrackerConfig:
             raise ValueError("q must be >= 0; speed prior and max position sigma must be > 0")
         if self.merge_mahalanobis < 0:
             raise ValueError("merge_mahalanobis must be >= 0")
-        far = self.far_delete_after_misses
-        if min(self.delete_after_misses, self.max_joint_events, 1 if far is None else far) < 1:
-            raise ValueError("delete_after_misses, far_delete_after_misses and max_joint_events "
-                             "must be >= 1")
-        if not self.far_range_m > 0.0:
-            raise ValueError("far_range_m must be > 0")
+        if self.delete_after_misses < 1 or self.max_joint_events < 1:
+            raise ValueError("delete_after_misses and max_joint_events must be >= 1")
         gate_threshold(self.p_gate)  # validates p_gate
         if not 0.0 < self.p_detect <= 1.0 or self.p_detect * self.p_gate >= 1.0:
             raise ValueError(f"need 0 < p_detect <= 1 and p_detect * p_gate < 1, got {self.p_detect}")
@@ -112,14 +95,7 @@ class TrackerConfig:
 def measurements_from_targets(targets: Sequence[Target]) -> tuple[np.ndarray, np.ndarray]:
     """Stack usable NED positions ``z (m,3)`` and covariances ``R (m,3,3)``; skip (and log)
     targets without a NED position or with a bad covariance."""
-    z, R, _ = _measurements(targets)
-    return z, R
-
-
-def _measurements(targets: Sequence[Target]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """`measurements_from_targets` plus each kept target's range from the camera, |p_cam_m|
-    (m; 0, i.e. near, where p_cam_m is not a finite 3-vector, so such a track coasts longest)."""
-    zs, Rs, ranges = [], [], []
+    zs, Rs = [], []
     for k, tgt in enumerate(targets):
         if not isinstance(tgt, Target):
             log.warning("input %d is a %s, not a Target; skipped", k, type(tgt).__name__)
@@ -135,27 +111,17 @@ def _measurements(targets: Sequence[Target]) -> tuple[np.ndarray, np.ndarray, np
             continue
         zs.append(p)
         Rs.append(R)
-        ranges.append(_range_m(tgt.p_cam_m))
     if not zs:
-        return np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros(0)
-    z, R, rng = np.array(zs, dtype=np.float64), np.array(Rs, dtype=np.float64), np.array(ranges)
+        return np.zeros((0, 3)), np.zeros((0, 3, 3))
+    z, R = np.array(zs, dtype=np.float64), np.array(Rs, dtype=np.float64)
     R = 0.5 * (R + np.swapaxes(R, 1, 2))
     good = np.isfinite(z).all(axis=1) & np.isfinite(R).all(axis=(1, 2))
     good[good] = _positive_definite3(R[good])
     if not good.all():
         log.warning("%d target(s) with a non-finite position or a covariance that is not positive "
                     "definite; skipped", int((~good).sum()))
-        z, R, rng = z[good], R[good], rng[good]
-    return z, R, rng
-
-
-def _range_m(p_cam_m: object) -> float:
-    try:
-        p = np.asarray(p_cam_m, dtype=np.float64)
-    except (TypeError, ValueError):
-        return 0.0
-    r = float(np.linalg.norm(p)) if p.shape == (3,) else 0.0
-    return r if np.isfinite(r) else 0.0
+        z, R = z[good], R[good]
+    return z, R
 
 
 def _shape(a: object) -> tuple[int, ...]:
@@ -192,14 +158,14 @@ class Tracker:
         if self._t_ns is not None and t_ns < self._t_ns:
             log.warning("update at t=%d ns is older than the last (%d ns); skipped", t_ns, self._t_ns)
             return self.tracks()
-        z, R, range_m = _measurements(targets)
+        z, R = measurements_from_targets(targets)
         if self._t_ns is not None:
             self._predict((t_ns - self._t_ns) * 1e-9)
         self._t_ns = t_ns
-        unclaimed = self._associate_and_update(z, R, range_m)
+        unclaimed = self._associate_and_update(z, R)
         self._merge_duplicates()
         self._delete()
-        self._initiate(z[unclaimed], R[unclaimed], range_m[unclaimed])
+        self._initiate(z[unclaimed], R[unclaimed])
         return self.tracks()
 
     def tracks(self) -> list[Track]:
@@ -209,7 +175,7 @@ class Tracker:
         x.setflags(write=False)
         P.setflags(write=False)
         return [Track(track_id=i, t_ns=t, x_ned=x[k], P_ned=P[k], confirmed=bool(c), hits=h, misses=ms)
-                for k, (i, h, ms, _, c, _) in enumerate(self._book.tolist())]
+                for k, (i, h, ms, _, c) in enumerate(self._book.tolist())]
 
     @property
     def confirmed_tracks(self) -> list[Track]:
@@ -219,9 +185,8 @@ class Tracker:
     def _predict(self, dt_s: float) -> None:
         self._x, self._P = predict(self._x, self._P, dt_s, self.config.q_m2_s3)
 
-    def _associate_and_update(self, z: np.ndarray, R: np.ndarray, range_m: np.ndarray) -> np.ndarray:
-        """JPDA update of all live tracks; returns the mask of measurements in no gate. A hit
-        track keeps the range of its most probable measurement."""
+    def _associate_and_update(self, z: np.ndarray, R: np.ndarray) -> np.ndarray:
+        """JPDA update of all live tracks; returns the mask of measurements in no gate."""
         cfg = self.config
         n = len(self._x)
         if n == 0:
@@ -241,9 +206,6 @@ class Tracker:
         b[:, _HITS] += hit
         b[:, _MISSES] = np.where(hit, 0, b[:, _MISSES] + 1)
         b[:, _AGE] += 1
-        if hit.any() and len(z):
-            nearest = np.argmax(assoc.beta[hit, 1:], axis=1)
-            b[hit, _RANGE_CM] = _to_cm(range_m[nearest])
         return ~res.valid.any(axis=0)
 
     def _merge_duplicates(self) -> None:
@@ -287,11 +249,7 @@ class Tracker:
         b[:, _CONFIRMED] |= (hits >= cfg.confirm_m) & (age <= cfg.confirm_n)
         confirmed = b[:, _CONFIRMED].astype(bool)
         hopeless = ~confirmed & (hits + (cfg.confirm_n - age) < cfg.confirm_m)
-        misses_allowed = np.full(len(b), cfg.delete_after_misses)
-        if cfg.far_delete_after_misses is not None:
-            far = b[:, _RANGE_CM] >= _to_cm(np.array([cfg.far_range_m]))[0]
-            misses_allowed[far] = min(cfg.far_delete_after_misses, cfg.delete_after_misses)
-        lost = confirmed & (b[:, _MISSES] >= misses_allowed)
+        lost = confirmed & (b[:, _MISSES] >= cfg.delete_after_misses)
         # largest eigenvalue <= trace, so only tracks whose trace is large need eigvalsh
         vague = np.trace(self._P[:, :3, :3], axis1=1, axis2=2) > cfg.max_position_sigma_m ** 2
         if vague.any():
@@ -305,7 +263,7 @@ class Tracker:
             keep = ~drop
             self._x, self._P, self._book = self._x[keep], self._P[keep], self._book[keep]
 
-    def _initiate(self, z: np.ndarray, R: np.ndarray, range_m: np.ndarray) -> None:
+    def _initiate(self, z: np.ndarray, R: np.ndarray) -> None:
         k = len(z)
         if k == 0:
             return
@@ -318,16 +276,7 @@ class Tracker:
         book[:, _ID] = np.arange(self._next_id, self._next_id + k)
         book[:, _HITS] = book[:, _AGE] = 1  # the birth scan is a hit
         book[:, _CONFIRMED] = self.config.confirm_m <= 1
-        book[:, _RANGE_CM] = _to_cm(range_m)
         self._next_id += k
         self._x = np.concatenate([self._x, x])
         self._P = np.concatenate([self._P, P])
         self._book = np.concatenate([self._book, book])
-
-
-_MAX_CM = 10**12  # 10^7 km: beyond any range a camera measures
-
-
-def _to_cm(range_m: np.ndarray) -> np.ndarray:
-    """Ranges in m as int64 cm for the book (finite, >= 0; larger values clip to _MAX_CM)."""
-    return np.clip(np.asarray(range_m, dtype=np.float64) * 100.0, 0.0, _MAX_CM).astype(np.int64)

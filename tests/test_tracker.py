@@ -10,24 +10,24 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from companion.motion import cv_process_noise, cv_transition, predict
-from companion.tracker import _N_BOOK, Tracker, TrackerConfig, measurements_from_targets
+from companion.tracker import Tracker, TrackerConfig, measurements_from_targets
 from companion.types import Detection, Target
 
 DET = Detection((0, 0, 1, 1), 0.9)
 DT_NS = 100_000_000  # 10 Hz
 
 
-def target(t_ns: int, p_ned: np.ndarray | None, sigma_m: float = 0.1, range_m: float = 0.0) -> Target:
+def target(t_ns: int, p_ned: np.ndarray | None, sigma_m: float = 0.1) -> Target:
     cov = None if p_ned is None else np.eye(3) * sigma_m**2
-    return Target(t_ns, np.array([0.0, 0.0, range_m]), np.eye(3), DET, p_ned, cov)
+    return Target(t_ns, np.zeros(3), np.eye(3), DET, p_ned, cov)
 
 
-def run_line(tracker: Tracker, n: int, p0, v, rng, sigma_m=0.05, start=0, range_m=0.0):
+def run_line(tracker: Tracker, n: int, p0, v, rng, sigma_m=0.05, start=0):
     out = []
     for k in range(start, start + n):
         t = k * DT_NS
         p = np.asarray(p0, float) + np.asarray(v, float) * k * 0.1
-        out = tracker.update(t, [target(t, p + rng.normal(0, sigma_m, 3), sigma_m, range_m)])
+        out = tracker.update(t, [target(t, p + rng.normal(0, sigma_m, 3), sigma_m)])
     return out
 
 
@@ -68,32 +68,6 @@ def test_confirmed_track_coasts_then_is_deleted_after_k_misses():
     assert len(tracks) == 1 and tracks[0].misses == 4 and tracks[0].confirmed
     np.testing.assert_allclose(tracks[0].p_ned_m, [10 + 1.3, 0, -3], atol=0.3)  # coasting at 1 m/s
     assert tr.update(14 * DT_NS, []) == []
-
-
-@pytest.mark.parametrize("range_m, near_misses, far_misses, lives_misses",
-                         [(25.0, 9, 4, 3), (19.9, 9, 4, 8), (25.0, 3, 4, 2)])
-def test_a_track_last_measured_far_away_is_deleted_after_fewer_misses(range_m, near_misses, far_misses,
-                                                                      lives_misses):
-    """Far: after `far_delete_after_misses`, but never later than a near track would be."""
-    cfg = TrackerConfig(delete_after_misses=near_misses, far_range_m=20.0,
-                        far_delete_after_misses=far_misses, max_position_sigma_m=100.0)
-    tr = Tracker(cfg)
-    run_line(tr, 10, [10, 0, -3], [1, 0, 0], np.random.default_rng(3), range_m=range_m)
-    for k in range(10, 10 + lives_misses):
-        assert len(tr.update(k * DT_NS, [])) == 1
-    assert tr.update((10 + lives_misses) * DT_NS, []) == []
-
-
-def test_the_range_that_counts_is_the_last_measurement_taken():
-    """A track measured far, then near, coasts as a near one (and the other way round)."""
-    cfg = TrackerConfig(delete_after_misses=9, far_range_m=20.0, far_delete_after_misses=2,
-                        max_position_sigma_m=100.0)
-    rng = np.random.default_rng(4)
-    tr = Tracker(cfg)
-    run_line(tr, 5, [10, 0, -3], [1, 0, 0], rng, range_m=30.0)
-    run_line(tr, 5, [10, 0, -3], [1, 0, 0], rng, start=5, range_m=12.0)
-    for k in range(10, 15):
-        assert len(tr.update(k * DT_NS, [])) == 1
 
 
 def test_deleted_when_position_covariance_too_large():
@@ -149,33 +123,6 @@ def test_time_going_backwards_is_skipped(caplog):
     with caplog.at_level(logging.WARNING, logger="companion.tracker"):
         tracks = tr.update(0, [target(0, np.array([9.0, 9, 9]))])
     assert len(tracks) == 1 and tracks[0].t_ns == DT_NS and "older" in caplog.text
-
-
-@pytest.mark.parametrize("p_cam", [None, "far", np.array([np.nan, 0.0, 30.0]), np.zeros(2)])
-def test_a_target_without_a_usable_camera_position_counts_as_near(p_cam):
-    cfg = TrackerConfig(delete_after_misses=6, far_delete_after_misses=2, max_position_sigma_m=100.0)
-    tr = Tracker(cfg)
-    for k in range(5):
-        t = k * DT_NS
-        tr.update(t, [Target(t, p_cam, np.eye(3), DET, np.array([30.0, 0, -3]), np.eye(3) * 0.01)])
-    for k in range(5, 10):
-        assert len(tr.update(k * DT_NS, [])) == 1  # coasts the near track's 6 misses, not 2
-
-
-def test_far_rule_is_off_by_default():
-    assert TrackerConfig().far_delete_after_misses is None
-    tr = Tracker(TrackerConfig(delete_after_misses=6, max_position_sigma_m=100.0))
-    run_line(tr, 10, [10, 0, -3], [1, 0, 0], np.random.default_rng(5), range_m=40.0)
-    for k in range(10, 15):
-        assert len(tr.update(k * DT_NS, [])) == 1
-    assert tr.update(16 * DT_NS, []) == []
-
-
-def test_config_rejects_nonsense_far_rule():
-    with pytest.raises(ValueError):
-        TrackerConfig(far_delete_after_misses=0)
-    with pytest.raises(ValueError):
-        TrackerConfig(far_range_m=0.0)
 
 
 def test_config_rejects_nonsense():
@@ -289,7 +236,7 @@ def test_merge_pre_test_keeps_exactly_the_brute_force_result(seed, n, spread):
     hits = rng.integers(1, 5, n)
     tr = Tracker()
     tr._x, tr._P = x.copy(), P.copy()
-    tr._book = np.zeros((n, _N_BOOK), dtype=np.int64)
+    tr._book = np.zeros((n, 5), dtype=np.int64)
     tr._book[:, 0] = np.arange(1, n + 1)
     tr._book[:, 1] = hits
     tr._merge_duplicates()
