@@ -204,8 +204,9 @@ def tracked_recall_and_precision(rs: list[dict]) -> dict:
     older records) or a bin has no frame."""
     held = _pooled(rs, "track_held_by_range_m")
     false_by_range = _pooled(rs, "confirmed_tracks_by_range_m")
-    confirmed = sum(int(r.get("confirmed_track_updates", 0)) for r in rs)
-    false = sum(int(r.get("false_confirmed_track_updates", 0)) for r in rs)
+    # the runs' confirmed_track_updates / false_confirmed_track_updates are these sums too
+    false = sum(f for f, _ in false_by_range.values())
+    confirmed = sum(n for _, n in false_by_range.values())
     return {"tracked_recall_by_range_m": {b: (round(h / n, 4) if n else None) for b, (h, n) in held.items()},
             "tracked_frames_by_range_m": {b: n for b, (_, n) in held.items()},
             "tracked_precision": round(1.0 - false / confirmed, 4) if confirmed else None,
